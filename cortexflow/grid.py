@@ -1,0 +1,229 @@
+"""Regular grids in R^n and narrow bands on them.
+
+A :class:`Grid` is an origin, a per-axis spacing and a shape. A :class:`Band` is a
+subset of its nodes stored as a sorted array of flat (C-order) indices, with a
+neighbour table; nothing here allocates an array the size of the grid, so a band
+in R^4 costs memory and time proportional to its number of points.
+
+Nothing in this module knows about meshes, manifolds or EEG.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["Grid", "Band", "StencilError"]
+
+
+class StencilError(ValueError):
+    """A band is too thin for the stencil or interpolation asked of it."""
+
+
+@dataclass(frozen=True)
+class Grid:
+    """A regular grid ``x = origin + index * spacing`` with ``0 <= index < shape``.
+
+    Parameters
+    ----------
+    origin : (n,) array_like
+        Coordinates of node ``(0, ..., 0)``.
+    spacing : float or (n,) array_like
+        Distance between nodes along each axis (per-axis spacing allowed).
+    shape : (n,) array_like of int
+        Number of nodes along each axis.
+    """
+
+    origin: np.ndarray
+    spacing: np.ndarray
+    shape: np.ndarray
+
+    def __init__(self, origin, spacing, shape):
+        origin = np.asarray(origin, dtype=float).reshape(-1)
+        n = origin.size
+        spacing = np.broadcast_to(np.asarray(spacing, dtype=float), (n,)).copy()
+        shape = np.asarray(shape, dtype=np.int64).reshape(-1)
+        if n < 1 or shape.size != n:
+            raise ValueError(f"Grid: origin has {n} coordinates but shape has {shape.size}; expected equal lengths >= 1")
+        if not np.all(np.isfinite(origin)):
+            raise ValueError(f"Grid: origin must be finite, got {origin}")
+        if not np.all(np.isfinite(spacing)) or np.any(spacing <= 0):
+            raise ValueError(f"Grid: spacing must be finite and > 0 on every axis, got {spacing}")
+        if np.any(shape < 1):
+            raise ValueError(f"Grid: shape must be >= 1 on every axis, got {shape}")
+        if np.prod(shape.astype(float)) >= 2.0**62:
+            raise ValueError(f"Grid: shape {tuple(shape)} has too many nodes for 64-bit flat indices")
+        for name, value in (("origin", origin), ("spacing", spacing), ("shape", shape)):
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
+
+    @classmethod
+    def covering(cls, lower, upper, spacing, margin=0.0):
+        """The grid of given spacing whose nodes cover the box ``[lower - margin, upper + margin]``.
+
+        The origin is snapped to a multiple of the spacing so that grids built for
+        nearby boxes share nodes.
+        """
+        lower = np.asarray(lower, dtype=float).reshape(-1) - margin
+        upper = np.asarray(upper, dtype=float).reshape(-1) + margin
+        spacing = np.broadcast_to(np.asarray(spacing, dtype=float), lower.shape)
+        if np.any(upper < lower):
+            raise ValueError(f"Grid.covering: upper {upper} is below lower {lower}")
+        first = np.floor(lower / spacing)
+        last = np.ceil(upper / spacing)
+        return cls(first * spacing, spacing, (last - first).astype(np.int64) + 1)
+
+    @property
+    def ndim(self) -> int:
+        return int(self.origin.size)
+
+    @property
+    def strides(self) -> np.ndarray:
+        """Flat-index step of one node along each axis (C order: last axis fastest)."""
+        return np.concatenate([np.cumprod(self.shape[::-1])[::-1][1:], [1]]).astype(np.int64)
+
+    def flat_index(self, index) -> np.ndarray:
+        """Flat indices of (N, n) multi-indices (no bounds check)."""
+        return np.asarray(index, dtype=np.int64) @ self.strides
+
+    def multi_index(self, flat) -> np.ndarray:
+        """(N, n) multi-indices of flat indices."""
+        flat = np.asarray(flat, dtype=np.int64)
+        return np.stack(np.unravel_index(flat, tuple(self.shape)), axis=-1).astype(np.int64)
+
+    def coordinates(self, index) -> np.ndarray:
+        """Coordinates of (N, n) multi-indices."""
+        return self.origin + np.asarray(index, dtype=float) * self.spacing
+
+    def contains(self, index) -> np.ndarray:
+        index = np.asarray(index)
+        return np.all((index >= 0) & (index < self.shape), axis=-1)
+
+    def nodes_within(self, centers, radius, chunk=200_000) -> np.ndarray:
+        """Sorted unique flat indices of nodes within ``radius`` (per axis box) of any centre.
+
+        ``centers`` is (N, n). Work is proportional to N times the number of nodes
+        in one box, never to the grid's size.
+        """
+        centers = np.asarray(centers, dtype=float)
+        reach = np.ceil(np.asarray(radius, dtype=float) / self.spacing).astype(np.int64)
+        offsets = np.stack(
+            np.meshgrid(*[np.arange(-r, r + 1) for r in reach], indexing="ij"), axis=-1
+        ).reshape(-1, self.ndim)
+        found = []
+        step = max(1, chunk // max(1, len(offsets)))
+        for start in range(0, len(centers), step):
+            base = np.rint((centers[start:start + step] - self.origin) / self.spacing).astype(np.int64)
+            cand = (base[:, None, :] + offsets[None, :, :]).reshape(-1, self.ndim)
+            cand = cand[self.contains(cand)]
+            found.append(np.unique(self.flat_index(cand)))
+        if not found:
+            return np.zeros(0, dtype=np.int64)
+        return np.unique(np.concatenate(found))
+
+
+class Band:
+    """A set of grid nodes with neighbour tables.
+
+    Parameters
+    ----------
+    grid : Grid
+    flat : (N,) array_like of int
+        Flat indices of the band's nodes; sorted and de-duplicated here.
+
+    Attributes
+    ----------
+    flat : (N,) int64
+        Sorted flat indices.
+    index : (N, n) int64
+        Multi-indices of the nodes.
+    neighbors : (N, 2n) int32
+        Band position of the node at ``-e_d`` (column ``2d``) and ``+e_d`` (column
+        ``2d + 1``), or -1 where that node is not in the band.
+    """
+
+    def __init__(self, grid: Grid, flat):
+        flat = np.unique(np.asarray(flat, dtype=np.int64).reshape(-1))
+        if flat.size == 0:
+            raise ValueError("Band: no grid nodes selected (the band is empty); check the spacing and half-width")
+        if flat[0] < 0 or flat[-1] >= np.prod(grid.shape):
+            raise ValueError("Band: flat indices fall outside the grid")
+        if flat.size >= 2**31 - 1:
+            raise ValueError(f"Band: {flat.size} points exceed the 32-bit neighbour tables")
+        self.grid = grid
+        self.flat = flat
+        self.index = grid.multi_index(flat)
+        self.neighbors = self._neighbor_table()
+
+    def __len__(self) -> int:
+        return int(self.flat.size)
+
+    def __repr__(self) -> str:
+        return f"Band({len(self)} points, ndim={self.grid.ndim}, spacing={tuple(self.grid.spacing)})"
+
+    @property
+    def ndim(self) -> int:
+        return self.grid.ndim
+
+    @property
+    def points(self) -> np.ndarray:
+        """(N, n) coordinates of the band's nodes."""
+        return self.grid.coordinates(self.index)
+
+    def lookup(self, index) -> np.ndarray:
+        """Band positions of (..., n) multi-indices, -1 where a node is not in the band."""
+        index = np.asarray(index, dtype=np.int64)
+        shape = index.shape[:-1]
+        index = index.reshape(-1, self.ndim)
+        inside = self.grid.contains(index)
+        flat = np.where(inside, self.grid.flat_index(np.where(inside[:, None], index, 0)), -1)
+        return self.lookup_flat(flat).reshape(shape)
+
+    def lookup_flat(self, flat) -> np.ndarray:
+        """Band positions of flat indices, -1 where absent (negative input counts as absent)."""
+        flat = np.asarray(flat, dtype=np.int64)
+        pos = np.searchsorted(self.flat, flat)
+        pos_clipped = np.minimum(pos, self.flat.size - 1)
+        hit = (flat >= 0) & (self.flat[pos_clipped] == flat)
+        return np.where(hit, pos_clipped, -1).astype(np.int32)
+
+    def _neighbor_table(self) -> np.ndarray:
+        n = self.ndim
+        table = np.empty((len(self), 2 * n), dtype=np.int32)
+        for d in range(n):
+            for side, step in ((0, -1), (1, 1)):
+                moved = self.index[:, d] + step
+                ok = (moved >= 0) & (moved < self.grid.shape[d])
+                flat = np.where(ok, self.flat + step * self.grid.strides[d], -1)
+                table[:, 2 * d + side] = self.lookup_flat(flat)
+        return table
+
+    def has_full_stencil(self, hops: int = 1) -> np.ndarray:
+        """Mask of points whose stencil lies in the band.
+
+        ``hops=1``: the 2n axis neighbours (the (2n+1)-point Laplacian).
+        ``hops=2``: also the nodes ``x + e_d +- e_d'`` (d != d'), needed by face
+        fluxes with tangential derivatives (the projected flows).
+        """
+        nb = self.neighbors
+        full = np.all(nb >= 0, axis=1)
+        if hops == 1:
+            return full
+        if hops != 2:
+            raise ValueError(f"has_full_stencil: hops must be 1 or 2, got {hops}")
+        n = self.ndim
+        ok = full.copy()
+        for d in range(n):
+            for side in (0, 1):
+                other = nb[:, 2 * d + side]
+                for dd in range(n):
+                    if dd == d:
+                        continue
+                    for s2 in (0, 1):
+                        second = np.where(other >= 0, nb[np.maximum(other, 0), 2 * dd + s2], -1)
+                        ok &= second >= 0
+        return ok
+
+    def restrict(self, mask) -> "Band":
+        """The sub-band of points where ``mask`` is true."""
+        return Band(self.grid, self.flat[np.asarray(mask, dtype=bool)])
