@@ -1,0 +1,28 @@
+"""Reading and writing cortexflow files (HDF5; layout in ``docs/hdf5-format.md``)."""
+from .hdf5 import (
+    FORMAT,
+    FORMAT_VERSION,
+    FormatError,
+    MapData,
+    OutputExistsError,
+    PartialMismatchError,
+    Result,
+    Writer,
+    partial_path,
+    read,
+    sha256,
+)
+
+__all__ = [
+    "FORMAT",
+    "FORMAT_VERSION",
+    "FormatError",
+    "MapData",
+    "OutputExistsError",
+    "PartialMismatchError",
+    "Result",
+    "Writer",
+    "partial_path",
+    "read",
+    "sha256",
+]

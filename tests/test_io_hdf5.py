@@ -1,0 +1,173 @@
+"""The HDF5 writer and reader: layout, crash safety, refusal to overwrite."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+
+import h5py
+import numpy as np
+import pytest
+
+import cortexflow
+from cortexflow import io as cio
+
+
+def _write(path, n_frames=4, V=6, m=2, *, finish=True, key="k1", overwrite=False, inputs=None):
+    w = cio.Writer(path, key=key, config={"regularize": {"flow": "heat", "time": 1.0}}, inputs=inputs or {},
+                   overwrite=overwrite)
+    if not w.resumed:
+        w.write_surface(np.arange(V * 3, dtype=float).reshape(V, 3), [[0, 1, 2], [2, 3, 4]], unit="mm")
+        w.write_sensors(["Fz", "Cz"], np.eye(2, 3), np.ones((n_frames, 2)), unit="V", sfreq=250.0)
+        w.write_times(np.arange(n_frames) / 250.0)
+        w.write_levelset([0, 0, 0], [0.5] * 3, [10, 10, 10], [1, 5, 7], [-0.1, 0.0, 0.2])
+        w.create_map("regularized", n_frames, V, m, unit="V", step="regularize",
+                     parameters={"flow": "heat", "time": 1.0}, energy_samples=5)
+        w.set_warnings(["a warning"])
+        w.mark_ready()
+    for i in range(n_frames):
+        w.write_frame("regularized", i, np.full((V, m), float(i)),
+                      {"energy_initial": 2.0, "energy_final": 1.0, "seconds": 0.1, "steps": 3,
+                       "energy": [2.0, 1.5, 1.0], "energy_time": [0.0, 0.5, 1.0]})
+    if finish:
+        w.finish()
+    return w
+
+
+def test_layout_readable_by_plain_h5py(tmp_path):
+    src = tmp_path / "values.npy"
+    np.save(src, np.zeros(3))
+    path = tmp_path / "out.h5"
+    _write(path, inputs={"values": src})
+    assert not cio.partial_path(path).exists() and not (tmp_path / "out.h5.tmp").exists()
+    with h5py.File(path, "r") as f:
+        assert f.attrs["format"] == "cortexflow"
+        assert f.attrs["format_version"] == cio.FORMAT_VERSION
+        assert f.attrs["cortexflow_version"] == cortexflow.__version__
+        assert json.loads(f.attrs["config"])["regularize"]["flow"] == "heat"
+        assert json.loads(f.attrs["inputs"])["values"]["sha256"] == cio.sha256(src)
+        d = f["maps/regularized/data"]
+        assert d.shape == (4, 6, 2) and d.chunks == (1, 6, 2) and d.compression == "gzip"
+        assert d.attrs["unit"] == "V" and f["maps/regularized"].attrs["unit"] == "V"
+        assert f["maps/regularized"].attrs["step"] == "regularize"
+        assert f["surface/vertices"].shape == (6, 3) and f["surface"].attrs["unit"] == "mm"
+        assert f["sensors/data"].shape == (4, 2) and f["sensors/data"].attrs["sampling_rate"] == 250.0
+        assert f["times"].attrs["unit"] == "s"
+        assert list(f["levelset/band_indices"][...]) == [1, 5, 7]
+        np.testing.assert_array_equal(f["diagnostics/regularized/energy_final"][...], 1.0)
+
+
+def test_reader_api(tmp_path):
+    path = tmp_path / "out.h5"
+    _write(path)
+    res = cio.read(path)
+    assert res.complete and res.warnings == ["a warning"]
+    m = res.maps["regularized"]
+    assert m.data.shape == (4, 6, 2) and m.unit == "V" and m.parameters == {"flow": "heat", "time": 1.0}
+    np.testing.assert_array_equal(m.data[:, 0, 0], [0, 1, 2, 3])
+    assert m.done.all()
+    np.testing.assert_allclose(m.diagnostics["energy"][0], [2.0, 1.75, 1.5, 1.25, 1.0])
+    assert res.sensors["names"] == ["Fz", "Cz"] and res.sensors["sampling_rate"] == 250.0
+    np.testing.assert_allclose(res.times, np.arange(4) / 250.0)
+    with pytest.raises(KeyError, match="no map named"):
+        cio.read(path, maps=["nope"])
+
+
+def test_refuses_to_overwrite(tmp_path):
+    path = tmp_path / "out.h5"
+    _write(path)
+    before = path.read_bytes()
+    with pytest.raises(cio.OutputExistsError, match="overwrite"):
+        _write(path)
+    assert path.read_bytes() == before
+    _write(path, overwrite=True)
+    assert cio.read(path).complete
+
+
+def test_error_inside_writer_leaves_nothing(tmp_path):
+    path = tmp_path / "out.h5"
+    with pytest.raises(RuntimeError, match="boom"):
+        with cio.Writer(path, key="k", config={}) as w:
+            w.create_map("m", 2, 3, 1)
+            w.mark_ready()
+            raise RuntimeError("boom")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_finish_refuses_unfinished_frames(tmp_path):
+    path = tmp_path / "out.h5"
+    w = cio.Writer(path, key="k", config={})
+    w.create_map("m", 3, 2, 1)
+    w.mark_ready()
+    w.write_frame("m", 0, np.zeros((2, 1)))
+    with pytest.raises(RuntimeError, match="2 unfinished frames"):
+        w.finish()
+    w.close()
+    assert not path.exists()
+
+
+def test_resume_and_key_mismatch(tmp_path):
+    path = tmp_path / "out.h5"
+    w = cio.Writer(path, key="k1", config={})
+    w.create_map("m", 3, 2, 1)
+    w.mark_ready()
+    w.write_frame("m", 1, np.ones((2, 1)))
+    w.close()
+    with pytest.raises(cio.PartialMismatchError, match="different configuration"):
+        cio.Writer(path, key="other", config={})
+    w = cio.Writer(path, key="k1", config={})
+    assert w.resumed and list(w.done("m")) == [False, True, False]
+    w.close()
+
+
+def test_not_a_cortexflow_file(tmp_path):
+    junk = tmp_path / "junk.h5"
+    junk.write_bytes(b"not hdf5 at all")
+    with pytest.raises(cio.FormatError, match="not an HDF5 file"):
+        cio.read(junk)
+    other = tmp_path / "other.h5"
+    with h5py.File(other, "w") as f:
+        f["x"] = 1
+    with pytest.raises(cio.FormatError, match="not a cortexflow file"):
+        cio.read(other)
+    with h5py.File(other, "a") as f:
+        f.attrs["format"] = "cortexflow"
+        f.attrs["format_version"] = "99.0"
+    with pytest.raises(cio.FormatError, match="99.0"):
+        cio.read(other)
+
+
+_KILLED_WRITER = textwrap.dedent("""
+    import sys, time, numpy as np
+    from cortexflow import io as cio
+    w = cio.Writer(sys.argv[1], key="k", config={})
+    w.create_map("m", 400, 5000, 3)
+    w.mark_ready()
+    for i in range(400):
+        w.write_frame("m", i, np.full((5000, 3), float(i)))
+        print(i, flush=True)
+""")
+
+
+def test_sigkill_keeps_every_finished_frame(tmp_path):
+    path = tmp_path / "out.h5"
+    proc = subprocess.Popen([sys.executable, "-c", _KILLED_WRITER, str(path)], stdout=subprocess.PIPE, text=True)
+    reported = -1
+    for line in proc.stdout:
+        reported = int(line)
+        if reported >= 30:
+            break
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not path.exists()
+    w = cio.Writer(path, key="k", config={})
+    done = w.done("m")
+    assert w.resumed and done[: reported + 1].all() and done.sum() < 400
+    data = w._file["maps/m/data"]
+    for i in np.flatnonzero(done):  # every frame marked done holds exactly what was written
+        assert np.all(data[i] == i)
+    for i in np.flatnonzero(~done):
+        w.write_frame("m", i, np.full((5000, 3), float(i)))
+    w.finish()
+    np.testing.assert_array_equal(cio.read(path).maps["m"].data[:, 0, 0], np.arange(400))
