@@ -1,0 +1,242 @@
+"""Checks and safe repairs of triangle meshes before they become level sets.
+
+:func:`inspect_mesh` measures what can go wrong (duplicate and unreferenced
+vertices, degenerate and duplicate faces, non-manifold edges, holes, components,
+inconsistent or inward orientation, self-intersections); :func:`repair_mesh` fixes
+what can be fixed without changing the surface (welding, dropping degenerate,
+duplicate and unreferenced elements, re-orienting coherently and outward);
+:func:`check_mesh` raises a :class:`MeshError` that says what to do about the rest.
+A signed distance needs a closed, edge-manifold, consistently oriented surface
+without self-intersections.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["MeshError", "MeshReport", "validate_arrays", "inspect_mesh", "check_mesh", "repair_mesh",
+           "check_units"]
+
+
+class MeshError(ValueError):
+    """A mesh or a mesh file cannot be used as given; the message says why and what to do."""
+
+
+@dataclass
+class MeshReport:
+    """What :func:`inspect_mesh` found. Counts are numbers of vertices, faces or edges."""
+
+    n_vertices: int
+    n_faces: int
+    duplicate_vertices: int
+    unreferenced_vertices: int
+    degenerate_faces: int
+    duplicate_faces: int
+    non_manifold_edges: int
+    boundary_edges: int
+    components: int
+    orientation_consistent: bool
+    signed_volume: float
+    self_intersecting_faces: int | None
+
+    @property
+    def closed(self) -> bool:
+        return self.boundary_edges == 0
+
+    def problems(self, require_closed: bool = True) -> list[str]:
+        """Human-readable problems that prevent a signed distance (empty if none)."""
+        out = []
+        fixable = "; repair_mesh() fixes this"
+        if self.duplicate_vertices:
+            out.append(f"{self.duplicate_vertices} duplicate vertices (unwelded mesh){fixable}")
+        if self.degenerate_faces:
+            out.append(f"{self.degenerate_faces} degenerate (zero-area or repeated-index) faces{fixable}")
+        if self.duplicate_faces:
+            out.append(f"{self.duplicate_faces} duplicate faces{fixable}")
+        if self.non_manifold_edges:
+            out.append(f"{self.non_manifold_edges} non-manifold edges (shared by more than two faces); split or "
+                       f"remove the extra sheets, e.g. pymeshlab meshing_repair_non_manifold_edges")
+        if require_closed and self.boundary_edges:
+            out.append(f"the surface is open ({self.boundary_edges} boundary edges): a signed distance needs a "
+                       f"closed surface; close the holes (e.g. pymeshlab meshing_close_holes) or use a closed "
+                       f"surface such as FreeSurfer's lh.pial / lh.white")
+        if not self.orientation_consistent:
+            out.append(f"face orientation is inconsistent{fixable}")
+        elif self.signed_volume < 0:
+            out.append(f"faces point inward (negative enclosed volume){fixable}")
+        if self.self_intersecting_faces:
+            out.append(f"{self.self_intersecting_faces} faces intersect other faces: the inside/outside sign is "
+                       f"undefined there; fix them (e.g. FreeSurfer's surface fix, or pymeshlab "
+                       f"meshing_remove_faces_by_selection after compute_selection_by_self_intersections_per_face "
+                       f"and hole closing) or pass allow_self_intersections=True")
+        return out
+
+
+def validate_arrays(vertices, faces, name: str = "mesh"):
+    """Float (V, 3) vertices and int64 (F, 3) faces, or a :class:`MeshError` naming the field."""
+    v = np.asarray(vertices)
+    f = np.asarray(faces)
+    if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
+        raise MeshError(f"{name}: vertices: expected a non-empty (V, 3) array, got shape {v.shape}")
+    if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
+        raise MeshError(f"{name}: faces: expected a non-empty (F, 3) array of triangles, got shape {f.shape}")
+    if not np.issubdtype(v.dtype, np.number):
+        raise MeshError(f"{name}: vertices: expected numbers, got dtype {v.dtype}")
+    v = np.ascontiguousarray(v, dtype=float)
+    bad = ~np.all(np.isfinite(v), axis=1)
+    if bad.any():
+        raise MeshError(f"{name}: vertices: {int(bad.sum())} vertices have NaN or infinite coordinates "
+                        f"(first: vertex {int(np.flatnonzero(bad)[0])})")
+    if not np.issubdtype(f.dtype, np.integer):
+        if not (np.issubdtype(f.dtype, np.floating) and np.all(f == np.round(f))):
+            raise MeshError(f"{name}: faces: expected integer vertex indices, got dtype {f.dtype}")
+    f = np.ascontiguousarray(f, dtype=np.int64)
+    out = (f < 0) | (f >= len(v))
+    if out.any():
+        row = int(np.flatnonzero(out.any(axis=1))[0])
+        raise MeshError(f"{name}: faces: {int(out.any(axis=1).sum())} faces index vertices outside [0, {len(v)}) "
+                        f"(first: face {row} = {f[row].tolist()})")
+    return v, f
+
+
+def check_units(vertices, unit: str, name: str = "mesh", extent=(0.01, 1.0)) -> None:
+    """Refuse coordinates whose bounding-box diagonal, in metres, lies outside ``extent``.
+
+    The default range (1 cm to 1 m) holds every brain or head surface; a cortex in
+    metres read as millimetres (diagonal ~0.2 mm) or the reverse fails it.
+    """
+    from .io import LENGTH_UNITS
+
+    if unit not in LENGTH_UNITS:
+        raise MeshError(f"{name}: unit must be one of {sorted(LENGTH_UNITS)}, got {unit!r}")
+    v = np.asarray(vertices, dtype=float)
+    diag = float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))
+    metres = diag * LENGTH_UNITS[unit]
+    if not extent[0] <= metres <= extent[1]:
+        guesses = [u for u, s in LENGTH_UNITS.items() if extent[0] <= diag * s <= extent[1]]
+        hint = f"; if the coordinates are in {guesses[0]}, pass unit={guesses[0]!r}" if guesses else ""
+        raise MeshError(f"{name}: the bounding box is {diag:.4g} {unit} across ({metres:.3g} m), outside the "
+                        f"{extent[0]:g}-{extent[1]:g} m expected of an anatomical surface: the unit looks "
+                        f"wrong{hint}")
+
+
+def _edges(faces):
+    """Undirected edges (E, 2) with the number of faces on each, and the directed half-edges."""
+    half = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    edges, counts = np.unique(np.sort(half, axis=1), axis=0, return_counts=True)
+    return edges, counts, half
+
+
+def inspect_mesh(vertices, faces, self_intersections: bool = True, name: str = "mesh") -> MeshReport:
+    """Measure the defects of a mesh (see :class:`MeshReport`); raises only for unusable arrays."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    v, f = validate_arrays(vertices, faces, name)
+    _, first = np.unique(v, axis=0, return_index=True)
+    dup_v = len(v) - len(first)
+    unref = len(v) - len(np.unique(f))
+    area2 = np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    repeated = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 2] == f[:, 0])
+    scale = max(float(np.linalg.norm(v.max(0) - v.min(0))), np.finfo(float).tiny)
+    degenerate = int(np.sum(repeated | (area2 <= 1e-14 * scale**2)))
+    dup_f = len(f) - len(np.unique(np.sort(f, axis=1), axis=0))
+    edges, counts, half = _edges(f)
+    # consistent orientation: every interior manifold edge is traversed once in each direction
+    _, dir_counts = np.unique(half, axis=0, return_counts=True)
+    consistent = bool(np.all(dir_counts == 1))
+    n = len(v)
+    adj = sp.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    used = np.zeros(n, bool)
+    used[f.ravel()] = True
+    n_comp, labels = connected_components(adj, directed=False)
+    n_comp = len(np.unique(labels[used]))
+    a, b, c = (v[f[:, i]] for i in range(3))
+    volume = float(np.einsum("ij,ij->i", a - v.mean(0), np.cross(b - v.mean(0), c - v.mean(0))).sum() / 6.0)
+    n_self = None
+    if self_intersections:
+        n_self = _self_intersecting_faces(v, f)
+    return MeshReport(len(v), len(f), dup_v, unref, degenerate, dup_f, int(np.sum(counts > 2)),
+                      int(np.sum(counts == 1)), int(n_comp), consistent, volume, n_self)
+
+
+def _self_intersecting_faces(v, f) -> int:
+    import pymeshlab
+
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=v, face_matrix=f.astype(np.int32)))
+    ms.compute_selection_by_self_intersections_per_face()
+    return int(ms.current_mesh().selected_face_number())
+
+
+def check_mesh(vertices, faces, *, require_closed: bool = True, allow_self_intersections: bool = False,
+               name: str = "mesh") -> MeshReport:
+    """Inspect a mesh and raise :class:`MeshError` listing every problem that blocks a signed distance.
+
+    Unreferenced vertices and several components are reported, not refused.
+    """
+    report = inspect_mesh(vertices, faces, self_intersections=not allow_self_intersections, name=name)
+    problems = report.problems(require_closed)
+    if problems:
+        raise MeshError(f"{name}: " + "; ".join(problems))
+    return report
+
+
+def repair_mesh(vertices, faces, name: str = "mesh"):
+    """Safe repairs: weld identical vertices, drop degenerate and duplicate faces and unreferenced
+    vertices, orient faces coherently per component and outward.
+
+    Nothing here moves a vertex or invents a face, so holes, non-manifold edges and
+    self-intersections are left for :func:`check_mesh` to report.
+
+    Returns
+    -------
+    vertices : (V', 3) float64
+    faces : (F', 3) int64
+    repairs : list of str
+        What was changed (empty if nothing).
+    """
+    import igl
+
+    v, f = validate_arrays(vertices, faces, name)
+    repairs = []
+    unique, inverse = np.unique(v, axis=0, return_inverse=True)
+    if len(unique) < len(v):
+        repairs.append(f"welded {len(v) - len(unique)} duplicate vertices")
+        v, f = unique, inverse.reshape(-1)[f]
+    area2 = np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    scale = float(np.linalg.norm(v.max(0) - v.min(0)))
+    bad = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 2] == f[:, 0]) | (area2 <= 1e-14 * scale**2)
+    if bad.any():
+        repairs.append(f"removed {int(bad.sum())} degenerate faces")
+        f = f[~bad]
+    _, keep = np.unique(np.sort(f, axis=1), axis=0, return_index=True)
+    if len(keep) < len(f):
+        repairs.append(f"removed {len(f) - len(keep)} duplicate faces")
+        f = f[np.sort(keep)]
+    if len(f) == 0:
+        raise MeshError(f"{name}: no faces are left after removing degenerate ones")
+    used = np.unique(f)
+    if len(used) < len(v):
+        repairs.append(f"removed {len(v) - len(used)} unreferenced vertices")
+        remap = np.full(len(v), -1, np.int64)
+        remap[used] = np.arange(len(used))
+        v, f = v[used], remap[f]
+    _, counts, half = _edges(f)
+    if np.all(counts <= 2):
+        _, dir_counts = np.unique(half, axis=0, return_counts=True)
+        oriented, comp = igl.bfs_orient(f)
+        comp = np.asarray(comp, dtype=np.int64).reshape(-1)
+        if not np.all(dir_counts == 1):
+            f = np.asarray(oriented, dtype=np.int64)
+            repairs.append("re-oriented faces coherently")
+        # outward: positive enclosed volume per component (a cavity nested inside another component
+        # would be flipped too; cortical surfaces have none)
+        a, b, c = (v[f[:, i]] for i in range(3))
+        vol = np.bincount(comp, np.einsum("ij,ij->i", a - v.mean(0), np.cross(b - v.mean(0), c - v.mean(0))))
+        inward = vol[comp] < 0
+        if inward.any():
+            f = np.where(inward[:, None], f[:, ::-1], f)
+            repairs.append(f"flipped {int(np.sum(vol < 0))} inward-facing components")
+    return v, np.ascontiguousarray(f), repairs

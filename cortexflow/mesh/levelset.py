@@ -1,0 +1,358 @@
+"""The level set of a closed triangle mesh on a narrow band of a grid.
+
+:func:`mesh_level_set` finds the grid nodes within the band's half-width of the
+mesh by coarse-to-fine pruning of grid cells against the triangles (distances from
+libigl's AABB tree, only ever near the surface), then evaluates libigl's signed
+distance, closest points and closest faces at those nodes alone. Work and memory
+are proportional to the band, never to the bounding box.
+
+The result carries a :class:`cortexflow.manifold.BandedManifold` whose normals
+are the unit gradient of the signed distance and whose tags are the unit outward
+normals of the closest faces: nodes of opposite banks of a sulcus have opposite
+tags, so the flows' stencils and interpolation never mix them. :func:`fold_report`
+says where the banks come closer than the band's reach.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import igl
+import numpy as np
+
+from ..grid import Band, Grid
+from ..manifold import BandedManifold, required_half_width
+from .checks import check_mesh, repair_mesh
+
+__all__ = ["MeshLevelSet", "FoldReport", "mesh_level_set", "default_spacing", "fold_report", "vertex_normals"]
+
+
+@dataclass
+class FoldReport:
+    """Where two banks of the surface are closer than the band resolves.
+
+    Attributes
+    ----------
+    spacing, reach : float
+        Grid spacing and band half-width (mesh units).
+    gap_outside, gap_inside : (V,) float64
+        Distance from each vertex to the next crossing of the surface along the
+        outward (across a sulcus) and inward (across a gyrus) vertex normal;
+        ``inf`` where the ray leaves the mesh.
+    bands_touch : (V,) bool
+        ``min(gap) < 2 * reach``: the bands of the two banks meet, nodes there
+        belong to whichever bank is closer.
+    unresolved : (V,) bool
+        ``min(gap) < 4 * spacing``: a cubic interpolation stencil (4 nodes wide) on
+        one bank reaches nodes of the other; only the tags keep them apart and the
+        accuracy there is lower.
+    contact_nodes : (K,) int64
+        Band nodes with an axis neighbour whose tag has a dot product below 0.5
+        with theirs (empty if the report was made without a band).
+    contact_points : (K, 3) float64
+        Their coordinates.
+    """
+
+    spacing: float
+    reach: float
+    gap_outside: np.ndarray
+    gap_inside: np.ndarray
+    bands_touch: np.ndarray
+    unresolved: np.ndarray
+    contact_nodes: np.ndarray
+    contact_points: np.ndarray
+    n_band: int = 0
+
+    def summary(self) -> dict:
+        """Fractions as plain numbers (for logs, HDF5 attributes and JSON)."""
+        return {"spacing": self.spacing, "reach": self.reach,
+                "fraction_vertices_bands_touch": float(np.mean(self.bands_touch)),
+                "fraction_vertices_unresolved": float(np.mean(self.unresolved)),
+                "fraction_band_nodes_at_contact": len(self.contact_nodes) / self.n_band if self.n_band else 0.0}
+
+
+@dataclass
+class MeshLevelSet:
+    """A mesh's signed distance on a narrow band, ready for the flows.
+
+    Attributes
+    ----------
+    manifold : BandedManifold
+        Closest points, unit normals (N, 3, 1) and tags (N, 3) of the band nodes.
+    distance : (N,) float64
+        Signed distance (negative inside, for outward-oriented faces).
+    closest_face : (N,) int64
+        Face of the closest point.
+    barycentric : (N, 3) float64
+        Barycentric coordinates of the closest point on that face.
+    vertices, faces : arrays
+        The (repaired) mesh the band was built from.
+    spacing, half_width : float
+        Grid spacing and band half-width in mesh units.
+    unit : str
+    folds : FoldReport
+    n_polyhedral : int
+        Nodes whose closest point stayed the polyhedral one (the smooth projection
+        along interpolated vertex normals failed there; see Notes of
+        :func:`mesh_level_set`).
+    """
+
+    manifold: BandedManifold
+    distance: np.ndarray
+    closest_face: np.ndarray
+    barycentric: np.ndarray
+    vertices: np.ndarray
+    faces: np.ndarray
+    spacing: float
+    half_width: float
+    unit: str
+    folds: FoldReport
+    n_polyhedral: int = 0
+
+    @property
+    def band(self) -> Band:
+        return self.manifold.band
+
+
+def vertex_normals(vertices, faces) -> np.ndarray:
+    """Unit area-weighted vertex normals (outward for outward-oriented faces)."""
+    return np.asarray(igl.per_vertex_normals(vertices, faces, igl.PER_VERTEX_NORMALS_WEIGHTING_TYPE_AREA))
+
+
+def _surface_gaps(vertices, faces, normals):
+    """Distances along +normal and -normal from every vertex to the next crossing of the mesh."""
+    tree = igl.AABB()
+    tree.init(vertices, faces)
+    scale = np.linalg.norm(vertices.max(0) - vertices.min(0))
+    out = []
+    for sign in (1.0, -1.0):
+        d = sign * normals
+        # start just off the surface so the ray does not hit the vertex's own faces
+        _, t, _ = tree.intersect_ray_first(vertices, faces, vertices + 1e-7 * scale * d, np.ascontiguousarray(d))
+        out.append(np.where(np.isfinite(t) & (t >= 0), t, np.inf))
+    return out
+
+
+def default_spacing(vertices, faces) -> float:
+    """A grid spacing that resolves the mesh: half the median edge length, made finer (down to
+    an eighth of it) where 5% of the vertices see the opposite bank closer than four spacings.
+
+    On fsaverage5's pial surface (median edge about 3 mm) this gives 0.5 mm.
+    """
+    v = np.asarray(vertices, dtype=float)
+    f = np.asarray(faces, dtype=np.int64)
+    edge = float(np.median(igl.edge_lengths(v, f)))
+    gaps = np.minimum(*_surface_gaps(v, f, vertex_normals(v, f)))
+    gaps = gaps[np.isfinite(gaps)]
+    h = edge / 2
+    if len(gaps):
+        h = min(h, float(np.quantile(gaps, 0.05)) / 4)
+    return float(np.clip(h, edge / 8, edge / 2))
+
+
+def _band_nodes(vertices, faces, grid: Grid, reach: float):
+    """Nodes within ``reach`` of the mesh, their signed distances, closest faces and points.
+
+    Cells of 2^L nodes are pruned coarse to fine by the unsigned distance of their
+    centre (kept if within reach plus the cell's half-diagonal); the finest level
+    gets the signed distance.
+    """
+    import igl
+
+    tree = igl.AABB()
+    tree.init(vertices, faces)
+    n = grid.ndim
+    size = 1 << int(np.ceil(np.log2(max(2, grid.shape.max()))))
+    cells = np.zeros((1, n), dtype=np.int64)
+    corners = np.stack(np.meshgrid(*[np.arange(2)] * n, indexing="ij"), axis=-1).reshape(-1, n)
+    while size > 1:
+        lo = cells * size
+        cells = cells[np.all(lo < grid.shape, axis=1)]
+        centre = grid.origin + (cells * size + (size - 1) / 2.0) * grid.spacing
+        d2, _, _ = tree.squared_distance(vertices, faces, centre)
+        half_diag = 0.5 * (size - 1) * np.linalg.norm(grid.spacing)
+        cells = cells[np.sqrt(d2) <= reach + half_diag]
+        size //= 2
+        cells = (cells[:, None, :] * 2 + corners[None]).reshape(-1, n)
+    cells = cells[np.all(cells < grid.shape, axis=1)]
+    points = grid.coordinates(cells)
+    sd, face, closest, _ = igl.signed_distance(points, vertices, faces, igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL)
+    keep = np.abs(sd) <= reach
+    flat = grid.flat_index(cells[keep])
+    order = np.argsort(flat)
+    return flat[order], sd[keep][order], face[keep][order].astype(np.int64), closest[keep][order]
+
+
+def _barycentric(points, vertices, faces, face):
+    """Barycentric coordinates (N, 3) of points in the plane of their faces."""
+    a, b, c = (vertices[faces[face, i]] for i in range(3))
+    e1, e2, w = b - a, c - a, points - a
+    d00, d01, d11 = (np.einsum("ij,ij->i", x, y) for x, y in ((e1, e1), (e1, e2), (e2, e2)))
+    d20, d21 = np.einsum("ij,ij->i", w, e1), np.einsum("ij,ij->i", w, e2)
+    den = d00 * d11 - d01 * d01
+    w1 = (d11 * d20 - d01 * d21) / den
+    w2 = (d00 * d21 - d01 * d20) / den
+    return np.stack([1 - w1 - w2, w1, w2], axis=1)
+
+
+def _solve3(c0, c1, c2, r):
+    """Solve [c0 c1 c2] x = r for stacks of 3x3 systems (Cramer); det for singularity checks."""
+    x12 = np.cross(c1, c2)
+    det = np.einsum("ij,ij->i", c0, x12)
+    safe = np.where(np.abs(det) > 1e-300, det, 1.0)
+    sol = np.stack([np.einsum("ij,ij->i", r, x12), np.einsum("ij,ij->i", c0, np.cross(r, c2)),
+                    np.einsum("ij,ij->i", c0, np.cross(c1, r))], axis=1) / safe[:, None]
+    return sol, det
+
+
+def _smooth_projection(x, vertices, faces, vnormals, face, closest, sd, iters=6, hops=6, tol=1e-7):
+    """Refine polyhedral closest points to points c on the mesh with x - c along the
+    interpolated vertex normal at c (Phong projection).
+
+    The polyhedral closest-point map tilts by the angle between adjacent faces, an
+    error of order distance x edge length that does not vanish as the grid is
+    refined; along interpolated normals it is of order distance x edge^2. Newton on
+    (barycentric coordinates, normal offset) per face, moving to the neighbouring
+    face when the solution leaves the face. Nodes where that fails (focal points,
+    boundaries of the search) keep the polyhedral closest point.
+
+    Returns the face (N,) and barycentric coordinates (N, 3) of the new closest
+    points, and a mask (N,) of the nodes where the refinement failed.
+    """
+    tt = np.asarray(igl.triangle_triangle_adjacency(faces)[0], dtype=np.int64)
+    face = face.copy()
+    bary = _barycentric(closest, vertices, faces, face)
+    s = sd.copy()
+    done = np.zeros(len(x), dtype=bool)
+    for _ in range(hops):
+        todo = np.flatnonzero(~done)
+        if not len(todo):
+            break
+        fi = faces[face[todo]]
+        a, b, c = (vertices[fi[:, i]] for i in range(3))
+        na, nb, nc = (vnormals[fi[:, i]] for i in range(3))
+        e1, e2, m1, m2 = b - a, c - a, nb - na, nc - na
+        w = bary[todo, 1:].copy()
+        st = s[todo]
+        ok = np.ones(len(todo), dtype=bool)
+        for _ in range(iters):
+            n = na + w[:, :1] * m1 + w[:, 1:] * m2
+            resid = a + w[:, :1] * e1 + w[:, 1:] * e2 + st[:, None] * n - x[todo]
+            step, det = _solve3(e1 + st[:, None] * m1, e2 + st[:, None] * m2, n, -resid)
+            ok &= np.abs(det) > 1e-14 * np.einsum("ij,ij->i", e1, e1) * np.linalg.norm(e2, axis=1)
+            w += np.where(ok[:, None], step[:, :2], 0.0)
+            st += np.where(ok, step[:, 2], 0.0)
+        full = np.column_stack([1 - w.sum(1), w])
+        inside = ok & np.all(full >= -tol, axis=1)
+        bary[todo[ok]] = full[ok]
+        s[todo[ok]] = st[ok]
+        done[todo[inside]] = True
+        # leave across the edge opposite the most negative coordinate (TT column j is edge (j, j+1))
+        move = todo[ok & ~inside]
+        k = np.argmin(full[ok & ~inside], axis=1)
+        nxt = tt[face[move], (k + 1) % 3]
+        face[move] = np.where(nxt >= 0, nxt, face[move])
+        p = np.einsum("nij,ni->nj", vertices[faces[face[move]]], np.clip(full[ok & ~inside], 0, None))
+        bary[move] = _barycentric(p, vertices, faces, face[move])
+        failed = todo[~ok]
+        done[failed] = True
+        s[failed] = np.nan
+    return face, bary, ~done | np.isnan(s)
+
+
+def mesh_level_set(vertices, faces, spacing: float | None = None, *, half_width: float | None = None,
+                   unit: str = "mm", repair: bool = True, allow_self_intersections: bool = False,
+                   name: str = "mesh") -> MeshLevelSet:
+    """The narrow-band level set of a closed triangle mesh.
+
+    Parameters
+    ----------
+    vertices : (V, 3) array
+    faces : (F, 3) int array
+    spacing : float, optional
+        Grid spacing in mesh units; default :func:`default_spacing`.
+    half_width : float, optional
+        Band half-width in units of ``spacing``; default
+        ``cortexflow.manifold.required_half_width(3, 2)`` (about 4.74), which closes
+        the stencils of every flow.
+    unit : str
+        Length unit of the coordinates (recorded, not converted).
+    repair : bool
+        Apply :func:`cortexflow.mesh.checks.repair_mesh` first (welding, degenerate
+        faces, orientation). The band's vertices/faces are the repaired ones.
+    allow_self_intersections : bool
+        Build the band even if faces intersect (the sign is unreliable there).
+    name : str
+        For messages.
+
+    Returns
+    -------
+    MeshLevelSet
+
+    Raises
+    ------
+    MeshError
+        The mesh is empty, has NaN coordinates or bad indices, is open,
+        non-manifold or self-intersecting (see :func:`cortexflow.mesh.checks.check_mesh`).
+
+    Examples
+    --------
+    >>> from data_synth.surfaces import icosphere
+    >>> v, f = icosphere(4)
+    >>> ls = mesh_level_set(v, f, spacing=0.1, unit="m")
+    >>> bool(abs(ls.distance).max() <= ls.half_width)
+    True
+    """
+    if repair:
+        vertices, faces, _ = repair_mesh(vertices, faces, name)
+    check_mesh(vertices, faces, require_closed=True, allow_self_intersections=allow_self_intersections, name=name)
+    v = np.ascontiguousarray(vertices, dtype=float)
+    f = np.ascontiguousarray(faces, dtype=np.int64)
+    h = default_spacing(v, f) if spacing is None else float(spacing)
+    if not np.isfinite(h) or h <= 0:
+        raise ValueError(f"{name}: spacing must be a positive number, got {spacing!r}")
+    width = required_half_width(3, 2) if half_width is None else float(half_width)
+    reach = width * h
+    grid = Grid.covering(v.min(0), v.max(0), h, margin=reach + 3 * h)
+    flat, sd, face, closest = _band_nodes(v, f, grid, reach)
+    band = Band(grid, flat)
+    x = band.points
+    vn = vertex_normals(v, f)
+    face_s, bary_s, lost = _smooth_projection(x, v, f, vn, face, closest, sd)
+    bary_p = np.clip(_barycentric(closest, v, f, face), 0.0, None)
+    bary = np.where(lost[:, None], bary_p / bary_p.sum(1, keepdims=True), bary_s)
+    face = np.where(lost, face, face_s)
+    closest = np.einsum("nij,ni->nj", v[f[face]], bary)
+    face_normals = np.asarray(igl.per_face_normals(v, f, np.array([0.0, 0.0, 1.0])))
+    tags = face_normals[face]
+    # grad d: the interpolated normal the node was projected along; for the few polyhedral
+    # fall-backs (x - c) / d, or the face normal on the surface itself
+    normals = np.einsum("nij,ni->nj", vn[f[face]], bary)
+    on_surface = np.abs(sd) < 1e-9 * h
+    poly = np.where(on_surface[:, None], tags, (x - closest) / np.where(on_surface, 1.0, sd)[:, None])
+    normals = np.where(lost[:, None], poly, normals)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    manifold = BandedManifold(band, closest, normals[:, :, None], tags=tags, name=name)
+    folds = fold_report(v, f, h, reach, band=band, tags=tags)
+    return MeshLevelSet(manifold, sd, face, bary, v, f, h, width, unit, folds, int(lost.sum()))
+
+
+def fold_report(vertices, faces, spacing: float, reach: float, band: Band | None = None,
+                tags=None) -> FoldReport:
+    """Where the banks of a surface come closer than a band of ``reach`` on a grid of ``spacing``.
+
+    Per vertex, rays along the outward and inward vertex normal measure the gap to
+    the next bank; with a band and its tags, nodes whose axis neighbours carry an
+    opposite tag mark where the two banks' bands meet.
+    """
+    v = np.asarray(vertices, dtype=float)
+    f = np.asarray(faces, dtype=np.int64)
+    out_gap, in_gap = _surface_gaps(v, f, vertex_normals(v, f))
+    gap = np.minimum(out_gap, in_gap)
+    contact = np.zeros(0, dtype=np.int64)
+    if band is not None and tags is not None:
+        nb = band.neighbors
+        dots = np.einsum("nj,nkj->nk", tags, tags[np.maximum(nb, 0)])
+        contact = np.flatnonzero(np.any((nb >= 0) & (dots < 0.5), axis=1))
+    points = band.points[contact] if band is not None else np.zeros((0, 3))
+    return FoldReport(float(spacing), float(reach), out_gap, in_gap, gap < 2 * reach, gap < 4 * spacing,
+                      contact, points, len(band) if band is not None else 0)
