@@ -1,0 +1,195 @@
+"""The flows: which PDE a regularization runs, with its parameters validated up front.
+
+Each flow knows its stencil reach, how stiff it can get (a bound on its
+diffusion coefficient, which scales the stable time step), and how to evaluate
+its velocity F(w) and its energy density on band data w that are already
+extended along the normals. The equations are in docs/math.md.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..kernels import stencils
+
+__all__ = ["Flow", "Heat", "Beltrami", "PHarmonic", "TotalVariation", "Isotropic", "flow_from_name"]
+
+
+class Flow:
+    """Base class; subclasses set ``hops`` and implement the kernels' calls."""
+
+    hops = 2
+    name = "flow"
+
+    def stiffness(self) -> float:
+        """Upper bound of the flow's diffusion coefficient (1 for heat and Beltrami)."""
+        return 1.0
+
+    def parameters(self) -> dict:
+        return {}
+
+    def velocity(self, bm, w, work, out):
+        raise NotImplementedError
+
+    def energy_density(self, bm, w, work) -> np.ndarray:
+        raise NotImplementedError
+
+    def __repr__(self):
+        params = ", ".join(f"{k}={v!r}" for k, v in self.parameters().items())
+        return f"{type(self).__name__}({params})"
+
+
+def _central(bm, w, work):
+    spacing = bm.band.grid.spacing
+    full = bm.active(1)
+    stencils.central_gradient(w, bm.band.neighbors, 0.5 / spacing, full, work.tags, work.min_dot, work.grad)
+    return full
+
+
+@dataclass(repr=False)
+class Heat(Flow):
+    """u_t = Laplace-Beltrami(u): the closest-point Laplacian of the extended data.
+
+    The fast path for isotropic diffusion: for data constant along the normal
+    space the ambient (2n+1)-point Laplacian equals the Laplace-Beltrami
+    operator on M (the closest point principle), so no projection is needed.
+    """
+
+    hops = 1
+    name = "heat"
+
+    def velocity(self, bm, w, work, out):
+        stencils.laplacian(w, bm.band.neighbors, 1.0 / bm.band.grid.spacing ** 2, bm.active(1),
+                           work.tags, work.min_dot, out)
+
+    def energy_density(self, bm, w, work):
+        full = _central(bm, w, work)
+        stencils.energy_density(work.grad, bm.normals, full, stencils.PHARMONIC, 0.0, 2.0, 0.0, work.density)
+        return work.density
+
+
+@dataclass(repr=False)
+class PHarmonic(Flow):
+    """v_t = g0^-1/2 div(g0^1/2 P grad v / |P grad v|_eps^(2-p)), channel by channel (paper eq. 14).
+
+    Parameters
+    ----------
+    p : float in [1, 2]
+        2 is isotropic diffusion (projected form), 1 total variation.
+    epsilon : float > 0
+        |Du|_eps = sqrt(|Du|^2 + epsilon^2) regularizes the flux where Du = 0,
+        in data units per length unit; ignored for p = 2. The stable time step
+        shrinks like epsilon^(2-p).
+    """
+
+    p: float = 2.0
+    epsilon: float = 1e-2
+
+    def __post_init__(self):
+        if not np.isfinite(self.p) or not (1.0 <= self.p <= 2.0):
+            raise ValueError(f"PHarmonic: p must be in [1, 2], got {self.p}")
+        if not np.isfinite(self.epsilon) or self.epsilon <= 0:
+            raise ValueError(f"PHarmonic: epsilon must be > 0 (it regularizes |Du| near 0), got {self.epsilon}")
+        self.name = "isotropic" if self.p == 2.0 else ("tv" if self.p == 1.0 else "pharmonic")
+
+    def stiffness(self):
+        return 1.0 if self.p == 2.0 else self.epsilon ** (self.p - 2.0)
+
+    def parameters(self):
+        return {"p": self.p, "epsilon": self.epsilon}
+
+    def velocity(self, bm, w, work, out):
+        full = _central(bm, w, work)
+        spacing = bm.band.grid.spacing
+        stencils.face_fluxes(w, work.grad, bm.band.neighbors, bm.normals, 1.0 / spacing, full,
+                             stencils.PHARMONIC, 0.0, float(self.p), float(self.epsilon),
+                             work.tags, work.min_dot, work.flux, work.sqrt_g)
+        stencils.divergence(work.flux, work.sqrt_g, bm.band.neighbors, 1.0 / spacing, bm.active(2), out)
+
+    def energy_density(self, bm, w, work):
+        full = _central(bm, w, work)
+        eps = 0.0 if self.p == 2.0 else float(self.epsilon)
+        stencils.energy_density(work.grad, bm.normals, full, stencils.PHARMONIC, 0.0, float(self.p), eps,
+                                work.density)
+        return work.density
+
+
+def Isotropic() -> PHarmonic:
+    """Isotropic diffusion in the paper's projected form (p = 2)."""
+    return PHarmonic(p=2.0)
+
+
+def TotalVariation(epsilon: float = 1e-2) -> PHarmonic:
+    """Total-variation flow (p = 1) with |Du| regularized by ``epsilon``."""
+    return PHarmonic(p=1.0, epsilon=epsilon)
+
+
+@dataclass(repr=False)
+class Beltrami(Flow):
+    """The implicit Beltrami flow of m coupled channels (paper eqs. 7, 13, 17).
+
+    u_t = (g0 gamma)^-1/2 div((g0 gamma)^1/2 P J (I + beta^2 A)^-1), with
+    J = P grad u, A = J^T J, gamma = det(I + beta^2 A).
+
+    Parameters
+    ----------
+    beta : float > 0
+        Embedding weight of the feature coordinates, in (data unit)^-1 x length
+        unit. beta -> 0 gives the heat flow; large beta behaves like TV for
+        scalar data and aligns the channels' edges for vector data.
+    form : {"closed", "gram-schmidt"}
+        Evaluate the flux from the closed form, or through the paper's
+        Gram-Schmidt construction (Lemma 1); both give the same velocity.
+    """
+
+    beta: float = 1.0
+    form: str = "closed"
+
+    def __post_init__(self):
+        if not np.isfinite(self.beta) or self.beta <= 0:
+            raise ValueError(f"Beltrami: beta must be a finite number > 0, got {self.beta}")
+        if self.form not in ("closed", "gram-schmidt"):
+            raise ValueError(f"Beltrami: form must be 'closed' or 'gram-schmidt', got {self.form!r}")
+        self.name = "beltrami"
+
+    def parameters(self):
+        return {"beta": self.beta, "form": self.form}
+
+    @property
+    def _kind(self):
+        return stencils.BELTRAMI if self.form == "closed" else stencils.BELTRAMI_GRAM_SCHMIDT
+
+    def velocity(self, bm, w, work, out):
+        full = _central(bm, w, work)
+        spacing = bm.band.grid.spacing
+        stencils.face_fluxes(w, work.grad, bm.band.neighbors, bm.normals, 1.0 / spacing, full,
+                             self._kind, float(self.beta), 2.0, 0.0, work.tags, work.min_dot,
+                             work.flux, work.sqrt_g)
+        stencils.divergence(work.flux, work.sqrt_g, bm.band.neighbors, 1.0 / spacing, bm.active(2), out)
+
+    def energy_density(self, bm, w, work):
+        full = _central(bm, w, work)
+        stencils.energy_density(work.grad, bm.normals, full, stencils.BELTRAMI, float(self.beta), 2.0, 0.0,
+                                work.density)
+        return work.density
+
+
+def flow_from_name(name: str, beta: float | None = None, p: float | None = None,
+                   epsilon: float | None = None) -> Flow:
+    """A flow by name: 'heat', 'isotropic', 'beltrami', 'tv', 'pharmonic' (for configs and the CLI)."""
+    key = str(name).lower()
+    eps = 1e-2 if epsilon is None else float(epsilon)
+    if key == "heat":
+        return Heat()
+    if key == "isotropic":
+        return PHarmonic(2.0)
+    if key == "beltrami":
+        return Beltrami(1.0 if beta is None else float(beta))
+    if key == "tv":
+        return PHarmonic(1.0, eps)
+    if key == "pharmonic":
+        if p is None:
+            raise ValueError("flow 'pharmonic' needs p in [1, 2]")
+        return PHarmonic(float(p), eps)
+    raise ValueError(f"unknown flow {name!r}; expected one of heat, isotropic, beltrami, tv, pharmonic")

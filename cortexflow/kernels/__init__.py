@@ -1,0 +1,1 @@
+"""The hot loops (numba, parallel): plain arrays in, arrays out, nothing else."""

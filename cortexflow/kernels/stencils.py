@@ -1,0 +1,268 @@
+"""Finite-difference stencils on band arrays: the hot loops of every flow.
+
+All functions take plain arrays: values ``w`` (N, m), the neighbour table
+``nbr`` (N, 2n) of :class:`cortexflow.grid.Band`, level-set gradients ``G``
+(N, n, k), masks, and write into preallocated outputs.
+
+Face fluxes live on the faces between a node and its ``+e_d`` neighbour: the
+normal derivative is the compact difference across the face and the other
+components average the central differences of the two nodes, so the divergence
+is second order and has no odd-even decoupling. Optional node tags (N, q) cut
+the faces between nodes whose tags disagree (dot < min_dot): no flux crosses
+between the two banks of a thin fold.
+"""
+import numba as nb
+import numpy as np
+
+from ._parallel import chunk_bounds
+from .pointwise import (beltrami_cholesky, beltrami_flux_closed, beltrami_flux_gram_schmidt,
+                        orthonormalize, pharmonic_flux, project)
+
+PHARMONIC = 0
+BELTRAMI = 1
+BELTRAMI_GRAM_SCHMIDT = 2
+
+
+@nb.njit(inline="always", cache=True)
+def _tags_agree(tags, a, b, min_dot):
+    q_dim = tags.shape[1]
+    if q_dim == 0:
+        return True
+    dot = 0.0
+    for t in range(q_dim):
+        dot += tags[a, t] * tags[b, t]
+    return dot >= min_dot
+
+
+@nb.njit(parallel=True, cache=True)
+def laplacian(w, nbr, inv_h2, active, tags, min_dot, out):
+    """(2n+1)-point Laplacian of w on active nodes, 0 elsewhere."""
+    n_pts, m = w.shape
+    n = inv_h2.size
+    n_chunks, size = chunk_bounds(n_pts)
+    for c in nb.prange(n_chunks):
+        for i in range(c * size, min(n_pts, (c + 1) * size)):
+            if not active[i]:
+                for j in range(m):
+                    out[i, j] = 0.0
+                continue
+            for j in range(m):
+                s = 0.0
+                for d in range(n):
+                    lo = nbr[i, 2 * d]
+                    hi = nbr[i, 2 * d + 1]
+                    if not _tags_agree(tags, i, lo, min_dot):
+                        lo = i
+                    if not _tags_agree(tags, i, hi, min_dot):
+                        hi = i
+                    s += (w[lo, j] + w[hi, j] - 2.0 * w[i, j]) * inv_h2[d]
+                out[i, j] = s
+
+
+@nb.njit(parallel=True, cache=True)
+def central_gradient(w, nbr, inv_2h, full, tags, min_dot, out):
+    """Central-difference gradients (N, n, m) where the 2n neighbours exist, 0 elsewhere.
+
+    Across a cut face the one-sided difference towards the agreeing neighbour is used.
+    """
+    n_pts, m = w.shape
+    n = inv_2h.size
+    n_chunks, size = chunk_bounds(n_pts)
+    for c in nb.prange(n_chunks):
+        for i in range(c * size, min(n_pts, (c + 1) * size)):
+            for d in range(n):
+                if not full[i]:
+                    for j in range(m):
+                        out[i, d, j] = 0.0
+                    continue
+                lo = nbr[i, 2 * d]
+                hi = nbr[i, 2 * d + 1]
+                scale = inv_2h[d]
+                if not _tags_agree(tags, i, lo, min_dot):
+                    lo = i
+                    scale = 2.0 * inv_2h[d]
+                if not _tags_agree(tags, i, hi, min_dot):
+                    hi = i
+                    scale = 0.0 if lo == i else 2.0 * inv_2h[d]
+                for j in range(m):
+                    out[i, d, j] = (w[hi, j] - w[lo, j]) * scale
+
+
+@nb.njit(parallel=True, cache=True)
+def face_fluxes(w, grad, nbr, G, inv_h, full, kind, beta, p, eps, tags, min_dot,
+                flux, sqrt_g):
+    """Fluxes through the +e_d faces of every node and the volume element at nodes.
+
+    flux[i, d, :] is row d of the flow's flux at the face between node i and its
+    +e_d neighbour (0 where the face is cut or a node lacks neighbours);
+    sqrt_g[i] is the volume element the divergence is divided by: sqrt(g0 gamma)
+    for Beltrami, sqrt(g0) for the p-harmonic flows.
+    """
+    n_pts, m = w.shape
+    n = inv_h.size
+    k = G.shape[2]
+    n_chunks, size = chunk_bounds(n_pts)
+    for c in nb.prange(n_chunks):
+        Gf = np.empty((n, k))
+        Q = np.empty((n, k))
+        X = np.empty((n, m))
+        J = np.empty((n, m))
+        L = np.empty((m, m))
+        y = np.empty(m)
+        W = np.empty((n + m, k + m))
+        for i in range(c * size, min(n_pts, (c + 1) * size)):
+            if full[i]:
+                g0 = orthonormalize(G[i], Q)
+                project(Q, grad[i], J)
+                if kind == PHARMONIC:
+                    sqrt_g[i] = np.sqrt(g0)
+                else:
+                    sqrt_g[i] = np.sqrt(g0 * beltrami_cholesky(J, beta, L))
+            else:
+                sqrt_g[i] = 1.0
+            for d in range(n):
+                jn = nbr[i, 2 * d + 1]
+                if jn < 0 or not full[i] or not full[jn] or not _tags_agree(tags, i, jn, min_dot):
+                    for j in range(m):
+                        flux[i, d, j] = 0.0
+                    continue
+                for a in range(n):
+                    for l in range(k):
+                        Gf[a, l] = 0.5 * (G[i, a, l] + G[jn, a, l])
+                    for j in range(m):
+                        if a == d:
+                            X[a, j] = (w[jn, j] - w[i, j]) * inv_h[d]
+                        else:
+                            X[a, j] = 0.5 * (grad[i, a, j] + grad[jn, a, j])
+                if kind == BELTRAMI_GRAM_SCHMIDT:
+                    beltrami_flux_gram_schmidt(Gf, X, beta, d, W, y)
+                else:
+                    g0f = orthonormalize(Gf, Q)
+                    project(Q, X, J)
+                    if kind == BELTRAMI:
+                        beltrami_flux_closed(J, beta, np.sqrt(g0f), d, L, y, y)
+                    else:
+                        pharmonic_flux(J, p, eps, np.sqrt(g0f), d, y)
+                for j in range(m):
+                    flux[i, d, j] = y[j]
+
+
+@nb.njit(parallel=True, cache=True)
+def divergence(flux, sqrt_g, nbr, inv_h, active, out):
+    """out[i] = sqrt_g[i]^-1 sum_d (flux[i, d] - flux[i - e_d, d]) / h_d on active nodes."""
+    n_pts, n, m = flux.shape
+    n_chunks, size = chunk_bounds(n_pts)
+    for c in nb.prange(n_chunks):
+        for i in range(c * size, min(n_pts, (c + 1) * size)):
+            if not active[i]:
+                for j in range(m):
+                    out[i, j] = 0.0
+                continue
+            inv_g = 1.0 / sqrt_g[i]
+            for j in range(m):
+                s = 0.0
+                for d in range(n):
+                    s += (flux[i, d, j] - flux[nbr[i, 2 * d], d, j]) * inv_h[d]
+                out[i, j] = s * inv_g
+
+
+@nb.njit(parallel=True, cache=True)
+def energy_density(grad, G, full, kind, beta, p, eps, out):
+    """Energy per unit area at nodes, from central gradients.
+
+    Beltrami: (sqrt(gamma) - 1) / beta^2 (the graph's excess area, -> |Du|^2/2 as
+    beta -> 0); p-harmonic: sum_i ((|Du_i|^2 + eps^2)^(p/2) - eps^p) / p.
+    """
+    n_pts, n, m = grad.shape
+    k = G.shape[2]
+    n_chunks, size = chunk_bounds(n_pts)
+    for c in nb.prange(n_chunks):
+        Q = np.empty((n, k))
+        J = np.empty((n, m))
+        L = np.empty((m, m))
+        for i in range(c * size, min(n_pts, (c + 1) * size)):
+            if not full[i]:
+                out[i] = 0.0
+                continue
+            orthonormalize(G[i], Q)
+            project(Q, grad[i], J)
+            if kind != PHARMONIC:
+                out[i] = (np.sqrt(beltrami_cholesky(J, beta, L)) - 1.0) / (beta * beta)
+                continue
+            e = 0.0
+            for j in range(m):
+                norm2 = 0.0
+                for a in range(n):
+                    norm2 += J[a, j] * J[a, j]
+                e += ((norm2 + eps * eps) ** (0.5 * p) - eps ** p) / p
+            out[i] = e
+
+
+@nb.njit(parallel=True, cache=True)
+def max_coefficient(grad, G, full, p, eps):
+    """Largest p-harmonic diffusion coefficient (|Du|^2 + eps^2)^((p-2)/2) over nodes."""
+    n_pts, n, m = grad.shape
+    k = G.shape[2]
+    n_chunks, size = chunk_bounds(n_pts)
+    best = np.zeros(n_chunks)
+    for c in nb.prange(n_chunks):
+        Q = np.empty((n, k))
+        J = np.empty((n, m))
+        for i in range(c * size, min(n_pts, (c + 1) * size)):
+            if not full[i]:
+                continue
+            orthonormalize(G[i], Q)
+            project(Q, grad[i], J)
+            for j in range(m):
+                norm2 = eps * eps
+                for a in range(n):
+                    norm2 += J[a, j] * J[a, j]
+                coef = norm2 ** (0.5 * p - 1.0)
+                if coef > best[c]:
+                    best[c] = coef
+    return best.max()
+
+
+@nb.njit(parallel=True, cache=True)
+def axpby(a, x, b, y, out):
+    """out = a x + b y over flat arrays (the time steppers' combinations)."""
+    xf = x.reshape(-1)
+    yf = y.reshape(-1)
+    of = out.reshape(-1)
+    n_items = xf.size
+    n_chunks, size = chunk_bounds(n_items)
+    for c in nb.prange(n_chunks):
+        for i in range(c * size, min(n_items, (c + 1) * size)):
+            of[i] = a * xf[i] + b * yf[i]
+
+
+@nb.njit(parallel=True, cache=True)
+def penalized_velocity(fw, u, w, penalty, out):
+    """out = F(E u) - penalty (u - E u): the stabilised closest-point velocity."""
+    ff = fw.reshape(-1)
+    uf = u.reshape(-1)
+    wf = w.reshape(-1)
+    of = out.reshape(-1)
+    n_items = uf.size
+    n_chunks, size = chunk_bounds(n_items)
+    for c in nb.prange(n_chunks):
+        for i in range(c * size, min(n_items, (c + 1) * size)):
+            of[i] = ff[i] - penalty * (uf[i] - wf[i])
+
+
+@nb.njit(parallel=True, cache=True)
+def rkl2_combine(mu, nu, mu_tilde, gamma_tilde, tau, y1, y2, y0, ly1, ly0, out):
+    """One RKL2 stage: mu Y_{j-1} + nu Y_{j-2} + (1-mu-nu) Y_0 + tau (mu~ L(Y_{j-1}) + gamma~ L(Y_0))."""
+    a = y1.reshape(-1)
+    b = y2.reshape(-1)
+    z = y0.reshape(-1)
+    la = ly1.reshape(-1)
+    lz = ly0.reshape(-1)
+    of = out.reshape(-1)
+    rest = 1.0 - mu - nu
+    n_items = a.size
+    n_chunks, size = chunk_bounds(n_items)
+    for c in nb.prange(n_chunks):
+        for i in range(c * size, min(n_items, (c + 1) * size)):
+            of[i] = (mu * a[i] + nu * b[i] + rest * z[i]
+                     + tau * (mu_tilde * la[i] + gamma_tilde * lz[i]))
