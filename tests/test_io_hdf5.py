@@ -23,7 +23,7 @@ def _write(path, n_frames=4, V=6, m=2, *, finish=True, key="k1", overwrite=False
         w.write_times(np.arange(n_frames) / 250.0)
         w.write_levelset([0, 0, 0], [0.5] * 3, [10, 10, 10], [1, 5, 7], [-0.1, 0.0, 0.2])
         w.create_map("regularized", n_frames, V, m, unit="V", step="regularize",
-                     parameters={"flow": "heat", "time": 1.0}, energy_samples=5)
+                     parameters={"flow": "heat", "time": 1.0}, diagnostics=True, energy_samples=5)
         w.set_warnings(["a warning"])
         w.mark_ready()
     for i in range(n_frames):

@@ -33,6 +33,7 @@ __all__ = [
     "Result",
     "MapData",
     "read",
+    "describe",
     "sha256",
     "partial_path",
 ]
@@ -86,6 +87,11 @@ def _json_default(value):
     if isinstance(value, Path):
         return str(value)
     raise TypeError(f"cannot store {type(value).__name__} in a JSON attribute")
+
+
+def _group(parent, name):
+    """``parent[name]``, created if needed, keeping its members in creation order."""
+    return parent[name] if name in parent else parent.create_group(name, track_order=True)
 
 
 def _preallocated(group, name, shape, dtype):
@@ -176,14 +182,14 @@ class Writer:
 
     def write_surface(self, vertices, faces, unit="mm"):
         """``/surface/vertices`` (V, 3) float64 and ``/surface/faces`` (F, 3) int64, with ``unit``."""
-        g = self._file.require_group("surface")
+        g = _group(self._file, "surface")
         g.attrs["unit"] = unit
         g.create_dataset("vertices", data=np.asarray(vertices, dtype=np.float64))
         g.create_dataset("faces", data=np.asarray(faces, dtype=np.int64))
 
     def write_sensors(self, names, positions, data=None, *, unit="V", position_unit="m", sfreq=None):
         """``/sensors/names``, ``/sensors/positions`` (C, 3) and ``/sensors/data`` (T, C)."""
-        g = self._file.require_group("sensors")
+        g = _group(self._file, "sensors")
         g.create_dataset("names", data=np.array([str(n) for n in names], dtype=h5py.string_dtype()))
         pos = g.create_dataset("positions", data=np.asarray(positions, dtype=np.float64))
         pos.attrs["unit"] = position_unit
@@ -202,7 +208,7 @@ class Writer:
 
         ``extra`` arrays (e.g. ``closest`` points, ``normals``) are stored beside them.
         """
-        g = self._file.require_group("levelset")
+        g = _group(self._file, "levelset")
         g.attrs["unit"] = unit
         g.create_dataset("origin", data=np.asarray(origin, dtype=np.float64))
         g.create_dataset("spacing", data=np.asarray(spacing, dtype=np.float64))
@@ -213,16 +219,19 @@ class Writer:
             g.create_dataset(name, data=np.asarray(value))
 
     def create_map(self, name, n_frames, n_vertices, n_components=1, *, unit="", step="", parameters=None,
-                   energy_samples=0):
-        """Declare ``/maps/<name>/data`` (T, V, m), its ``done`` mask and its diagnostics."""
-        g = self._file.require_group("maps").create_group(name)
+                   diagnostics=False, energy_samples=0):
+        """Declare ``/maps/<name>/data`` (T, V, m), its ``done`` mask and, if asked, its diagnostics
+        (``/diagnostics/<name>/``: per-frame scalars, and energy curves of ``energy_samples`` samples)."""
+        g = _group(_group(self._file, "maps"), name)
         data = _preallocated(g, "data", (n_frames, n_vertices, n_components), np.float64)
         data.attrs["unit"] = unit
         _preallocated(g, "done", (n_frames,), np.uint8)
         g.attrs["unit"] = unit
         g.attrs["step"] = step
         g.attrs["parameters"] = _json_attr(parameters or {})
-        d = self._file.require_group("diagnostics").create_group(name)
+        if not diagnostics:
+            return
+        d = _group(_group(self._file, "diagnostics"), name)
         for column in ("energy_initial", "energy_final", "residual", "seconds", "steps"):
             _preallocated(d, column, (n_frames,), np.float64)
         if energy_samples:
@@ -231,7 +240,7 @@ class Writer:
 
     def write_attrs(self, group, **attrs):
         """Set attributes on a group (created if needed), JSON-encoding dicts and lists."""
-        g = self._file.require_group(group)
+        g = _group(self._file, group)
         for k, v in attrs.items():
             g.attrs[k] = _json_attr(v) if isinstance(v, (dict, list, tuple)) else v
 
@@ -340,17 +349,14 @@ def _partial_key(path):
 
 
 def _repack(src, dst):
-    """Copy ``src`` into ``dst``; (T, V, m) map data chunked one frame per chunk and compressed."""
+    """Copy ``src`` into ``dst`` (in creation order); (T, V, m) map data chunked one frame per chunk, compressed."""
     for k, v in src.attrs.items():
         dst.attrs[k] = v
-
-    def copy(name, obj):
+    for name, obj in src.items():
         if isinstance(obj, h5py.Group):
-            g = dst.require_group(name)
-            for k, v in obj.attrs.items():
-                g.attrs[k] = v
-            return
-        if obj.ndim == 3 and name.startswith("maps/"):
+            _repack(obj, _group(dst, name))
+            continue
+        if obj.ndim == 3 and obj.parent.parent.name == "/maps":
             out = dst.create_dataset(name, shape=obj.shape, dtype=obj.dtype,
                                      chunks=(1,) + obj.shape[1:], **_COMPRESSION)
             for i in range(obj.shape[0]):  # one frame at a time: memory stays bounded
@@ -361,8 +367,6 @@ def _repack(src, dst):
             out = dst.create_dataset(name, data=obj[...])
         for k, v in obj.attrs.items():
             out.attrs[k] = v
-
-    src.visititems(copy)
 
 
 # -- reading ----------------------------------------------------------------
@@ -500,3 +504,52 @@ def read(path, *, maps=None) -> Result:
         if wanted is not None and wanted - set(res.maps):
             raise KeyError(f"{path}: no map named {sorted(wanted - set(res.maps))}; has {sorted(res.maps)}")
     return res
+
+
+def _shape(a):
+    return " x ".join(str(n) for n in np.shape(a))
+
+
+def describe(path) -> str:
+    """What a cortexflow file holds, in words (what ``cortexflow inspect`` prints)."""
+    res = read(path)
+    lines = [f"{res.path}: cortexflow file, format {res.format_version}, written by cortexflow "
+             f"{res.cortexflow_version} on {res.created} (UTC)"]
+    if not res.complete:
+        lines.append("  PARTIAL: an interrupted run; `cortexflow run` with the same configuration resumes it")
+    reg = res.config.get("regularize")
+    if reg:
+        what = ", ".join(f"{k} = {v}" for k, v in reg.items() if v is not None and k != "name")
+        lines.append(f"  regularization: {what}")
+    for role, info in res.inputs.items():
+        lines.append(f"  input {role}: {info['name']} (sha256 {info['sha256'][:16]}...)")
+    if res.vertices is not None:
+        lines.append(f"  surface: {len(res.vertices)} vertices, {len(res.faces)} triangles, in {res.surface_unit}")
+    if res.sensors:
+        s = res.sensors
+        text = f"  sensors: {len(s['names'])} channels ({', '.join(s['names'][:6])}{', ...' if len(s['names']) > 6 else ''})"
+        if "data" in s:
+            text += f", signals {_shape(s['data'])} (time x channels) in {s['unit']} at {s['sampling_rate']:g} Hz"
+        lines.append(text)
+    if res.times is not None and len(res.times):
+        lines.append(f"  times: {len(res.times)} frames from {res.times[0]:.4g} s to {res.times[-1]:.4g} s")
+    if res.levelset:
+        ls = res.levelset
+        lines.append(f"  level set: {len(ls['band_indices'])} band points of a {' x '.join(map(str, ls['shape'].tolist()))} grid, "
+                     f"spacing {ls['spacing'].tolist()} {ls['unit']}")
+    for m in res.maps.values():
+        done = int(m.done.sum())
+        lines.append(f"  map {m.name!r}: {_shape(m.data)} (frames x vertices x channels)"
+                     f"{' in ' + m.unit if m.unit else ''}, made by step {m.step!r}"
+                     f"{'' if done == len(m.done) else f', {done} of {len(m.done)} frames done'}")
+        if m.parameters:
+            lines.append(f"    parameters: {json.dumps(m.parameters, sort_keys=True)}")
+        d = m.diagnostics
+        if d and "seconds" in d and np.any(m.done):
+            ok = m.done
+            lines.append(f"    diagnostics: energy {np.nanmean(d['energy_initial'][ok]):.4g} -> "
+                         f"{np.nanmean(d['energy_final'][ok]):.4g} (mean over frames), "
+                         f"{np.nanmean(d['steps'][ok]):.3g} steps and {np.nanmean(d['seconds'][ok]):.3g} s per frame")
+    for w in res.warnings:
+        lines.append(f"  warning: {w}")
+    return "\n".join(lines)

@@ -1,0 +1,223 @@
+"""Pipeline configuration: a TOML file, validated against one schema.
+
+The file is parsed with the standard library (``tomllib``) and never executes
+code: flows, constraints, backends and interpolation methods are chosen by name
+from fixed lists. Every error names the file, the key and what was expected.
+Relative paths are resolved against the TOML file's directory.
+"""
+from __future__ import annotations
+
+import difflib
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+__all__ = ["ConfigError", "SCHEMA", "load_config", "validate_config", "FLOWS"]
+
+FLOWS = ("heat", "isotropic", "beltrami", "tv", "pharmonic")
+INTERPOLATION = ("spline", "surface-harmonic", "surface-biharmonic", "nearest", "idw")
+LAYOUTS = ("channels x time", "time x channels")
+
+
+class ConfigError(ValueError):
+    """A pipeline configuration is invalid; the message names the file and the key."""
+
+
+@dataclass(frozen=True)
+class Key:
+    """One configuration key: its type, default, and constraints."""
+
+    kind: type | tuple
+    default: object = None
+    required: bool = False
+    choices: tuple | None = None
+    minimum: float | None = None
+    exclusive_minimum: bool = False
+    maximum: float | None = None
+    path: bool = False
+    help: str = ""
+
+    def expected(self) -> str:
+        if self.choices:
+            return "one of " + ", ".join(repr(c) for c in self.choices)
+        kinds = self.kind if isinstance(self.kind, tuple) else (self.kind,)
+        names = {int: "an integer", float: "a number", str: "a string", bool: "true or false", list: "a list"}
+        text = " or ".join(names.get(k, k.__name__) for k in kinds)
+        if self.minimum is not None:
+            text += f" {'>' if self.exclusive_minimum else '>='} {self.minimum}"
+        if self.maximum is not None:
+            text += f" and <= {self.maximum}"
+        return text
+
+
+_NUM = (int, float)
+
+SCHEMA = {
+    "run": {
+        "output": Key(str, required=True, path=True, help="the HDF5 file to write"),
+        "overwrite": Key(bool, False, help="replace an existing output"),
+        "backend": Key(str, "serial", choices=("serial", "processes", "dask")),
+        "workers": Key(int, 0, minimum=0, help="0: one per core"),
+        "scheduler": Key(str, "", help="Dask scheduler address; empty: a LocalCluster"),
+        "cache": Key(bool, True, help="reuse finished steps from <output>.cache/"),
+        "report": Key(bool, True, help="write <output>.html with figures"),
+        "figures": Key(bool, True, help="write PNG figures next to the output"),
+    },
+    "mesh": {
+        "path": Key(str, required=True, path=True,
+                    help="mesh file, or fsaverage5:<surface>_<hemi> (e.g. fsaverage5:pial_left)"),
+        "unit": Key(str, "mm", choices=("mm", "m", "cm")),
+    },
+    "levelset": {
+        "spacing": Key(_NUM, 0.0, minimum=0.0, help="grid spacing in mesh units; 0: chosen from the mesh"),
+    },
+    "values": {
+        "path": Key(str, required=True, path=True,
+                    help="per-vertex data (NPY, CSV, GIFTI, FreeSurfer morphometry) or fsaverage5:<map>_<hemi>"),
+        "unit": Key(str, ""),
+        "name": Key(str, "input", help="name of the map in the output"),
+    },
+    "sensors": {
+        "montage": Key(str, required=True, help="an MNE montage name (e.g. fsaverage_1005) or an electrodes file"),
+        "unit": Key(str, None, choices=("m", "mm", "cm"), help="unit of the positions in a montage table"),
+        "bads": Key(list, [], help="channels to exclude"),
+    },
+    "signals": {
+        "path": Key(str, required=True, path=True, help="signals file (NPY, CSV, HDF5 or any MNE-readable file)"),
+        "layout": Key(str, None, choices=LAYOUTS, help="orientation of an array file"),
+        "sfreq": Key(_NUM, None, minimum=0.0, exclusive_minimum=True, help="sampling rate of an array file, Hz"),
+        "unit": Key(str, None, choices=("V", "mV", "uV", "nV"), help="unit of an array file"),
+        "channels": Key(list, [], help="channel names of the rows/columns of an array file"),
+        "tmin": Key(_NUM, None, help="start of the time window, s"),
+        "tmax": Key(_NUM, None, help="end of the time window, s"),
+        "average_reference": Key(bool, False),
+    },
+    "synthetic": {
+        "dipoles": Key(int, 3, minimum=1, help="number of dipoles on fsaverage5's pial surface"),
+        "frames": Key(int, 20, minimum=1),
+        "sfreq": Key(_NUM, 250.0, minimum=0.0, exclusive_minimum=True),
+        "noise": Key(_NUM, 0.5, minimum=0.0, help="sensor noise standard deviation, microvolts"),
+        "seed": Key(int, 0),
+    },
+    "interpolate": {
+        "method": Key(str, "spline", choices=INTERPOLATION),
+    },
+    "regularize": {
+        "flow": Key(str, required=True, choices=FLOWS),
+        "time": Key(_NUM, None, minimum=0.0, exclusive_minimum=True, help="diffusion time in (mesh unit)^2"),
+        "fwhm": Key(_NUM, None, minimum=0.0, exclusive_minimum=True, help="heat flow only: FWHM in mesh units"),
+        "beta": Key(_NUM, 1.0, minimum=0.0, exclusive_minimum=True),
+        "p": Key(_NUM, 1.5, minimum=1.0, maximum=2.0, help="exponent of the p-harmonic flow"),
+        "epsilon": Key(_NUM, None, minimum=0.0, exclusive_minimum=True),
+        "name": Key(str, "regularized"),
+    },
+}
+
+
+def _suggest(word, options):
+    close = difflib.get_close_matches(word, list(options), n=1)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def _check_value(where, key, spec, value):
+    kinds = spec.kind if isinstance(spec.kind, tuple) else (spec.kind,)
+    ok = isinstance(value, kinds) and not (isinstance(value, bool) and bool not in kinds)
+    if not ok:
+        raise ConfigError(f"{where}.{key}: expected {spec.expected()}, got {value!r} ({type(value).__name__})")
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ConfigError(f"{where}.{key}: expected a finite number, got {value!r}")
+    if spec.choices and value not in spec.choices:
+        raise ConfigError(f"{where}.{key}: expected {spec.expected()}, got {value!r}{_suggest(value, spec.choices)}")
+    if spec.minimum is not None and isinstance(value, _NUM):
+        bad = value <= spec.minimum if spec.exclusive_minimum else value < spec.minimum
+        if bad or (spec.maximum is not None and value > spec.maximum):
+            raise ConfigError(f"{where}.{key}: expected {spec.expected()}, got {value!r}")
+
+
+def validate_config(raw: dict, *, source="configuration", base=None) -> dict:
+    """Check a parsed configuration against :data:`SCHEMA`; return it with defaults filled in.
+
+    Parameters
+    ----------
+    raw : dict
+        As parsed from TOML.
+    source : str
+        Name used in error messages (the file name).
+    base : Path, optional
+        Directory against which relative paths are resolved.
+
+    Raises
+    ------
+    ConfigError
+    """
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{source}: expected a table of sections")
+    out = {}
+    for section, table in raw.items():
+        if section not in SCHEMA:
+            raise ConfigError(f"{source}: unknown section [{section}]{_suggest(section, SCHEMA)}; "
+                              f"known sections: {', '.join(SCHEMA)}")
+        if not isinstance(table, dict):
+            raise ConfigError(f"{source}: [{section}] must be a table, got {table!r}")
+        for key in table:
+            if key not in SCHEMA[section]:
+                raise ConfigError(f"{source}: [{section}] has unknown key {key!r}{_suggest(key, SCHEMA[section])}; "
+                                  f"known keys: {', '.join(SCHEMA[section])}")
+    for section in ("run", "mesh", "regularize"):
+        if section not in raw:
+            raise ConfigError(f"{source}: missing section [{section}]")
+    inputs = [s for s in ("values", "sensors") if s in raw]
+    if len(inputs) != 1:
+        raise ConfigError(f"{source}: expected exactly one input, [values] (per-vertex data) or "
+                          f"[sensors] (EEG), got {inputs or 'neither'}")
+    if "sensors" in raw and not ({"signals", "synthetic"} & set(raw)):
+        raise ConfigError(f"{source}: [sensors] needs [signals] (a recording) or [synthetic] (simulated EEG)")
+    if "signals" in raw and "synthetic" in raw:
+        raise ConfigError(f"{source}: give either [signals] or [synthetic], not both")
+    for section, table in raw.items():
+        where = f"{source}: {section}"
+        filled = {}
+        for key, spec in SCHEMA[section].items():
+            if key in table:
+                _check_value(where, key, spec, table[key])
+                value = table[key]
+                if spec.path and value and base is not None and ":" not in value:
+                    value = str((Path(base) / value).resolve())
+                filled[key] = value
+            elif spec.required:
+                raise ConfigError(f"{where}.{key}: missing; expected {spec.expected()}"
+                                  + (f" ({spec.help})" if spec.help else ""))
+            else:
+                filled[key] = spec.default
+        out[section] = filled
+    for section in ("levelset", "interpolate"):
+        out.setdefault(section, {k: s.default for k, s in SCHEMA[section].items()})
+    reg = out["regularize"]
+    if (reg["time"] is None) == (reg["fwhm"] is None):
+        raise ConfigError(f"{source}: regularize: give exactly one of 'time' (diffusion time, mesh unit^2) "
+                          f"or 'fwhm' (heat flow, mesh units)")
+    if reg["fwhm"] is not None and reg["flow"] != "heat":
+        raise ConfigError(f"{source}: regularize.fwhm: only meaningful for flow = 'heat', got flow = {reg['flow']!r}")
+    return out
+
+
+def load_config(path) -> dict:
+    """Read and validate a pipeline TOML file.
+
+    Raises
+    ------
+    ConfigError
+        If the file is missing, is not valid TOML or does not match :data:`SCHEMA`.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: no such pipeline file")
+    try:
+        with open(path, "rb") as handle:
+            raw = tomllib.load(handle)
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{path}: not valid TOML: {err}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not valid TOML: the file is not UTF-8 text") from None
+    return validate_config(raw, source=str(path), base=path.parent)
