@@ -62,6 +62,11 @@ def fsaverage_montage(names="biosemi64"):
 def fsaverage5_cortex(surface="pial"):
     """Both hemispheres of nilearn's fsaverage5 as one mesh (millimetres).
 
+    Parameters
+    ----------
+    surface : {'pial', 'white_matter', 'inflated', 'sphere'}
+        Which of nilearn's fsaverage5 meshes.
+
     Returns
     -------
     vertices : ndarray, shape (20484, 3)

@@ -17,7 +17,8 @@ from .montage import Montage, length_factor
 from .signals import Signals
 from .splines import fit_sphere, spline_operator
 
-__all__ = ["SensorOperator", "interpolation_operator", "project_to_surface", "apply_operator", "METHODS"]
+__all__ = ["SensorOperator", "interpolation_operator", "project_to_surface", "apply_operator", "leave_one_out",
+           "METHODS"]
 
 METHODS = ("spline", "surface-harmonic", "surface-biharmonic", "nearest", "idw")
 
@@ -115,8 +116,9 @@ def project_to_surface(points, vertices, faces, mode="nearest", origin=None):
 
 
 def _surface_operator(B, V, F, order):
-    """Values at vertices minimising the Dirichlet (order 1) or Hessian-like (order 2)
-    energy subject to ``B u = s``, as a (V x C) matrix (KKT system, one LU)."""
+    """Values at vertices minimising the Dirichlet (order 1) or the Laplacian (order 2)
+    energy subject to ``B u = s``, as a (V x C) matrix, and the (C x C) matrix mapping
+    ``s`` to the constraints' Lagrange multipliers (both from one LU of the KKT system)."""
     import igl
 
     L = -igl.cotmatrix(V, F)  # positive semi-definite stiffness
@@ -146,7 +148,7 @@ def _surface_operator(B, V, F, order):
         sol = spla.splu(K).solve(rhs)
     except RuntimeError as err:
         raise ValueError(f"surface interpolation system is singular ({err}): sensors projected onto one point?") from None
-    return sol[: len(V)]
+    return sol[: len(V)], sol[len(V):]
 
 
 def interpolation_operator(montage, vertices, faces=None, method="spline", *, surface_unit="mm", sphere="auto",
@@ -213,7 +215,7 @@ def interpolation_operator(montage, vertices, faces=None, method="spline", *, su
         params.update(projection=projection)
         origin = None if isinstance(sphere, str) else np.asarray(sphere, dtype=np.float64)[:3]
         B, _ = project_to_surface(S, V, F, projection, origin)
-        matrix = _surface_operator(B, V, F, 1 if method == "surface-harmonic" else 2)
+        matrix = _surface_operator(B, V, F, 1 if method == "surface-harmonic" else 2)[0]
     else:
         center = fit_sphere(S)[0] if isinstance(sphere, str) else np.asarray(sphere, dtype=np.float64)[:3]
         e_s = S - center
@@ -283,3 +285,55 @@ def apply_operator(operator, data, *, chunk=2048, out=None):
         stop = min(start + chunk, n_times)
         out[:, start:stop] = matrix @ data[:, start:stop]
     return out
+
+
+def leave_one_out(montage, values, method="spline", *, vertices=None, faces=None, surface_unit="mm", **params):
+    """Predict each sensor from all the others.
+
+    For the surface methods one factorization serves all sensors: a constraint whose
+    value is shifted until its Lagrange multiplier vanishes is inactive, so the
+    prediction at sensor i is ``s_i - lambda_i / W_ii`` with ``lambda = W s`` (exact,
+    checked against refitting in the tests).  The other methods are refitted without
+    each sensor.
+
+    Parameters
+    ----------
+    montage : Montage
+    values : array_like, shape (C,) or (C, K)
+        Values at the sensors (K fields at once).
+    method : str
+        See :func:`interpolation_operator`.
+    vertices, faces : array_like, optional
+        The surface, required by the surface methods.
+    surface_unit : {'m', 'cm', 'mm'}
+        Unit of ``vertices``.
+    **params
+        Passed to :func:`interpolation_operator` (``projection``, ``sphere`` and the
+        spline and IDW parameters).
+
+    Returns
+    -------
+    predicted : ndarray, same shape as ``values``
+    """
+    values = np.asarray(values, dtype=np.float64)
+    if values.shape[0] != len(montage):
+        raise ValueError(f"values have {values.shape[0]} rows for {len(montage)} sensors")
+    if method.startswith("surface-"):
+        if vertices is None or faces is None:
+            raise ValueError(f"method {method!r} needs vertices and faces")
+        V, F = _check_mesh(vertices, faces)
+        V = V * length_factor(surface_unit, "surface_unit")
+        sphere = params.get("sphere", "auto")
+        origin = None if isinstance(sphere, str) else np.asarray(sphere, dtype=np.float64)[:3]
+        B, _ = project_to_surface(montage.positions, V, F, params.get("projection", "nearest"), origin)
+        W = _surface_operator(B, V, F, 1 if method == "surface-harmonic" else 2)[1]
+        lam = W @ values
+        diag = np.diag(W).reshape((-1,) + (1,) * (values.ndim - 1))
+        return values - lam / diag
+    predicted = np.empty_like(values)
+    for i, name in enumerate(montage.names):
+        keep = np.arange(len(montage)) != i
+        op = interpolation_operator(montage.exclude([name]), montage.positions[i:i + 1], None, method,
+                                    surface_unit="m", **params)
+        predicted[i] = op.matrix @ values[keep]
+    return predicted

@@ -191,8 +191,8 @@ def _window(signals, tmin, tmax):
     times = signals.times
     lo = times[0] if tmin is None else tmin
     hi = times[-1] if tmax is None else tmax
-    half = 0.5 / signals.sfreq
-    keep = (times >= lo - half) & (times <= hi + half)
+    eps = 1e-6 / signals.sfreq  # round-off of the time axis, not a fraction of a sample
+    keep = (times >= lo - eps) & (times <= hi + eps)
     if lo > hi or not keep.any():
         raise ValueError(
             f"{signals.source}: time window [{lo}, {hi}] s selects no samples; "
