@@ -114,6 +114,7 @@ class ImplicitManifold:
 
         Values between nodes come from cubic B-spline interpolation
         (:func:`scipy.ndimage.map_coordinates`); gradients from its central differences.
+        The samples must cover the band: outside the grid the level sets are NaN.
         """
         from scipy import ndimage
 
@@ -128,8 +129,12 @@ class ImplicitManifold:
 
         def level_sets(x):
             idx = ((np.asarray(x, dtype=float) - grid.origin) / grid.spacing).T
-            return np.stack([ndimage.map_coordinates(c, idx, order=3, mode="nearest", prefilter=False)
-                             for c in coeffs], axis=-1)
+            values = np.stack([ndimage.map_coordinates(c, idx, order=3, mode="nearest", prefilter=False)
+                               for c in coeffs], axis=-1)
+            # Outside the sampled box the level sets are unknown, not extrapolated.
+            outside = np.any((idx < 0) | (idx > (grid.shape - 1)[:, None]), axis=0)
+            values[outside] = np.nan
+            return values
 
         return cls(level_sets, grid.ndim, samples.shape[0], None, None, name)
 
@@ -210,43 +215,58 @@ class ImplicitManifold:
             g[:, d, :] = (self.values(x + e) - self.values(x - e)) / (2 * step)
         return g
 
-    def closest_point(self, x, tol: float = 1e-12, max_iter: int = 50) -> np.ndarray:
+    def closest_point(self, x, tol: float = 1e-10, max_iter: int = 40) -> np.ndarray:
         """Closest points on M of (P, n) points.
 
         Without an exact map: alternate a Gauss-Newton projection onto the
         intersection (y <- y - G (G^T G)^-1 psi(y)) with a tangential step towards x
-        (y <- y + P_G(y) (x - y)) until x - y is normal to M at y.
+        (y <- y + P_G(y) (x - y)), halving the tangential step where it does not
+        bring y closer to x, until x - y is normal to M at y (to ``tol``).
+        Points whose projection fails (psi undefined there) come back as NaN.
         """
         x = _as_points(x, self.ndim)
         if self.closest_point_map is not None:
             return np.asarray(self.closest_point_map(x), dtype=float)
         y = x.copy()
-        for _ in range(max_iter):
-            for _ in range(8):
-                y = y - self._newton_step(y)
-            G = self.gradient(y)
-            q, _ = np.linalg.qr(G)
-            r = x - y
-            tangential = r - np.einsum("pnk,pk->pn", q, np.einsum("pnk,pn->pk", q, r))
-            y = y + tangential
-            if np.max(np.linalg.norm(tangential, axis=1), initial=0.0) < tol:
-                break
         for _ in range(4):
             y = y - self._newton_step(y)
-        if not np.all(np.isfinite(y)):
-            raise FloatingPointError(f"closest_point: projection onto {self.name} did not converge")
+        alpha = np.ones(len(x))
+        todo = np.arange(len(x))
+        with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+            for _ in range(max_iter):
+                if todo.size == 0:
+                    break
+                z = y[todo]
+                q, _ = np.linalg.qr(self.gradient(z))
+                r = x[todo] - z
+                tangential = r - np.einsum("pnk,pk->pn", q, np.einsum("pnk,pn->pk", q, r))
+                trial = z + alpha[todo, None] * tangential
+                for _ in range(3):
+                    trial = trial - self._newton_step(trial)
+                # Accept steps that bring the point on M closer to x; else halve them (curved M, far x).
+                better = np.linalg.norm(x[todo] - trial, axis=1) <= np.linalg.norm(r, axis=1) * (1 + 1e-12)
+                y[todo[better]] = trial[better]
+                alpha[todo[~better]] *= 0.5
+                alpha[todo[better]] = np.minimum(1.0, 2 * alpha[todo[better]])
+                converged = np.linalg.norm(tangential, axis=1) < tol
+                # A point whose steps no longer improve has reached the accuracy of psi's gradients.
+                todo = todo[~(converged | (alpha[todo] < 1e-6))]
         return y
 
     def _newton_step(self, y):
         G = self.gradient(y)
         psi = self.values(y)
         gtg = np.einsum("pnk,pnl->pkl", G, G)
+        # A tiny Tikhonov term keeps points where the gradients vanish (far from M) finite.
+        gtg += 1e-14 * (np.trace(gtg, axis1=1, axis2=2)[:, None, None] + 1e-300) * np.eye(self.codim)
         lam = np.linalg.solve(gtg, psi[..., None])[..., 0]
         return np.einsum("pnk,pk->pn", G, lam)
 
     def distance(self, x) -> np.ndarray:
+        """Distance to M; NaN where the projection did not converge."""
         x = _as_points(x, self.ndim)
-        return np.linalg.norm(x - self.closest_point(x), axis=1)
+        with np.errstate(invalid="ignore", over="ignore"):
+            return np.linalg.norm(x - self.closest_point(x), axis=1)
 
 
 @dataclass
@@ -393,6 +413,10 @@ class BandedManifold:
         band = Band(grid, flat)
         x = band.points
         cp = manifold.closest_point(x)
+        bad = ~np.all(np.isfinite(cp), axis=1) | (np.linalg.norm(x - cp, axis=1) > reach * (1 + 1e-9))
+        if np.any(bad):
+            band = band.restrict(~bad)
+            x, cp = x[~bad], cp[~bad]
         return cls(band, cp, manifold.gradient(x), None, manifold.name)
 
     # --- data ---------------------------------------------------------------------
@@ -469,7 +493,8 @@ def _band_nodes(manifold: ImplicitManifold, grid: Grid, reach: float) -> np.ndar
         keep = np.all(lo < grid.shape, axis=1)
         cells, centre = cells[keep], centre[keep]
         dist = manifold.distance(centre) if len(centre) else np.zeros(0)
-        cells = cells[dist <= reach + half_diag + 1e-12]
+        # Keep cells whose distance is unknown: at worst a few extra candidates.
+        cells = cells[~(dist > reach + half_diag + 1e-12)]
         if size == 1:
             return grid.flat_index(cells)
         size //= 2

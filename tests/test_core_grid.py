@@ -1,0 +1,97 @@
+"""Grids and narrow bands: indexing, neighbour tables, closure, memory proportional to the band."""
+import tracemalloc
+
+import numpy as np
+import pytest
+
+import cortexflow as cf
+from cortexflow.grid import Band, Grid, StencilError
+from cortexflow.manifold import InterpolationPlan, required_half_width
+
+
+def test_grid_indexing_round_trip_with_per_axis_spacing():
+    grid = Grid([0.0, -1.0, 2.0], [0.1, 0.2, 0.05], [7, 5, 11])
+    rng = np.random.default_rng(0)
+    idx = np.stack([rng.integers(0, s, 50) for s in grid.shape], axis=1)
+    assert np.array_equal(grid.multi_index(grid.flat_index(idx)), idx)
+    assert np.allclose(grid.coordinates(idx), grid.origin + idx * grid.spacing)
+
+
+def test_grid_rejects_bad_parameters():
+    with pytest.raises(ValueError, match="spacing"):
+        Grid([0, 0], [0.1, -0.1], [3, 3])
+    with pytest.raises(ValueError, match="shape"):
+        Grid([0, 0], 0.1, [3])
+
+
+@pytest.mark.parametrize("n", [2, 3, 4])
+def test_neighbor_table_matches_brute_force(n):
+    grid = Grid(np.zeros(n), 1.0, [6] * n)
+    rng = np.random.default_rng(n)
+    flat = rng.choice(6 ** n, size=6 ** n // 2, replace=False)
+    band = Band(grid, flat)
+    members = set(band.flat.tolist())
+    for p in rng.choice(len(band), min(40, len(band)), replace=False):
+        for d in range(n):
+            for side, step in ((0, -1), (1, 1)):
+                idx = band.index[p].copy()
+                idx[d] += step
+                expected = -1
+                if 0 <= idx[d] < 6 and int(grid.flat_index(idx)) in members:
+                    expected = int(np.searchsorted(band.flat, grid.flat_index(idx)))
+                assert band.neighbors[p, 2 * d + side] == expected
+
+
+def test_full_stencil_masks_on_a_box():
+    grid = Grid([0, 0, 0], 1.0, [5, 5, 5])
+    band = Band(grid, np.arange(125))
+    one = band.has_full_stencil(1)
+    two = band.has_full_stencil(2)
+    interior = np.all((band.index >= 1) & (band.index <= 3), axis=1)
+    assert np.array_equal(one, interior)
+    # Two hops need x + e_d +- e_d' too: on a full box the same interior.
+    assert np.array_equal(two, interior)
+
+
+def test_interpolation_plan_reproduces_cubics_exactly():
+    grid = Grid([-1, -1, -1], 0.1, [21, 21, 21])
+    band = Band(grid, np.arange(np.prod(grid.shape)))
+    rng = np.random.default_rng(3)
+    targets = rng.uniform(-0.7, 0.7, (200, 3))
+    x = band.points
+    f = lambda p: 1 + p[:, 0] ** 3 - 2 * p[:, 1] ** 2 * p[:, 2] + p[:, 0] * p[:, 1] * p[:, 2] ** 3
+    plan = InterpolationPlan.build(band, targets)
+    assert np.max(np.abs(plan.apply(f(x)) - f(targets))) < 1e-12
+
+
+def test_plan_outside_band_raises_a_clear_error():
+    sphere = cf.ImplicitManifold.sphere()
+    bm = cf.BandedManifold.from_implicit(sphere, 0.2, [-1] * 3, [1] * 3)
+    with pytest.raises(StencilError, match="not inside the band"):
+        bm.sample(np.zeros(len(bm)), [[0.0, 0.0, 0.0]])
+
+
+def test_band_of_a_4d_manifold_does_not_depend_on_the_box():
+    """Memory and point count follow the band, not the bounding box (the dense 4-D grid is never allocated)."""
+    torus = cf.ImplicitManifold.clifford_torus()
+    peaks, sizes = [], []
+    for box in (1.0, 4.0):  # the dense grid grows 256x between the two boxes
+        tracemalloc.start()
+        bm = cf.BandedManifold.from_implicit(torus, 0.25, [-box] * 4, [box] * 4, hops=1)
+        peaks.append(tracemalloc.get_traced_memory()[1])
+        tracemalloc.stop()
+        sizes.append(len(bm))
+    assert sizes[0] == sizes[1]
+    assert peaks[1] < 1.5 * peaks[0]
+    assert peaks[1] / sizes[1] < 8192  # bytes per band point, whatever the box
+
+
+def test_band_contains_exactly_the_nodes_within_the_half_width():
+    sphere = cf.ImplicitManifold.sphere(radius=0.8, center=[0.1, 0.0, -0.05])
+    h = 0.1
+    bm = cf.BandedManifold.from_implicit(sphere, h, [-1] * 3, [1] * 3, hops=1)
+    grid = bm.band.grid
+    all_idx = np.stack(np.meshgrid(*[np.arange(s) for s in grid.shape], indexing="ij"), -1).reshape(-1, 3)
+    dist = sphere.distance(grid.coordinates(all_idx))
+    expected = np.sort(grid.flat_index(all_idx[dist <= required_half_width(3, 1) * h]))
+    assert np.array_equal(bm.band.flat, expected)
