@@ -137,7 +137,7 @@ def _run_dask(func, get_frame, todo, on_result, workers, scheduler, window, bar)
     own_cluster = None
     if scheduler is None:
         own_cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                   dashboard_address=None)
+                                   dashboard_address=":0")
         client = Client(own_cluster)
     elif isinstance(scheduler, Client):
         client = scheduler

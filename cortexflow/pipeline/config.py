@@ -43,6 +43,8 @@ class Key:
             return "one of " + ", ".join(repr(c) for c in self.choices)
         kinds = self.kind if isinstance(self.kind, tuple) else (self.kind,)
         names = {int: "an integer", float: "a number", str: "a string", bool: "true or false", list: "a list"}
+        if set(kinds) == {int, float}:
+            kinds = (float,)
         text = " or ".join(names.get(k, k.__name__) for k in kinds)
         if self.minimum is not None:
             text += f" {'>' if self.exclusive_minimum else '>='} {self.minimum}"
@@ -82,6 +84,8 @@ SCHEMA = {
         "montage": Key(str, required=True, help="an MNE montage name (e.g. fsaverage_1005) or an electrodes file"),
         "unit": Key(str, None, choices=("m", "mm", "cm"), help="unit of the positions in a montage table"),
         "bads": Key(list, [], help="channels to exclude"),
+        "channels": Key((list, str), [], help="channels to keep: a list of names, or an MNE montage name "
+                                              "whose channel names to keep (e.g. biosemi64)"),
     },
     "signals": {
         "path": Key(str, required=True, path=True, help="signals file (NPY, CSV, HDF5 or any MNE-readable file)"),

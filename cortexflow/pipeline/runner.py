@@ -9,6 +9,7 @@ it is, and a partial output of an interrupted run is resumed.
 from __future__ import annotations
 
 import json
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -119,7 +120,19 @@ def run_pipeline(config, *, overwrite=None, backend=None, workers=None, schedule
             return RunResult(output, "up to date", 0, 0)
         raise OutputExistsError(f"{output}: output exists (made by another configuration); "
                                 "pass --overwrite (or run.overwrite = true) to replace it")
-    cache = Cache(output.with_name(output.name + ".cache") if run["cache"] else None)
+    cache_dir = output.with_name(output.name + ".cache") if run["cache"] else None
+    fresh_cache = cache_dir is not None and not cache_dir.exists()
+    try:
+        return _run(config, key, output, Cache(cache_dir), quiet)
+    except Exception:
+        # bad input or a failed step: leave nothing behind (an interrupt keeps the cache, for resuming)
+        if fresh_cache and cache_dir.exists():
+            shutil.rmtree(cache_dir)
+        raise
+
+
+def _run(config, key, output, cache, quiet):
+    run = config["run"]
     resumed = partial_path(output).exists()
 
     mesh = steps.load_mesh(config["mesh"]["path"], unit=config["mesh"]["unit"])
@@ -138,7 +151,7 @@ def run_pipeline(config, *, overwrite=None, backend=None, workers=None, schedule
         maps[vcfg["name"]] = (frame, vcfg["unit"], "load_values", {"path": Path(vcfg["path"]).name})
         unit = vcfg["unit"]
     else:
-        sig, truth, montage, sensors = _eeg_inputs(config, mesh, cache, warnings)
+        sig, truth, montage, sensors = _eeg_inputs(config, mesh, warnings)
         op = _cached_operator(cache, config, montage, mesh)
         data = sig.data
         n_frames = data.shape[1]
@@ -157,23 +170,27 @@ def run_pipeline(config, *, overwrite=None, backend=None, workers=None, schedule
     reg = config["regularize"]
     regularizer = steps.Regularizer(levelset, reg["flow"], time=reg["time"], fwhm=reg["fwhm"], beta=reg["beta"],
                                     p=reg["p"], epsilon=reg["epsilon"])
+    computed = []
     out = steps.write_maps(
         output, key=key, config=config, mesh=mesh, n_frames=n_frames, frame=frame, func=regularizer, maps=maps,
         result=(reg["name"], unit, "regularize", regularizer.parameters), times=times, inputs=inputs,
         sensors=sensors, levelset=steps.levelset_arrays(levelset), warnings=warnings, backend=run["backend"],
         workers=run["workers"] or None, scheduler=run["scheduler"] or None, overwrite=run["overwrite"],
-        quiet=quiet)
+        quiet=quiet, on_frame=computed.append)
     made = steps.render(out, report=run["report"], figures=run["figures"])
     status = "resumed" if resumed else "computed"
-    return RunResult(out, status, n_frames, n_frames, made["report"], made["figures"], warnings)
+    return RunResult(out, status, n_frames, len(computed), made["report"], made["figures"], warnings)
 
 
-def _eeg_inputs(config, mesh, cache, warnings):
+def _eeg_inputs(config, mesh, warnings):
     """Signals (recorded or simulated), ground truth at the vertices if simulated, montage, sensors dict."""
     from ..sensors import align, check_coregistration
 
     scfg = config["sensors"]
     montage = steps.load_montage(scfg["montage"], unit=scfg["unit"], bads=scfg["bads"] or None)
+    if scfg["channels"]:
+        keep = scfg["channels"]
+        montage = montage.pick(steps.load_montage(keep).names if isinstance(keep, str) else keep)
     truth = None
     if "signals" in config:
         g = config["signals"]

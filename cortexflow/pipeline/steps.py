@@ -144,7 +144,8 @@ def build_levelset(mesh, *, spacing=None):
     ----------
     mesh : Mesh
     spacing : float, optional
-        Grid spacing in mesh units (default: chosen from the mesh's edges and folds).
+        Grid spacing in mesh units (default: chosen from the mesh's edges and folds);
+        at most a tenth of the mesh's smallest extent.
 
     Returns
     -------
@@ -152,7 +153,13 @@ def build_levelset(mesh, *, spacing=None):
     """
     from ..mesh import mesh_level_set
 
-    return mesh_level_set(mesh.vertices, mesh.faces, spacing, unit=mesh.unit, name=mesh.source or "mesh")
+    name = mesh.source or "mesh"
+    extent = float(np.min(np.ptp(mesh.vertices, axis=0)))
+    if spacing is not None and spacing > extent / 10:
+        raise ValueError(f"{name}: spacing {spacing:g} {mesh.unit} is too coarse for a surface {extent:.3g} "
+                         f"{mesh.unit} across (at most {extent / 10:.3g}: ten grid points across); "
+                         f"omit it to have one chosen from the mesh")
+    return mesh_level_set(mesh.vertices, mesh.faces, spacing, unit=mesh.unit, name=name)
 
 
 def fold_warnings(levelset, threshold=0.01):
@@ -237,7 +244,7 @@ class Regularizer:
 
 def write_maps(output, *, key, config, mesh, n_frames, frame, func, maps, result, times=None, inputs=None,
                sensors=None, levelset=None, warnings=(), backend="serial", workers=None, scheduler=None,
-               overwrite=False, quiet=False, energy_samples=32):
+               overwrite=False, quiet=False, energy_samples=32, on_frame=None):
     """Compute every frame with ``func`` and stream the results into a resumable HDF5 file.
 
     Parameters
@@ -277,6 +284,8 @@ def write_maps(output, *, key, config, mesh, n_frames, frame, func, maps, result
     quiet : bool
     energy_samples : int
         Samples of each frame's energy curve kept in ``/diagnostics``.
+    on_frame : callable, optional
+        ``on_frame(i)`` after frame ``i`` is safely on disk.
 
     Returns
     -------
@@ -313,6 +322,8 @@ def write_maps(output, *, key, config, mesh, n_frames, frame, func, maps, result
             for other, (fn, *_rest) in maps.items():
                 w.write_frame(other, i, fn(i))
             w.write_frame(name, i, values, diag)
+            if on_frame is not None:
+                on_frame(i)
 
         run_frames(func, frame, todo, store, backend=backend, workers=workers, scheduler=scheduler,
                    quiet=quiet, total=n_frames, desc=name)

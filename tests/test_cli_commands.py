@@ -1,0 +1,114 @@
+"""The cortexflow command end to end on small inputs: smooth, map, run, inspect, bench, help."""
+import sys
+import types
+
+import numpy as np
+import pytest
+
+from cortexflow import cli
+from cortexflow.io import read
+from cortexflow.mesh import write_mesh
+from data_synth.surfaces import icosphere, real_spherical_harmonic
+
+R = 50.0
+
+
+@pytest.fixture(scope="module")
+def sphere(tmp_path_factory):
+    d = tmp_path_factory.mktemp("sphere")
+    v, f = icosphere(3, radius=R)
+    write_mesh(d / "sphere.obj", v, f)
+    y = real_spherical_harmonic(1, 0, v / R)
+    np.save(d / "y10.npy", np.stack([y, 2 * y], axis=0))  # (T=2, V)
+    return d, v, f, y
+
+
+def test_help_for_every_command(capsys):
+    assert cli.main(["--help"]) == 0
+    for command in ("run", "smooth", "map", "inspect", "demo"):
+        assert cli.main([command, "--help"]) == 0
+    text = capsys.readouterr().out
+    assert "Exit codes" in text and "--fwhm" in text and "--scheduler ADDRESS" in text
+    assert cli.main([]) == cli.EXIT_BAD_INPUT
+
+
+def test_smooth_heat_on_a_sphere(sphere, tmp_path, capsys):
+    d, v, f, y = sphere
+    out = tmp_path / "smooth.h5"
+    t = 250.0  # mm^2: a degree-1 harmonic on a sphere of radius R decays as exp(-2 t / R^2)
+    code = cli.main(["smooth", str(d / "sphere.obj"), "--values", str(d / "y10.npy"), "--out", str(out),
+                     "--flow", "heat", "--time", str(t), "--spacing", "5", "--values-unit", "a.u."])
+    assert code == 0, capsys.readouterr().err
+    res = read(out)
+    assert res.maps["input"].data.shape == (2, len(v), 1) and res.maps["regularized"].data.shape == (2, len(v), 1)
+    assert res.maps["regularized"].parameters["flow"] == "heat" and res.maps["regularized"].unit == "a.u."
+    exact = np.exp(-2 * t / R**2) * np.stack([y, 2 * y])[..., None]
+    err = np.abs(res.maps["regularized"].data - exact).max() / np.abs(exact).max()
+    assert err < 0.02, err
+    assert res.inputs["mesh"]["name"] == "sphere.obj" and len(res.inputs["values"]["sha256"]) == 64
+    html = out.with_suffix(".html").read_text()
+    assert "data:image/png;base64," in html and "sphere.obj" in html
+    assert (tmp_path / "smooth_maps.png").stat().st_size > 1000
+    assert "wrote" in capsys.readouterr().out
+
+    assert cli.main(["inspect", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "map 'regularized': 2 x 642 x 1" in text and "surface: 642 vertices" in text
+
+    # the same command again: up to date, nothing recomputed; another time refuses to overwrite
+    mtime = out.stat().st_mtime_ns
+    argv = ["smooth", str(d / "sphere.obj"), "--values", str(d / "y10.npy"), "--out", str(out), "--flow", "heat",
+            "--time", str(t), "--spacing", "5", "--values-unit", "a.u."]
+    assert cli.main(argv) == 0 and "up to date" in capsys.readouterr().out
+    assert out.stat().st_mtime_ns == mtime
+    argv[argv.index("--time") + 1] = "100"
+    assert cli.main(argv) == cli.EXIT_EXISTS
+    assert cli.main(argv + ["--overwrite", "--quiet"]) == 0
+    assert read(out).maps["regularized"].parameters["time"] == 100.0
+
+
+def test_run_synthetic_eeg_pipeline(tmp_path, capsys):
+    """sensors -> synthetic EEG -> spline interpolation -> Beltrami, through a TOML file."""
+    from cortexflow.pipeline.steps import load_montage
+    from cortexflow.sensors import fit_sphere
+
+    centre = fit_sphere(load_montage("fsaverage_1005").positions)[0] * 1000.0  # mm
+    v, f = icosphere(3, radius=60.0, center=centre)
+    write_mesh(tmp_path / "brain.obj", v, f)
+    (tmp_path / "eeg.toml").write_text(f"""
+[run]
+output = "eeg.h5"
+[mesh]
+path = "brain.obj"
+[levelset]
+spacing = 6.0
+[sensors]
+montage = "fsaverage_1005"
+channels = "biosemi64"
+[synthetic]
+frames = 3
+dipoles = 2
+[regularize]
+flow = "beltrami"
+beta = 1e6
+time = 20.0
+""")
+    assert cli.main(["run", str(tmp_path / "eeg.toml"), "--quiet"]) == 0, capsys.readouterr().err
+    res = read(tmp_path / "eeg.h5")
+    assert list(res.maps) == ["interpolated", "truth", "regularized"]
+    assert all(m.data.shape == (3, len(v), 1) for m in res.maps.values())
+    assert len(res.sensors["names"]) == 64 and res.sensors["data"].shape == (3, 64)
+    np.testing.assert_allclose(np.diff(res.times), 1 / 250.0)
+    assert np.all(np.isfinite(res.maps["regularized"].data))
+    d = res.maps["regularized"].diagnostics
+    assert np.all(d["energy_final"] <= d["energy_initial"])  # the flow decreases its energy
+    assert (tmp_path / "eeg.html").exists()
+
+
+def test_bench_delegates(monkeypatch):
+    seen = {}
+    fake = types.ModuleType("cortexflow.bench")
+    fake.main = lambda argv: seen.setdefault("argv", argv) and 7
+    monkeypatch.setitem(sys.modules, "cortexflow.bench", fake)
+    assert cli.main(["bench", "--quick", "--json"]) == 7
+    assert seen["argv"] == ["--quick", "--json"]
