@@ -10,6 +10,7 @@ positions):
    four-shell sphere and a homogeneous sphere, with white sensor noise; leave-one-out
    predictions from the noisy data against the noise-free potentials at the held-out
    sensors (relative error over all sensors and samples; median over trials).
+3. The surface methods on finer and finer scalp meshes (degree-2 harmonics).
 
 The surface methods run on the scalp sphere (an icosphere of the fitted sphere) and, for
 the dipoles, also on the pial surface itself.  Prints a table and one JSON line per
@@ -54,6 +55,21 @@ def harmonics_study(montage, V, F):
     return rows
 
 
+def refinement_study(montage, subdivisions=(3, 4, 5)):
+    """Surface methods on finer and finer scalp spheres (degree-2 harmonics)."""
+    center, radius, _ = fit_sphere(montage.positions)
+    Y = np.stack([real_spherical_harmonic(2, m, montage.positions, center) for m in range(-2, 3)], axis=1)
+    rows = []
+    for sub in subdivisions:
+        V, F = icosphere(sub, radius, center)
+        errs = {}
+        for method in ("surface-harmonic", "surface-biharmonic"):
+            P = leave_one_out(montage, Y, method, vertices=V, faces=F, surface_unit="m")
+            errs[method] = float(np.sqrt(((P - Y) ** 2).mean(axis=0) / (Y**2).mean(axis=0)).mean())
+        rows.append((len(V), errs))
+    return rows
+
+
 def dipole_study(montage, scalp, pial, model, noise, n_trials, n_dipoles):
     surfaces = {"scalp": scalp, "pial": pial}
     errors = {}
@@ -94,6 +110,14 @@ def main(argv=None):
         print(f"{label:<22}" + "".join(f"{e:>9.4f}" for e in errs))
         for l, e in zip(DEGREES, errs):
             print(json.dumps({"study": "harmonics", "method": label, "degree": l, "loo_rel_rms": round(e, 6)}))
+
+    print("\nSurface methods under mesh refinement (degree 2, scalp icosphere)")
+    print(f"{'vertices':>9}{'harmonic':>11}{'biharmonic':>12}")
+    for n_vert, errs in refinement_study(montage):
+        print(f"{n_vert:>9}{errs['surface-harmonic']:>11.4f}{errs['surface-biharmonic']:>12.4f}")
+        for method, e in errs.items():
+            print(json.dumps({"study": "refinement", "method": method, "degree": 2, "n_vertices": n_vert,
+                              "loo_rel_rms": round(e, 6)}))
 
     dip = {}
     for model in ("mne-sphere", "homogeneous"):

@@ -119,3 +119,35 @@ def test_align_orders_montage_and_drops_bads(data_uv):
         align(read_montage("biosemi64"), s2)
     with pytest.raises(ValueError, match="duplicate"):
         Signals(s.data, 100.0, ["fz", "FZ", "pz", "oz"])
+
+
+def _write_edf(path, data_uv, sfreq, names):
+    """Minimal EDF (one-second records, int16, physical unit uV)."""
+    n_ch, n_t = data_uv.shape
+    per_rec = int(sfreq)
+    n_rec = n_t // per_rec
+    pmin, pmax, dmin, dmax = -1000.0, 1000.0, -32768, 32767
+
+    def field(value, width):
+        return str(value).ljust(width)[:width].encode("ascii")
+
+    head = (field(0, 8) + field("X X X X", 80) + field("Startdate X X X X", 80) + field("01.01.20", 8)
+            + field("00.00.00", 8) + field(256 * (n_ch + 1), 8) + field("", 44) + field(n_rec, 8)
+            + field(1, 8) + field(n_ch, 4))
+    for width, values in [(16, [f"EEG {n}" for n in names]), (80, [""] * n_ch), (8, ["uV"] * n_ch),
+                          (8, [pmin] * n_ch), (8, [pmax] * n_ch), (8, [dmin] * n_ch), (8, [dmax] * n_ch),
+                          (80, [""] * n_ch), (8, [per_rec] * n_ch), (32, [""] * n_ch)]:
+        head += b"".join(field(v, width) for v in values)
+    digital = np.round((data_uv - pmin) * (dmax - dmin) / (pmax - pmin) + dmin).astype("<i2")
+    records = digital[:, : n_rec * per_rec].reshape(n_ch, n_rec, per_rec).transpose(1, 0, 2)
+    path.write_bytes(head + records.tobytes())
+    step = (pmax - pmin) / (dmax - dmin)
+    return (digital.astype(float) - dmin) * step + pmin  # the values the file holds
+
+
+def test_edf_through_mne(tmp_path, data_uv):
+    pytest.importorskip("mne")
+    held = _write_edf(tmp_path / "x.edf", data_uv, 50.0, NAMES)
+    s = read_signals(tmp_path / "x.edf")
+    assert s.sfreq == 50.0 and [n.split()[-1] for n in s.ch_names] == NAMES
+    np.testing.assert_allclose(s.data, held * 1e-6, atol=1e-9)
