@@ -261,7 +261,7 @@ def _smooth_projection(x, vertices, faces, vnormals, face, closest, sd, iters=6,
 
 def mesh_level_set(vertices, faces, spacing: float | None = None, *, half_width: float | None = None,
                    unit: str = "mm", repair: bool = True, allow_self_intersections: bool = False,
-                   name: str = "mesh") -> MeshLevelSet:
+                   projection: str = "smooth", name: str = "mesh") -> MeshLevelSet:
     """The narrow-band level set of a closed triangle mesh.
 
     Parameters
@@ -317,7 +317,10 @@ def mesh_level_set(vertices, faces, spacing: float | None = None, *, half_width:
     band = Band(grid, flat)
     x = band.points
     vn = vertex_normals(v, f)
-    face_s, bary_s, lost = _smooth_projection(x, v, f, vn, face, closest, sd)
+    if projection == "smooth":
+        face_s, bary_s, lost = _smooth_projection(x, v, f, vn, face, closest, sd)
+    else:
+        face_s, bary_s, lost = face, np.zeros((len(x), 3)), np.ones(len(x), dtype=bool)
     bary_p = np.clip(_barycentric(closest, v, f, face), 0.0, None)
     bary = np.where(lost[:, None], bary_p / bary_p.sum(1, keepdims=True), bary_s)
     face = np.where(lost, face, face_s)

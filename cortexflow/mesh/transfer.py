@@ -1,0 +1,42 @@
+"""Data transfer between mesh vertices and the band of a :class:`MeshLevelSet`.
+
+Vertices to band: every node takes the barycentric interpolant of the vertex values
+at its closest point (on its closest face), which makes band data constant along
+the normals: exactly the closest-point extension of the piecewise-linear mesh
+function. Band to vertices: the band manifold's cubic interpolation at the
+vertices, with the vertex normals as tags so that a vertex never reads nodes of the
+opposite bank of a sulcus. A round trip is exact up to O(h^2) (tests).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .levelset import MeshLevelSet, vertex_normals
+
+__all__ = ["vertex_to_band", "band_to_vertices"]
+
+
+def _as_2d(values, length, what):
+    arr = np.asarray(values, dtype=float)
+    if arr.ndim not in (1, 2) or arr.shape[0] != length:
+        raise ValueError(f"{what}: expected shape ({length},) or ({length}, m), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{what}: {int(np.sum(~np.isfinite(arr)))} entries are NaN or infinite")
+    return arr
+
+
+def vertex_to_band(level_set: MeshLevelSet, values) -> np.ndarray:
+    """Band data (N,) or (N, m) from vertex values (V,) or (V, m), constant along normals."""
+    vals = _as_2d(values, len(level_set.vertices), "vertex_to_band: values")
+    corners = level_set.faces[level_set.closest_face]  # (N, 3)
+    w = level_set.barycentric
+    if vals.ndim == 1:
+        return np.einsum("nk,nk->n", vals[corners], w)
+    return np.einsum("nkm,nk->nm", vals[corners], w)
+
+
+def band_to_vertices(level_set: MeshLevelSet, u) -> np.ndarray:
+    """Vertex values (V,) or (V, m) from band data (N,) or (N, m) by tagged cubic interpolation."""
+    u = _as_2d(u, len(level_set.band), "band_to_vertices: u")
+    v = level_set.vertices
+    return level_set.manifold.sample(u, v, point_tags=vertex_normals(v, level_set.faces))
