@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cortexflow.sensors import Montage, Signals, fit_sphere, read_montage
+from cortexflow.sensors import Montage, Signals, fit_sphere, length_factor, read_montage
 
 __all__ = ["SphereHead", "SyntheticEEG", "fsaverage_montage", "fsaverage5_cortex", "sphere_leadfield",
            "simulate_eeg"]
@@ -205,8 +205,11 @@ class SyntheticEEG:
     time_courses: np.ndarray
 
     def potentials_at(self, points, unit="m"):
-        """Ground-truth potentials (V), shape (P, T), at the radial projections of ``points``."""
-        scale = {"m": 1.0, "mm": 1e-3}[unit]
+        """Ground-truth potentials (V), shape (P, T), at the radial projections of ``points``.
+
+        ``unit`` ('m', 'cm', 'mm') is the unit of ``points``.
+        """
+        scale = length_factor(unit, "unit")
         lead = sphere_leadfield(np.asarray(points, dtype=np.float64) * scale, self.dipole_positions, self.head)
         return np.einsum("pdk,dk,dt->pt", lead, self.dipole_moments, self.time_courses)
 

@@ -161,3 +161,12 @@ def test_operator_argument_errors(montage, scalp):
     flat = Montage(montage.names, np.c_[montage.positions[:, :2], np.zeros(len(montage))])
     with pytest.raises(ValueError, match="lie in one plane"):
         interpolation_operator(flat, V, surface_unit="m")
+
+
+def test_scd_only_for_splines(montage, scalp):
+    _, V, F = scalp
+    with pytest.raises(ValueError, match="scd=True"):
+        interpolation_operator(montage, V, F, "idw", scd=True, surface_unit="m")
+    scd = interpolation_operator(montage, V, F, "spline", scd=True, surface_unit="m").matrix
+    # the Laplacian of a constant vanishes
+    np.testing.assert_allclose(scd.sum(axis=1), 0.0, atol=1e-8 * np.abs(scd).max())

@@ -91,3 +91,13 @@ def test_montage_validates_shape():
         Montage(["a"], np.zeros((1, 2)))
     with pytest.raises(ValueError, match="finite"):
         Montage(["a", "b"], [[0, 0, np.nan], [0, 0, 1]])
+
+
+def test_dig_montage_object():
+    mne = pytest.importorskip("mne")
+    dig = mne.channels.make_standard_montage("easycap-M1")
+    m = read_montage(dig)
+    assert len(m) == len(dig.ch_names)
+    np.testing.assert_allclose(m.positions, read_montage("easycap-M1").positions)
+    with pytest.raises(ValueError, match="metres"):
+        read_montage(dig, unit="mm")

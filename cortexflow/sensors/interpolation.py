@@ -201,6 +201,8 @@ def interpolation_operator(montage, vertices, faces=None, method="spline", *, su
         raise TypeError(f"montage must be a Montage, got {type(montage).__name__}")
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if scd and method != "spline":
+        raise ValueError(f"scd=True (scalp current density) needs method='spline', got {method!r}")
     V, F = _check_mesh(vertices, faces)
     V = V * length_factor(surface_unit, "surface_unit")
     S = montage.positions

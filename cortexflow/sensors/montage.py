@@ -16,8 +16,6 @@ import numpy as np
 __all__ = ["Montage", "read_montage", "length_factor"]
 
 _LENGTH_UNITS = {"m": 1.0, "cm": 1e-2, "mm": 1e-3}
-# File formats MNE's read_custom_montage understands (besides our tables).
-_MNE_CUSTOM_EXTENSIONS = (".elc", ".sfp", ".loc", ".locs", ".eloc", ".bvef", ".hpts", ".elp", ".csd")
 
 
 def length_factor(unit, what="unit"):
@@ -216,8 +214,8 @@ def read_montage(source, unit=None, *, bads=None):
           ``*_coordsystem.json`` beside it, or from ``unit``;
         - a plain CSV (comma) or TSV/TXT (tab) table ``name, x, y, z`` (header optional);
           ``unit`` is required;
-        - a file MNE's ``read_custom_montage`` reads (``.elc``, ``.sfp``, ``.bvef``, ...);
-        - an MNE ``DigMontage``.
+        - an MNE ``DigMontage`` (e.g. from ``mne.channels.read_custom_montage`` for
+          ``.elc``, ``.sfp``, ``.bvef`` files), in metres.
     unit : {'m', 'cm', 'mm'}, optional
         Unit of the coordinates in a table.  Must agree with a BIDS sidecar if both exist.
     bads : sequence of str, optional
@@ -256,14 +254,6 @@ def read_montage(source, unit=None, *, bads=None):
                     "(or put EEGCoordinateUnits in the BIDS coordsystem.json)"
                 )
             montage = _read_table(path, length_factor(chosen))
-        elif lower.endswith(_MNE_CUSTOM_EXTENSIONS):
-            import mne
-
-            if not os.path.exists(path):
-                raise FileNotFoundError(f"montage file not found: {path}")
-            if unit not in (None, "m"):
-                raise ValueError(f"{path}: MNE reads this format in metres; got unit={unit!r}")
-            montage = _from_mne(mne.channels.read_custom_montage(path), os.path.basename(path))
         else:
             try:
                 import mne
@@ -272,8 +262,8 @@ def read_montage(source, unit=None, *, bads=None):
             builtin = mne.channels.get_builtin_montages()
             if path not in builtin:
                 raise ValueError(
-                    f"montage {path!r}: not a file (.csv/.tsv/.txt or an MNE format) and not an MNE "
-                    f"built-in montage; built-ins are {builtin}"
+                    f"montage {path!r}: not a .csv/.tsv/.txt table and not an MNE built-in montage; "
+                    f"built-ins are {builtin} (for other formats, read them with MNE and pass the DigMontage)"
                 )
             if unit not in (None, "m"):
                 raise ValueError(f"unit: MNE built-in montages are in metres, got unit={unit!r}")
