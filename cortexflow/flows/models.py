@@ -104,7 +104,7 @@ class PHarmonic(Flow):
         spacing = bm.band.grid.spacing
         stencils.face_fluxes(w, work.grad, bm.band.neighbors, bm.normals, 1.0 / spacing, full,
                              stencils.PHARMONIC, 0.0, float(self.p), float(self.epsilon),
-                             work.tags, work.min_dot, work.flux, work.sqrt_g)
+                             work.tags, work.min_dot, work.flux, work.sqrt_g, work.coef)
         stencils.divergence(work.flux, work.sqrt_g, bm.band.neighbors, 1.0 / spacing, bm.active(2), out)
 
     def energy_density(self, bm, w, work):
@@ -165,7 +165,7 @@ class Beltrami(Flow):
         spacing = bm.band.grid.spacing
         stencils.face_fluxes(w, work.grad, bm.band.neighbors, bm.normals, 1.0 / spacing, full,
                              self._kind, float(self.beta), 2.0, 0.0, work.tags, work.min_dot,
-                             work.flux, work.sqrt_g)
+                             work.flux, work.sqrt_g, work.coef)
         stencils.divergence(work.flux, work.sqrt_g, bm.band.neighbors, 1.0 / spacing, bm.active(2), out)
 
     def energy_density(self, bm, w, work):

@@ -3,11 +3,15 @@
 The semi-discrete system is the embedded closest-point method of von Glehn,
 Maerz and Macdonald (2014), written for any flow F:
 
-    du/dt = F(E u) - (c / h^2) (u - E u),      c = stiffness * sum_d 2 h^2 / h_d^2,
+    du/dt = F(E u) - c(x) (sum_d 2 / h_d^2) (u - E u),
 
-where E is the cubic closest-point extension. On M it is the flow itself; the
+where E is the cubic closest-point extension and c(x) the flow's local diffusion
+coefficient (1 for heat; it plays the role of the diagonal of the stabilised
+closest-point operator of Macdonald and Ruuth). On M it is the flow itself; the
 penalty keeps off-manifold values near their extension and makes the operator
-stable for large steps (the plain F(E u) is not, see docs/math.md).
+stable for large steps (the plain F(E u) is not, see docs/math.md). Scaling it by
+the local coefficient matters for edge-preserving flows: a uniform penalty at the
+stiffest coefficient would smear edges through the repeated interpolation.
 
 Explicit Euler needs dt <= 2 / rho (rho: spectral radius, estimated by power
 iteration). The second-order Runge-Kutta-Legendre scheme RKL2 (Meyer, Balsara
@@ -41,6 +45,7 @@ class Workspace:
         self.density = np.zeros(N)
         self.extended = np.zeros((N, m))
         self.fw = np.zeros((N, m))
+        self.coef = np.ones((N, m))
         self.tags = bm.tags if bm.tags is not None else np.zeros((N, 0))
         self.min_dot = TAG_MIN_DOT
 
@@ -57,12 +62,12 @@ class ClosestPointOperator:
         self.bm, self.flow, self.constraint = bm, flow, constraint
         self.work = Workspace(bm, m)
         spacing = bm.band.grid.spacing
-        self.penalty = flow.stiffness() * float(np.sum(2.0 / spacing ** 2))
+        self.penalty = float(np.sum(2.0 / spacing ** 2))
 
     def __call__(self, u, out):
         w = self.bm.extend(u, self.work.extended)
         self.flow.velocity(self.bm, w, self.work, self.work.fw)
-        stencils.penalized_velocity(self.work.fw, u, w, self.penalty, out)
+        stencils.penalized_velocity(self.work.fw, u, w, self.penalty, self.work.coef, out)
         if self.constraint is not None:
             self.constraint.project_velocity(self.bm, u, out)
         return out

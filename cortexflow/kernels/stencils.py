@@ -90,13 +90,15 @@ def central_gradient(w, nbr, inv_2h, full, tags, min_dot, out):
 
 @nb.njit(parallel=True, cache=True)
 def face_fluxes(w, grad, nbr, G, inv_h, full, kind, beta, p, eps, tags, min_dot,
-                flux, sqrt_g):
+                flux, sqrt_g, coef):
     """Fluxes through the +e_d faces of every node and the volume element at nodes.
 
     flux[i, d, :] is row d of the flow's flux at the face between node i and its
     +e_d neighbour (0 where the face is cut or a node lacks neighbours);
     sqrt_g[i] is the volume element the divergence is divided by: sqrt(g0 gamma)
-    for Beltrami, sqrt(g0) for the p-harmonic flows.
+    for Beltrami, sqrt(g0) for the p-harmonic flows; coef[i, j] is channel j's
+    diffusion coefficient at the node (p-harmonic: |Du_j|_eps^(p-2); Beltrami:
+    [(I + beta^2 A)^-1]_jj / sqrt(gamma)), which scales the stabilising penalty.
     """
     n_pts, m = w.shape
     n = inv_h.size
@@ -116,10 +118,32 @@ def face_fluxes(w, grad, nbr, G, inv_h, full, kind, beta, p, eps, tags, min_dot,
                 project(Q, grad[i], J)
                 if kind == PHARMONIC:
                     sqrt_g[i] = np.sqrt(g0)
+                    for j in range(m):
+                        norm2 = eps * eps
+                        for a in range(n):
+                            norm2 += J[a, j] * J[a, j]
+                        coef[i, j] = 1.0 if p == 2.0 else norm2 ** (0.5 * p - 1.0)
                 else:
-                    sqrt_g[i] = np.sqrt(g0 * beltrami_cholesky(J, beta, L))
+                    gamma = beltrami_cholesky(J, beta, L)
+                    sqrt_g[i] = np.sqrt(g0 * gamma)
+                    for j in range(m):
+                        for r in range(m):
+                            y[r] = 0.0
+                        y[j] = 1.0
+                        # Diagonal entry of (L L^T)^-1: solve with e_j, read component j.
+                        for r in range(m):
+                            acc = y[r]
+                            for t in range(r):
+                                acc -= L[r, t] * y[t]
+                            y[r] = acc / L[r, r]
+                        diag = 0.0
+                        for r in range(m):
+                            diag += y[r] * y[r]
+                        coef[i, j] = diag / np.sqrt(gamma)
             else:
                 sqrt_g[i] = 1.0
+                for j in range(m):
+                    coef[i, j] = 1.0
             for d in range(n):
                 jn = nbr[i, 2 * d + 1]
                 if jn < 0 or not full[i] or not full[jn] or not _tags_agree(tags, i, jn, min_dot):
@@ -237,17 +261,18 @@ def axpby(a, x, b, y, out):
 
 
 @nb.njit(parallel=True, cache=True)
-def penalized_velocity(fw, u, w, penalty, out):
-    """out = F(E u) - penalty (u - E u): the stabilised closest-point velocity."""
+def penalized_velocity(fw, u, w, penalty, coef, out):
+    """out = F(E u) - penalty coef (u - E u): the stabilised closest-point velocity."""
     ff = fw.reshape(-1)
     uf = u.reshape(-1)
     wf = w.reshape(-1)
+    cf = coef.reshape(-1)
     of = out.reshape(-1)
     n_items = uf.size
     n_chunks, size = chunk_bounds(n_items)
     for c in nb.prange(n_chunks):
         for i in range(c * size, min(n_items, (c + 1) * size)):
-            of[i] = ff[i] - penalty * (uf[i] - wf[i])
+            of[i] = ff[i] - penalty * cf[i] * (uf[i] - wf[i])
 
 
 @nb.njit(parallel=True, cache=True)

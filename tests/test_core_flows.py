@@ -1,0 +1,143 @@
+"""Properties of the flows: limits, the Gram-Schmidt path, energy decrease, edge preservation, channel coupling."""
+import numpy as np
+import pytest
+
+import cortexflow as cf
+from cortexflow.flows.stepping import ClosestPointOperator
+
+SPHERE = cf.ImplicitManifold.sphere()
+
+
+@pytest.fixture(scope="module")
+def sphere_band():
+    return cf.BandedManifold.from_implicit(SPHERE, 0.1, [-1] * 3, [1] * 3)
+
+
+def _surface_points(count=4000):
+    i = np.arange(count) + 0.5
+    z = 1 - 2 * i / count
+    phi = np.pi * (1 + 5 ** 0.5) * i
+    r = np.sqrt(1 - z ** 2)
+    return np.c_[r * np.cos(phi), r * np.sin(phi), z]
+
+
+def _velocity(bm, flow, u):
+    op = ClosestPointOperator(bm, flow, u.shape[1])
+    return op(u, np.empty_like(u))
+
+
+@pytest.mark.parametrize("m", [1, 3])
+def test_gram_schmidt_velocity_equals_closed_form_on_the_band(sphere_band, m):
+    rng = np.random.default_rng(m)
+    u = sphere_band.extend(rng.standard_normal((len(sphere_band), m)))
+    closed = _velocity(sphere_band, cf.Beltrami(3.0, form="closed"), u)
+    gs = _velocity(sphere_band, cf.Beltrami(3.0, form="gram-schmidt"), u)
+    assert np.max(np.abs(gs - closed)) <= 1e-10 * np.max(np.abs(closed))
+
+
+@pytest.mark.parametrize("m", [1, 3])
+def test_beltrami_with_tiny_beta_is_the_heat_flow(sphere_band, m):
+    """beta -> 0: the velocity tends to the (projected) Laplace-Beltrami velocity, channel by channel."""
+    rng = np.random.default_rng(10 + m)
+    x = sphere_band.closest
+    u = np.stack([x[:, 2], x[:, 0] * x[:, 1], x[:, 0] ** 2 - x[:, 1]], axis=1)[:, :m]
+    u = sphere_band.extend(u + 0.01 * rng.standard_normal(u.shape))
+    iso = _velocity(sphere_band, cf.Isotropic(), u)
+    for beta, tol in ((1e-2, 2e-3), (1e-4, 2e-7)):
+        bel = _velocity(sphere_band, cf.Beltrami(beta), u)
+        assert np.max(np.abs(bel - iso)) <= tol * np.max(np.abs(iso))
+    # And the time evolution: Beltrami(1e-4) and heat agree to discretization error at t = 0.5.
+    res_b = cf.regularize(sphere_band, u[:, :1], cf.Beltrami(1e-4), 0.5, record_energy=False)
+    res_h = cf.regularize(sphere_band, u[:, :1], cf.Heat(), 0.5, record_energy=False)
+    points = _surface_points(500)
+    diff = sphere_band.sample(res_b.u, points) - sphere_band.sample(res_h.u, points)
+    assert np.max(np.abs(diff)) < 1e-2 * np.max(np.abs(sphere_band.sample(res_h.u, points)))
+
+
+@pytest.mark.parametrize("flow", [cf.Beltrami(2.0), cf.TotalVariation(0.05), cf.PHarmonic(1.5, 0.05), cf.Heat()],
+                         ids=["beltrami", "tv", "p=1.5", "heat"])
+def test_energies_decrease_monotonically(sphere_band, flow):
+    rng = np.random.default_rng(5)
+    u0 = sphere_band.extend((sphere_band.closest[:, 2] > 0.2) + 0.2 * rng.standard_normal(len(sphere_band)))
+    res = cf.regularize(sphere_band, u0, flow, 0.01, dt=0.01 / 12)
+    assert res.steps == 12
+    assert np.all(np.diff(res.energies) < 0), res.energies
+    assert res.energies[-1] < 0.9 * res.energies[0]
+
+
+CAP_LEVEL = 0.3
+
+
+def _cap_experiment(bm, flow, u0, clean_points, points, target_noise, t_max):
+    """Run until the noise in flat regions falls to ``target_noise``; return the edge contrast then.
+
+    Noise: RMS of u - clean over surface points farther than 0.25 (in z) from the edge.
+    Edge contrast: mean of u just above the edge (z - 0.3 in [0.05, 0.15]) minus just below.
+    """
+    flat = np.abs(points[:, 2] - CAP_LEVEL) > 0.25
+    above = (points[:, 2] > CAP_LEVEL + 0.05) & (points[:, 2] < CAP_LEVEL + 0.15)
+    below = (points[:, 2] < CAP_LEVEL - 0.05) & (points[:, 2] > CAP_LEVEL - 0.15)
+    state = {}
+
+    def measure(step, t, u):
+        v = bm.sample(u, points)[:, 0]
+        state["noise"] = np.sqrt(np.mean((v - clean_points)[flat] ** 2))
+        state["contrast"] = v[above].mean() - v[below].mean()
+        return state["noise"] <= target_noise
+
+    res = cf.regularize(bm, u0, flow, t_max, dt=t_max / 100, callback=measure, record_energy=False)
+    assert res.stop_reason == "callback", f"{flow} did not reach the noise target by t={t_max}"
+    return state["contrast"]
+
+
+def test_tv_and_large_beta_beltrami_keep_a_noisy_cap_sharper_than_heat(sphere_band):
+    bm = sphere_band
+    points = _surface_points()
+    cap = lambda x: (x[:, 2] > CAP_LEVEL).astype(float)
+    rng = np.random.default_rng(0)
+    u0 = bm.extend(bm.extend_function(cap) + 0.3 * rng.standard_normal(len(bm)))
+    clean = cap(points)
+    noise0 = np.sqrt(np.mean((bm.sample(u0, points) - clean)[np.abs(points[:, 2] - CAP_LEVEL) > 0.25] ** 2))
+    target = 0.45 * noise0
+    heat = _cap_experiment(bm, cf.Heat(), u0, clean, points, target, 0.05)
+    tv = _cap_experiment(bm, cf.TotalVariation(0.02), u0, clean, points, target, 0.1)
+    beltrami = _cap_experiment(bm, cf.Beltrami(6.0), u0, clean, points, target, 1.0)
+    assert tv > heat + 0.05, (heat, tv)
+    assert beltrami > heat + 0.05, (heat, beltrami)
+
+
+def test_three_channel_beltrami_keeps_common_edges_aligned(sphere_band):
+    """Three channels share one edge with very different jumps (1, 0.25, -0.5) and equal noise.
+
+    Measure: edge contrast of each channel (mean just above the edge minus just
+    below, over its clean jump). Coupled Beltrami (beta = 2, so beta |grad u| >> 1 at
+    the edge) keeps the weak channel's edge where the strong one is; the same flow
+    run channel by channel lets the weak edge wash out, at no better noise level.
+    """
+    bm = sphere_band
+    points = _surface_points()
+    rng = np.random.default_rng(2)
+    jumps = np.array([1.0, 0.25, -0.5])
+    edge = lambda x: (x[:, 2] > CAP_LEVEL).astype(float)[:, None] * jumps
+    u0 = bm.extend(edge(bm.closest) + 0.15 * rng.standard_normal((len(bm), 3)))
+    above = (points[:, 2] > CAP_LEVEL + 0.05) & (points[:, 2] < CAP_LEVEL + 0.15)
+    below = (points[:, 2] < CAP_LEVEL - 0.05) & (points[:, 2] > CAP_LEVEL - 0.15)
+    flat = np.abs(points[:, 2] - CAP_LEVEL) > 0.25
+
+    def contrast_and_noise(u):
+        v = bm.sample(u, points)
+        noise = np.sqrt(np.mean((v - edge(points))[flat] ** 2, axis=0))
+        return (v[above].mean(0) - v[below].mean(0)) / jumps, noise
+
+    t = 0.1
+    coupled = cf.regularize(bm, u0, cf.Beltrami(2.0), t, dt=t / 30, record_energy=False).u
+    separate = np.concatenate([cf.regularize(bm, u0[:, j], cf.Beltrami(2.0), t, dt=t / 30,
+                                             record_energy=False).u for j in range(3)], axis=1)
+    c_coupled, n_coupled = contrast_and_noise(coupled)
+    c_separate, n_separate = contrast_and_noise(separate)
+    _, n_initial = contrast_and_noise(u0)
+    assert np.all(n_coupled < 0.3 * n_initial)  # both really denoise
+    assert n_coupled[1] <= 1.2 * n_separate[1]
+    assert c_coupled[1] > 0.75, c_coupled  # the weak edge survives, aligned with the strong one
+    assert c_coupled[1] > c_separate[1] + 0.3, (c_coupled, c_separate)
+    assert np.ptp(c_coupled) < 0.2, c_coupled  # all channels keep a similar share of their jump
