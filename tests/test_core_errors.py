@@ -1,0 +1,78 @@
+"""Bad parameters and inputs to the core get clear errors."""
+import numpy as np
+import pytest
+
+import cortexflow as cf
+from cortexflow.grid import StencilError
+
+
+@pytest.fixture(scope="module")
+def bm():
+    return cf.BandedManifold.from_implicit(cf.ImplicitManifold.sphere(), 0.2, [-1] * 3, [1] * 3)
+
+
+@pytest.mark.parametrize("make, message", [
+    (lambda: cf.Beltrami(0.0), "beta must be"),
+    (lambda: cf.Beltrami(-1.0), "beta must be"),
+    (lambda: cf.Beltrami(np.nan), "beta must be"),
+    (lambda: cf.Beltrami(1.0, form="fast"), "form must be"),
+    (lambda: cf.PHarmonic(0.5), r"p must be in \[1, 2\]"),
+    (lambda: cf.PHarmonic(2.5), r"p must be in \[1, 2\]"),
+    (lambda: cf.PHarmonic(1.5, epsilon=0.0), "epsilon must be > 0"),
+    (lambda: cf.flow_from_name("perona-malik"), "unknown flow"),
+    (lambda: cf.ImplicitManifold.sphere(radius=0), "radius must be > 0"),
+    (lambda: cf.ImplicitManifold(lambda x: x, ndim=3, codim=3), "codim < ndim"),
+])
+def test_bad_parameters(make, message):
+    with pytest.raises(ValueError, match=message):
+        make()
+
+
+def test_wrong_data_shape(bm):
+    with pytest.raises(ValueError, match=r"u0 must have shape"):
+        cf.regularize(bm, np.zeros(len(bm) + 1), cf.Heat(), 0.1)
+
+
+def test_nan_data(bm):
+    u = np.zeros(len(bm))
+    u[3] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        cf.regularize(bm, u, cf.Heat(), 0.1)
+
+
+@pytest.mark.parametrize("time", [-1.0, np.inf])
+def test_bad_time(bm, time):
+    with pytest.raises(ValueError, match="time must be"):
+        cf.regularize(bm, np.zeros(len(bm)), cf.Heat(), time)
+
+
+def test_unstable_euler_step_is_refused(bm):
+    with pytest.raises(ValueError, match="stability limit"):
+        cf.regularize(bm, np.zeros(len(bm)), cf.Heat(), 0.1, scheme="euler", dt=0.05)
+
+
+def test_unknown_scheme(bm):
+    with pytest.raises(ValueError, match="scheme must be"):
+        cf.regularize(bm, np.zeros(len(bm)), cf.Heat(), 0.1, scheme="implicit")
+
+
+def test_band_too_thin_for_the_stencil():
+    with pytest.raises(StencilError, match="half_width"):
+        cf.BandedManifold.from_implicit(cf.ImplicitManifold.sphere(), 0.2, [-1] * 3, [1] * 3, half_width=2.0)
+    thin = cf.BandedManifold.from_implicit(cf.ImplicitManifold.sphere(), 0.2, [-1] * 3, [1] * 3, hops=1)
+    with pytest.raises(StencilError, match="too thin"):
+        cf.regularize(thin, np.zeros(len(thin)), cf.Beltrami(1.0), 0.1)
+
+
+def test_flow_must_be_a_flow(bm):
+    with pytest.raises(TypeError, match="flow must be a Flow"):
+        cf.regularize(bm, np.zeros(len(bm)), "heat", 0.1)
+
+
+def test_banded_manifold_validates_arrays(bm):
+    with pytest.raises(ValueError, match="closest must be"):
+        cf.BandedManifold(bm.band, bm.closest[:-1], bm.normals)
+    bad = bm.normals.copy()
+    bad[0, 0, 0] = np.nan
+    with pytest.raises(ValueError, match="normals contains NaN"):
+        cf.BandedManifold(bm.band, bm.closest, bad)
