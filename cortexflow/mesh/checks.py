@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["MeshError", "MeshReport", "validate_arrays", "inspect_mesh", "check_mesh", "repair_mesh",
+__all__ = ["MeshError", "MeshReport", "unique_rows", "validate_arrays", "inspect_mesh", "check_mesh", "repair_mesh",
            "check_units"]
 
 
@@ -121,10 +121,25 @@ def check_units(vertices, unit: str, name: str = "mesh", extent=(0.01, 1.0)) -> 
                         f"wrong{hint}")
 
 
+def unique_rows(a):
+    """``np.unique(a, axis=0, return_index=True, return_inverse=True, return_counts=True)``
+    by one lexicographic sort (several times faster than numpy's structured sort)."""
+    a = np.asarray(a)
+    order = np.lexsort(a.T[::-1])
+    srt = a[order]
+    new = np.ones(len(a), dtype=bool)
+    new[1:] = np.any(srt[1:] != srt[:-1], axis=1)
+    group = np.cumsum(new) - 1
+    inverse = np.empty(len(a), dtype=np.int64)
+    inverse[order] = group
+    starts = np.flatnonzero(new)
+    return srt[starts], order[starts], inverse, np.diff(np.r_[starts, len(a)])
+
+
 def _edges(faces):
     """Undirected edges (E, 2) with the number of faces on each, and the directed half-edges."""
     half = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    edges, counts = np.unique(np.sort(half, axis=1), axis=0, return_counts=True)
+    edges, _, _, counts = unique_rows(np.sort(half, axis=1))
     return edges, counts, half
 
 
@@ -134,17 +149,16 @@ def inspect_mesh(vertices, faces, self_intersections: bool = True, name: str = "
     from scipy.sparse.csgraph import connected_components
 
     v, f = validate_arrays(vertices, faces, name)
-    _, first = np.unique(v, axis=0, return_index=True)
-    dup_v = len(v) - len(first)
+    dup_v = len(v) - len(unique_rows(v)[0])
     unref = len(v) - len(np.unique(f))
     area2 = np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
     repeated = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 2] == f[:, 0])
     scale = max(float(np.linalg.norm(v.max(0) - v.min(0))), np.finfo(float).tiny)
     degenerate = int(np.sum(repeated | (area2 <= 1e-14 * scale**2)))
-    dup_f = len(f) - len(np.unique(np.sort(f, axis=1), axis=0))
+    dup_f = len(f) - len(unique_rows(np.sort(f, axis=1))[0])
     edges, counts, half = _edges(f)
     # consistent orientation: every interior manifold edge is traversed once in each direction
-    _, dir_counts = np.unique(half, axis=0, return_counts=True)
+    dir_counts = unique_rows(half)[3]
     consistent = bool(np.all(dir_counts == 1))
     n = len(v)
     adj = sp.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
@@ -201,17 +215,17 @@ def repair_mesh(vertices, faces, name: str = "mesh"):
 
     v, f = validate_arrays(vertices, faces, name)
     repairs = []
-    unique, inverse = np.unique(v, axis=0, return_inverse=True)
+    unique, _, inverse, _ = unique_rows(v)
     if len(unique) < len(v):
         repairs.append(f"welded {len(v) - len(unique)} duplicate vertices")
-        v, f = unique, inverse.reshape(-1)[f]
+        v, f = unique, inverse[f]
     area2 = np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
     scale = float(np.linalg.norm(v.max(0) - v.min(0)))
     bad = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 2] == f[:, 0]) | (area2 <= 1e-14 * scale**2)
     if bad.any():
         repairs.append(f"removed {int(bad.sum())} degenerate faces")
         f = f[~bad]
-    _, keep = np.unique(np.sort(f, axis=1), axis=0, return_index=True)
+    keep = unique_rows(np.sort(f, axis=1))[1]
     if len(keep) < len(f):
         repairs.append(f"removed {len(f) - len(keep)} duplicate faces")
         f = f[np.sort(keep)]
@@ -225,7 +239,7 @@ def repair_mesh(vertices, faces, name: str = "mesh"):
         v, f = v[used], remap[f]
     _, counts, half = _edges(f)
     if np.all(counts <= 2):
-        _, dir_counts = np.unique(half, axis=0, return_counts=True)
+        dir_counts = unique_rows(half)[3]
         oriented, comp = igl.bfs_orient(f)
         comp = np.asarray(comp, dtype=np.int64).reshape(-1)
         if not np.all(dir_counts == 1):

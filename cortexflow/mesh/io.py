@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .checks import MeshError, check_units
+from .checks import MeshError, check_units, unique_rows
 
 __all__ = ["Mesh", "read_mesh", "write_mesh", "read_vertex_values", "convert_length", "LENGTH_UNITS"]
 
@@ -182,8 +182,8 @@ def _read_pymeshlab(path):
 
 def _weld(vertices, faces):
     """Merge vertices with identical coordinates (STL stores every triangle's corners separately)."""
-    unique, inverse = np.unique(vertices, axis=0, return_inverse=True)
-    return unique, inverse.reshape(-1)[faces]
+    unique, _, inverse, _ = unique_rows(vertices)
+    return unique, inverse[faces]
 
 
 def write_mesh(path, vertices, faces) -> None:
