@@ -110,6 +110,8 @@ def test_apply_operator_streams_chunks_into_any_array(tmp_path, montage, scalp):
     data = np.random.default_rng(0).normal(size=(len(montage), 1001)) * 1e-6
     full = op.matrix @ data
     np.testing.assert_allclose(apply_operator(op, data, chunk=100), full, rtol=1e-12, atol=1e-20)
+    single = apply_operator(op, data, chunk=300, out=np.empty(full.shape, dtype=np.float32))
+    np.testing.assert_allclose(single, full, rtol=1e-5, atol=1e-12)
     with h5py.File(tmp_path / "maps.h5", "w") as fh:
         dset = fh.create_dataset("maps", shape=full.shape, dtype="f8")
         apply_operator(op, data, chunk=256, out=dset)

@@ -283,9 +283,13 @@ def apply_operator(operator, data, *, chunk=2048, out=None):
         out = np.empty((n_vert, n_times), dtype=dtype)
     elif tuple(out.shape) != (n_vert, n_times):
         raise ValueError(f"out must have shape {(n_vert, n_times)}, got {tuple(out.shape)}")
+    direct = isinstance(out, np.ndarray) and isinstance(matrix, np.ndarray)
     for start in range(0, n_times, chunk):
         stop = min(start + chunk, n_times)
-        out[:, start:stop] = matrix @ data[:, start:stop]
+        if direct:  # BLAS writes into the strided block: no temporary, no copy
+            np.matmul(matrix, data[:, start:stop], out=out[:, start:stop])
+        else:
+            out[:, start:stop] = matrix @ data[:, start:stop]
     return out
 
 
