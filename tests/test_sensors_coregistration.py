@@ -89,3 +89,11 @@ def test_far_sensors_and_poor_sphere_fit_warn_with_numbers(cortex, montage):
     bumpy = montage.positions * rng.uniform(0.75, 1.25, (len(montage), 1))
     with pytest.warns(CoregistrationWarning, match=r"poor sphere fit.*residual \d+\.\d mm is \d+\.\d%"):
         check_coregistration(Montage(montage.names, bumpy, "bumpy"), V, F, max_distance=1.0)
+
+
+def test_bad_surface_arrays_are_refused(cortex, montage):
+    V, F = cortex
+    with pytest.raises(ValueError, match="faces index vertices"):
+        check_coregistration(montage, V, F + len(V))
+    with pytest.raises(ValueError, match="vertices must have shape"):
+        check_coregistration(montage, V[:, :2], None)

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .interpolation import _check_mesh
 from .montage import Montage, length_factor
 from .splines import fit_sphere
 
@@ -145,9 +146,7 @@ def check_coregistration(montage, vertices, faces=None, *, surface_unit="mm", tr
 
     if not isinstance(montage, Montage):
         raise TypeError(f"montage must be a Montage, got {type(montage).__name__}")
-    V = np.asarray(vertices, dtype=np.float64)
-    if V.ndim != 2 or V.shape[1] != 3 or len(V) < 4:
-        raise ValueError(f"vertices must have shape (V >= 4, 3), got {V.shape}")
+    V, F = _check_mesh(vertices, faces)
     V = V * length_factor(surface_unit, "surface_unit")
     kind = "identity"
     pos = montage.positions
@@ -176,8 +175,7 @@ def check_coregistration(montage, vertices, faces=None, *, surface_unit="mm", tr
         notes.append(f"poor sphere fit to the sensors: RMS radial residual {residual * 1e3:.1f} mm is "
                      f"{100 * residual / radius:.1f}% of the radius {radius * 1e3:.1f} mm "
                      f"(threshold {100 * max_sphere_residual:.0f}%); spherical splines will be inaccurate")
-    if faces is not None:
-        F = np.ascontiguousarray(faces, dtype=np.int64)
+    if F is not None:
         dist = np.sqrt(igl.point_mesh_squared_distance(np.ascontiguousarray(pos), V, F)[0])
     else:
         dist = cKDTree(V).query(pos)[0]
