@@ -172,3 +172,16 @@ def test_scd_only_for_splines(montage, scalp):
     scd = interpolation_operator(montage, V, F, "spline", scd=True, surface_unit="m").matrix
     # the Laplacian of a constant vanishes
     np.testing.assert_allclose(scd.sum(axis=1), 0.0, atol=1e-8 * np.abs(scd).max())
+
+
+def test_radial_projection_names_the_sensors_whose_rays_miss(montage):
+    center, radius, _ = fit_sphere(montage.positions)
+    V, F = icosphere(2, 0.5 * radius, center)
+    cap = V[:, 2] > center[2]  # keep the upper half: rays through low sensors miss it
+    keep = np.flatnonzero(cap)
+    remap = -np.ones(len(V), dtype=np.int64)
+    remap[keep] = np.arange(len(keep))
+    F_cap = remap[F[np.all(cap[F], axis=1)]]
+    low = [n for n, p in zip(montage.names, montage.positions) if p[2] < center[2] - 0.01]
+    with pytest.raises(ValueError, match=rf"rays from the centre .* through .*'{low[0]}'.* miss the surface"):
+        interpolation_operator(montage, V[keep], F_cap, "surface-harmonic", surface_unit="m", projection="radial")

@@ -72,7 +72,7 @@ def _barycentric_rows(points, faces_hit, V, F):
     return sp.csr_matrix((bary.ravel(), (rows, tri.ravel())), shape=(len(points), len(V)))
 
 
-def project_to_surface(points, vertices, faces, mode="nearest", origin=None):
+def project_to_surface(points, vertices, faces, mode="nearest", origin=None, names=None):
     """Project points onto a triangle mesh.
 
     Parameters
@@ -86,6 +86,8 @@ def project_to_surface(points, vertices, faces, mode="nearest", origin=None):
         the mesh by the ray from ``origin`` through the point.
     origin : array_like, shape (3,), optional
         Ray origin for ``'radial'`` (default: centre of the sphere fitted to ``points``).
+    names : sequence of str, optional
+        Names of the points, for error messages.
 
     Returns
     -------
@@ -104,12 +106,17 @@ def project_to_surface(points, vertices, faces, mode="nearest", origin=None):
     elif mode == "radial":
         o = fit_sphere(P)[0] if origin is None else np.asarray(origin, dtype=np.float64)
         hit, projected = np.empty(len(P), dtype=np.int64), np.empty_like(P)
+        missed = []
         for i, p in enumerate(P):
             hits = igl.ray_mesh_intersect(o, p - o, V, F)
             if not hits:
-                raise ValueError(f"radial projection: the ray from the origin through point {i} misses the surface")
+                missed.append(names[i] if names is not None else i)
+                continue
             f, t, _, _ = max(hits, key=lambda h: h[1])
             hit[i], projected[i] = f, o + t * (p - o)
+        if missed:
+            raise ValueError(f"radial projection: the rays from the centre {np.round(o, 4).tolist()} through "
+                             f"{missed} miss the surface; use projection='nearest' or exclude them")
     else:
         raise ValueError(f"mode must be 'nearest' or 'radial', got {mode!r}")
     return _barycentric_rows(projected, hit, V, F), projected
@@ -216,7 +223,7 @@ def interpolation_operator(montage, vertices, faces=None, method="spline", *, su
             raise ValueError(f"method {method!r} needs the surface's faces")
         params.update(projection=projection)
         origin = None if isinstance(sphere, str) else np.asarray(sphere, dtype=np.float64)[:3]
-        B, _ = project_to_surface(S, V, F, projection, origin)
+        B, _ = project_to_surface(S, V, F, projection, origin, montage.names)
         matrix = _surface_operator(B, V, F, 1 if method == "surface-harmonic" else 2)[0]
     else:
         center = fit_sphere(S)[0] if isinstance(sphere, str) else np.asarray(sphere, dtype=np.float64)[:3]
@@ -331,7 +338,8 @@ def leave_one_out(montage, values, method="spline", *, vertices=None, faces=None
         V = V * length_factor(surface_unit, "surface_unit")
         sphere = params.get("sphere", "auto")
         origin = None if isinstance(sphere, str) else np.asarray(sphere, dtype=np.float64)[:3]
-        B, _ = project_to_surface(montage.positions, V, F, params.get("projection", "nearest"), origin)
+        B, _ = project_to_surface(montage.positions, V, F, params.get("projection", "nearest"), origin,
+                                  montage.names)
         W = _surface_operator(B, V, F, 1 if method == "surface-harmonic" else 2)[1]
         lam = W @ values
         diag = np.diag(W).reshape((-1,) + (1,) * (values.ndim - 1))
