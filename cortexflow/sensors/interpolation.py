@@ -203,6 +203,18 @@ def interpolation_operator(montage, vertices, faces=None, method="spline", *, su
     -------
     operator : SensorOperator
         ``matrix`` is dense (V, C) except for 'nearest' and 'idw' (scipy.sparse CSR).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from cortexflow.sensors import read_montage, interpolation_operator, apply_operator
+    >>> montage = read_montage("biosemi64")
+    >>> vertices = 60.0 * np.random.default_rng(0).normal(size=(100, 3))  # mm
+    >>> op = interpolation_operator(montage, vertices, method="spline")
+    >>> op.shape
+    (100, 64)
+    >>> bool(np.allclose(apply_operator(op, np.ones((64, 5))), 1.0))  # constants are kept
+    True
     """
     if not isinstance(montage, Montage):
         raise TypeError(f"montage must be a Montage, got {type(montage).__name__}")
