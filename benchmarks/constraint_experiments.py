@@ -188,7 +188,7 @@ def half_sphere_figure(exp: HalfSphereField, fields: dict, path: Path, n_arrows:
         ax.set_axis_off()
         ax.set_title(title, fontsize=9)
     fig.colorbar(q, ax=axes, shrink=0.8, label="angular error (deg)")
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
 
 
