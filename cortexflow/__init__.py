@@ -9,14 +9,17 @@ The core entry points:
 - :class:`Grid`, :class:`Band`: regular grids and narrow bands in R^n;
 - :class:`ImplicitManifold`: M = {psi_1 = ... = psi_k = 0} from callables or samples;
 - :class:`BandedManifold`: M on a band (closest points, normals), what flows run on;
+- :class:`GraphDomain`: a surface z = phi(x, y) computed on its parameter grid;
 - :class:`Heat`, :class:`Beltrami`, :class:`PHarmonic`, :func:`TotalVariation`: the flows;
 - :func:`regularize`: run a flow for a physical time.
 """
 __version__ = "0.1.0"
 
 from .flows import Beltrami, FlowResult, Heat, Isotropic, PHarmonic, TotalVariation, flow_from_name, regularize
+from .graph import GraphDomain
 from .grid import Band, Grid, StencilError
 from .manifold import BandedManifold, ImplicitManifold
 
-__all__ = ["Band", "BandedManifold", "Beltrami", "FlowResult", "Grid", "Heat", "ImplicitManifold", "Isotropic",
+__all__ = ["Band", "BandedManifold", "Beltrami", "FlowResult", "GraphDomain", "Grid", "Heat", "ImplicitManifold",
+           "Isotropic",
            "PHarmonic", "StencilError", "TotalVariation", "flow_from_name", "regularize", "__version__"]

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..kernels import stencils
+from ..graph import GraphDomain
 from ..manifold import TAG_MIN_DOT, BandedManifold
 from .models import Flow
 
@@ -58,6 +59,9 @@ class ClosestPointOperator:
     """
 
     def __init__(self, bm: BandedManifold, flow: Flow, m: int, constraint=None):
+        if flow.hops == 1 and getattr(bm, "parametric", False):
+            raise ValueError(f"{flow!r} is the closest-point Laplacian of implicit domains; on a graph domain "
+                             "use Isotropic() (or PHarmonic(2)) for isotropic diffusion")
         bm.active(flow.hops)  # stencil closure check, with a clear error
         self.bm, self.flow, self.constraint = bm, flow, constraint
         self.work = Workspace(bm, m)
@@ -176,7 +180,7 @@ def regularize(bm: BandedManifold, u0, flow: Flow, time: float, *, scheme: str =
 
     Parameters
     ----------
-    bm : BandedManifold
+    bm : BandedManifold or GraphDomain
     u0 : (N,) or (N, m) array
         Initial band data (e.g. ``bm.extend_function(f)`` or values from a mesh).
     flow : Flow
@@ -209,8 +213,8 @@ def regularize(bm: BandedManifold, u0, flow: Flow, time: float, *, scheme: str =
     -------
     FlowResult
     """
-    if not isinstance(bm, BandedManifold):
-        raise TypeError(f"regularize: bm must be a BandedManifold, got {type(bm).__name__}")
+    if not isinstance(bm, (BandedManifold, GraphDomain)):
+        raise TypeError(f"regularize: bm must be a BandedManifold or GraphDomain, got {type(bm).__name__}")
     if not isinstance(flow, Flow):
         raise TypeError(f"regularize: flow must be a Flow (Heat(), Beltrami(beta), ...), got {type(flow).__name__}")
     u = np.array(u0, dtype=float)

@@ -4,6 +4,10 @@ All functions take plain arrays: values ``w`` (N, m), the neighbour table
 ``nbr`` (N, 2n) of :class:`cortexflow.grid.Band`, level-set gradients ``G``
 (N, n, k), masks, and write into preallocated outputs.
 
+Gradients and fluxes are vectors of the ambient dimension ``G.shape[1]``; the
+stencil runs over ``inv_h.size`` axes, which is smaller for graph domains (the
+parameter grid of z = phi(x, y)), where the last ambient gradient row is zero.
+
 Face fluxes live on the faces between a node and its ``+e_d`` neighbour: the
 normal derivative is the compact difference across the face and the other
 components average the central differences of the two nodes, so the divergence
@@ -101,7 +105,8 @@ def face_fluxes(w, grad, nbr, G, inv_h, full, kind, beta, p, eps, tags, min_dot,
     [(I + beta^2 A)^-1]_jj / sqrt(gamma)), which scales the stabilising penalty.
     """
     n_pts, m = w.shape
-    n = inv_h.size
+    n_axes = inv_h.size  # stencil axes; the ambient dimension n may be larger (graph domains)
+    n = G.shape[1]
     k = G.shape[2]
     n_chunks, size = chunk_bounds(n_pts)
     for c in nb.prange(n_chunks):
@@ -144,7 +149,7 @@ def face_fluxes(w, grad, nbr, G, inv_h, full, kind, beta, p, eps, tags, min_dot,
                 sqrt_g[i] = 1.0
                 for j in range(m):
                     coef[i, j] = 1.0
-            for d in range(n):
+            for d in range(n_axes):
                 jn = nbr[i, 2 * d + 1]
                 if jn < 0 or not full[i] or not full[jn] or not _tags_agree(tags, i, jn, min_dot):
                     for j in range(m):
@@ -174,7 +179,8 @@ def face_fluxes(w, grad, nbr, G, inv_h, full, kind, beta, p, eps, tags, min_dot,
 @nb.njit(parallel=True, cache=True)
 def divergence(flux, sqrt_g, nbr, inv_h, active, out):
     """out[i] = sqrt_g[i]^-1 sum_d (flux[i, d] - flux[i - e_d, d]) / h_d on active nodes."""
-    n_pts, n, m = flux.shape
+    n_pts, _, m = flux.shape
+    n = inv_h.size
     n_chunks, size = chunk_bounds(n_pts)
     for c in nb.prange(n_chunks):
         for i in range(c * size, min(n_pts, (c + 1) * size)):
@@ -220,31 +226,6 @@ def energy_density(grad, G, full, kind, beta, p, eps, out):
                     norm2 += J[a, j] * J[a, j]
                 e += ((norm2 + eps * eps) ** (0.5 * p) - eps ** p) / p
             out[i] = e
-
-
-@nb.njit(parallel=True, cache=True)
-def max_coefficient(grad, G, full, p, eps):
-    """Largest p-harmonic diffusion coefficient (|Du|^2 + eps^2)^((p-2)/2) over nodes."""
-    n_pts, n, m = grad.shape
-    k = G.shape[2]
-    n_chunks, size = chunk_bounds(n_pts)
-    best = np.zeros(n_chunks)
-    for c in nb.prange(n_chunks):
-        Q = np.empty((n, k))
-        J = np.empty((n, m))
-        for i in range(c * size, min(n_pts, (c + 1) * size)):
-            if not full[i]:
-                continue
-            orthonormalize(G[i], Q)
-            project(Q, grad[i], J)
-            for j in range(m):
-                norm2 = eps * eps
-                for a in range(n):
-                    norm2 += J[a, j] * J[a, j]
-                coef = norm2 ** (0.5 * p - 1.0)
-                if coef > best[c]:
-                    best[c] = coef
-    return best.max()
 
 
 @nb.njit(parallel=True, cache=True)
