@@ -104,14 +104,11 @@ class Constraint:
     Subclasses implement :meth:`values` and :meth:`jacobian` (and set
     ``n_constraints`` l and ``name``); projection and reprojection are shared.
 
-    Parameters of the evaluation methods
-    ------------------------------------
-    x : (N, n) array
-        Points on M (closest points of the band nodes, or mesh vertices).
-    normals : (N, n, k) array
-        Domain normals there (level-set gradients; any non-zero length).
-    u : (N, m) array
-        Values.
+    Notes
+    -----
+    The evaluation methods take x (N, n), points on M (closest points of the
+    band nodes, or mesh vertices); normals (N, n, k), the domain normals there
+    (level-set gradients, any non-zero length); and the values u (N, m).
     """
 
     name = "constraint"
@@ -175,23 +172,22 @@ class Constraint:
         Raises
         ------
         ConstraintError
-            If the iteration does not reach ``tol`` (nor the rounding level of u).
+            If the iteration does not reach ``tol`` (or the rounding level of large values).
         """
         self._validate(x, normals, u)
         h, res = self._residual(x, normals, u)
+        # below tol, or at the rounding level of large values
+        floor = max(tol, 64 * np.finfo(float).eps * max(1.0, float(np.max(np.abs(u), initial=0.0))))
         for _ in range(max_iter):
-            if res <= tol:
+            if res <= floor:
                 return res
             Q, L = self._basis(x, normals, u)
             y = np.empty_like(h)  # forward substitution, L y = h
             for i in range(h.shape[1]):
                 y[:, i] = (h[:, i] - np.einsum("pj,pj->p", L[:, i, :i], y[:, :i])) / L[:, i, i]
             u -= np.einsum("plm,pl->pm", Q, y)
-            h, new = self._residual(x, normals, u)
-            if new >= res and new <= 64 * np.finfo(float).eps * max(1.0, float(np.max(np.abs(u)))):
-                return new  # stalled at rounding level
-            res = new
-        if res > tol:
+            h, res = self._residual(x, normals, u)
+        if res > floor:
             raise ConstraintError(f"{self.name}: Newton reprojection did not converge in {max_iter} iterations "
                                   f"(max residual {res:.3g}, tolerance {tol:.1g}); the values are too far from "
                                   f"the target, or the constraint's Jacobian does not match its values")
@@ -266,8 +262,7 @@ class Constraint:
 
 def _orthonormal_normals(normals):
     """Orthonormal columns spanning the normal space, from (N, n, k) level-set gradients."""
-    N, n, k = normals.shape
-    Q, _ = orthonormal_rows(np.swapaxes(normals, 1, 2), ["domain normals"] * k)
+    Q, _ = orthonormal_rows(np.swapaxes(normals, 1, 2), ["domain normals"] * normals.shape[2])
     return Q  # (N, k, n): rows
 
 
