@@ -14,7 +14,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from .grid import Band, Grid, StencilError
-from .kernels.interpolation import cubic_interpolate, cubic_interpolate_tagged
+from .kernels.interpolation import cubic_interpolate, cubic_interpolate_3d, cubic_interpolate_tagged
 
 __all__ = ["ImplicitManifold", "BandedManifold", "InterpolationPlan", "required_half_width"]
 
@@ -320,7 +320,8 @@ class InterpolationPlan:
         if out is None:
             out = np.empty((len(self.line_start), values.shape[1]))
         if node_tags is None:
-            cubic_interpolate(values, self.line_start, self.frac, out)
+            kernel = cubic_interpolate_3d if self.frac.shape[1] == 3 else cubic_interpolate
+            kernel(values, self.line_start, self.frac, out)
         else:
             cubic_interpolate_tagged(values, self.line_start, self.frac, node_tags, target_tags, TAG_MIN_DOT, out)
         return out[:, 0] if squeeze else out

@@ -141,3 +141,29 @@ def test_three_channel_beltrami_keeps_common_edges_aligned(sphere_band):
     assert c_coupled[1] > 0.75, c_coupled  # the weak edge survives, aligned with the strong one
     assert c_coupled[1] > c_separate[1] + 0.3, (c_coupled, c_separate)
     assert np.ptp(c_coupled) < 0.2, c_coupled  # all channels keep a similar share of their jump
+
+
+@pytest.mark.parametrize("kind_flow", [cf.Beltrami(2.0), cf.PHarmonic(1.3, 0.05), cf.Isotropic()],
+                         ids=["beltrami", "p=1.3", "isotropic"])
+@pytest.mark.parametrize("m", [1, 3])
+def test_codimension_one_fast_path_equals_the_general_kernel(sphere_band, kind_flow, m):
+    from cortexflow.kernels import stencils
+    from cortexflow.flows.stepping import Workspace
+
+    bm = sphere_band
+    rng = np.random.default_rng(7)
+    w = bm.extend(rng.standard_normal((len(bm), m)))
+    full = bm.active(1)
+    results = []
+    for kernel in (stencils.face_fluxes, stencils.face_fluxes_codim1):
+        work = Workspace(bm, m)
+        stencils.central_gradient(w, bm.band.neighbors, 0.5 / bm.band.grid.spacing, full, work.tags, 0.5, work.grad)
+        kind = stencils.BELTRAMI if isinstance(kind_flow, cf.Beltrami) else stencils.PHARMONIC
+        beta = getattr(kind_flow, "beta", 0.0)
+        p = getattr(kind_flow, "p", 2.0)
+        eps = getattr(kind_flow, "epsilon", 0.0)
+        kernel(w, work.grad, bm.band.neighbors, bm.normals, 1.0 / bm.band.grid.spacing, full, kind, beta, p, eps,
+               work.tags, 0.5, work.flux, work.sqrt_g, work.coef)
+        results.append((work.flux.copy(), work.sqrt_g.copy(), work.coef.copy()))
+    for general, fast in zip(*results):
+        assert np.max(np.abs(general - fast)) <= 1e-12 * max(1.0, np.max(np.abs(general)))

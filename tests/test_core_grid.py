@@ -95,3 +95,16 @@ def test_band_contains_exactly_the_nodes_within_the_half_width():
     dist = sphere.distance(grid.coordinates(all_idx))
     expected = np.sort(grid.flat_index(all_idx[dist <= required_half_width(3, 1) * h]))
     assert np.array_equal(bm.band.flat, expected)
+
+
+@pytest.mark.parametrize("m", [1, 3])
+def test_unrolled_3d_interpolation_equals_the_generic_kernel(m):
+    from cortexflow.kernels.interpolation import cubic_interpolate, cubic_interpolate_3d
+
+    bm = cf.BandedManifold.from_implicit(cf.ImplicitManifold.sphere(), 0.1, [-1] * 3, [1] * 3, hops=1)
+    values = np.random.default_rng(m).standard_normal((len(bm), m))
+    plan = bm._plan
+    a, b = np.empty_like(values), np.empty_like(values)
+    cubic_interpolate(values, plan.line_start, plan.frac, a)
+    cubic_interpolate_3d(values, plan.line_start, plan.frac, b)
+    assert np.max(np.abs(a - b)) < 1e-13

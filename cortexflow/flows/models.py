@@ -40,6 +40,17 @@ class Flow:
         return f"{type(self).__name__}({params})"
 
 
+def _face_fluxes(bm, w, work, full, kind, beta, p, eps, out):
+    """Face fluxes through the general kernel, or its codimension-1 closed-form fast path."""
+    spacing = bm.band.grid.spacing
+    kernel = stencils.face_fluxes
+    if bm.codim == 1 and kind != stencils.BELTRAMI_GRAM_SCHMIDT:
+        kernel = stencils.face_fluxes_codim1
+    kernel(w, work.grad, bm.band.neighbors, bm.normals, 1.0 / spacing, full, kind, beta, p, eps,
+           work.tags, work.min_dot, work.flux, work.sqrt_g, work.coef)
+    stencils.divergence(work.flux, work.sqrt_g, bm.band.neighbors, 1.0 / spacing, bm.active(2), out)
+
+
 def _central(bm, w, work):
     spacing = bm.band.grid.spacing
     full = bm.active(1)
@@ -101,11 +112,7 @@ class PHarmonic(Flow):
 
     def velocity(self, bm, w, work, out):
         full = _central(bm, w, work)
-        spacing = bm.band.grid.spacing
-        stencils.face_fluxes(w, work.grad, bm.band.neighbors, bm.normals, 1.0 / spacing, full,
-                             stencils.PHARMONIC, 0.0, float(self.p), float(self.epsilon),
-                             work.tags, work.min_dot, work.flux, work.sqrt_g, work.coef)
-        stencils.divergence(work.flux, work.sqrt_g, bm.band.neighbors, 1.0 / spacing, bm.active(2), out)
+        _face_fluxes(bm, w, work, full, stencils.PHARMONIC, 0.0, float(self.p), float(self.epsilon), out)
 
     def energy_density(self, bm, w, work):
         full = _central(bm, w, work)
@@ -162,11 +169,7 @@ class Beltrami(Flow):
 
     def velocity(self, bm, w, work, out):
         full = _central(bm, w, work)
-        spacing = bm.band.grid.spacing
-        stencils.face_fluxes(w, work.grad, bm.band.neighbors, bm.normals, 1.0 / spacing, full,
-                             self._kind, float(self.beta), 2.0, 0.0, work.tags, work.min_dot,
-                             work.flux, work.sqrt_g, work.coef)
-        stencils.divergence(work.flux, work.sqrt_g, bm.band.neighbors, 1.0 / spacing, bm.active(2), out)
+        _face_fluxes(bm, w, work, full, self._kind, float(self.beta), 2.0, 0.0, out)
 
     def energy_density(self, bm, w, work):
         full = _central(bm, w, work)

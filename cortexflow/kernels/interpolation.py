@@ -21,6 +21,20 @@ def _cubic_weights(s, out, row):
     out[row, 3] = (s + 1.0) * s * (s - 1.0) / 6.0
 
 
+@nb.njit(inline="always", cache=True)
+def _line_weights(frac, q, n, w, wl):
+    """Per-axis cubic weights w (n, 4) and the product weight of every grid line wl (4^(n-1),)."""
+    for d in range(n):
+        _cubic_weights(frac[q, d], w, d)
+    for line in range(wl.size):
+        prod = 1.0
+        rest = line
+        for d in range(n - 2, -1, -1):
+            prod *= w[d, rest & 3]
+            rest >>= 2
+        wl[line] = prod
+
+
 @nb.njit(parallel=True, cache=True, fastmath=True)
 def cubic_interpolate(values, line_start, frac, out):
     """``out[q] = sum_nodes w(frac[q]) * values[node]`` for every target q.
@@ -35,21 +49,41 @@ def cubic_interpolate(values, line_start, frac, out):
     n_chunks, size = chunk_bounds(n_targets)
     for c in nb.prange(n_chunks):
         w = np.empty((n, 4))
+        wl = np.empty(n_lines)
         for q in range(c * size, min(n_targets, (c + 1) * size)):
-            for d in range(n):
-                _cubic_weights(frac[q, d], w, d)
+            _line_weights(frac, q, n, w, wl)
             w0, w1, w2, w3 = w[n - 1, 0], w[n - 1, 1], w[n - 1, 2], w[n - 1, 3]
             for j in range(m):
                 acc = 0.0
                 for line in range(n_lines):
-                    wl = 1.0
-                    rest = line
-                    for d in range(n - 2, -1, -1):
-                        wl *= w[d, rest & 3]
-                        rest >>= 2
                     s = line_start[q, line]
-                    acc += wl * (w0 * values[s, j] + w1 * values[s + 1, j]
-                                 + w2 * values[s + 2, j] + w3 * values[s + 3, j])
+                    acc += wl[line] * (w0 * values[s, j] + w1 * values[s + 1, j]
+                                       + w2 * values[s + 2, j] + w3 * values[s + 3, j])
+                out[q, j] = acc
+
+
+@nb.njit(parallel=True, cache=True, fastmath=True)
+def cubic_interpolate_3d(values, line_start, frac, out):
+    """:func:`cubic_interpolate` unrolled for n = 3 (the cortex case): same result, about twice as fast."""
+    n_targets = line_start.shape[0]
+    m = values.shape[1]
+    n_chunks, size = chunk_bounds(n_targets)
+    for c in nb.prange(n_chunks):
+        w = np.empty((3, 4))
+        wab = np.empty(16)
+        for q in range(c * size, min(n_targets, (c + 1) * size)):
+            for d in range(3):
+                _cubic_weights(frac[q, d], w, d)
+            for a in range(4):
+                for b in range(4):
+                    wab[4 * a + b] = w[0, a] * w[1, b]
+            c0, c1, c2, c3 = w[2, 0], w[2, 1], w[2, 2], w[2, 3]
+            for j in range(m):
+                acc = 0.0
+                for line in range(16):
+                    s = line_start[q, line]
+                    acc += wab[line] * (c0 * values[s, j] + c1 * values[s + 1, j]
+                                        + c2 * values[s + 2, j] + c3 * values[s + 3, j])
                 out[q, j] = acc
 
 
@@ -71,6 +105,7 @@ def cubic_interpolate_tagged(values, line_start, frac, node_tags, target_tags, m
     n_chunks, size = chunk_bounds(n_targets)
     for c in nb.prange(n_chunks):
         w = np.empty((n, 4))
+        wl = np.empty(n_lines)
         acc = np.empty(m)
         digits = np.empty(n, dtype=np.int64)
         for q in range(c * size, min(n_targets, (c + 1) * size)):
@@ -86,17 +121,11 @@ def cubic_interpolate_tagged(values, line_start, frac, node_tags, target_tags, m
             for j in range(m):
                 acc[j] = 0.0
             if all_valid:
-                for d in range(n):
-                    _cubic_weights(frac[q, d], w, d)
+                _line_weights(frac, q, n, w, wl)
                 for line in range(n_lines):
-                    wl = 1.0
-                    rest = line
-                    for d in range(n - 2, -1, -1):
-                        wl *= w[d, rest % 4]
-                        rest //= 4
                     s = line_start[q, line]
                     for k in range(4):
-                        wk = wl * w[n - 1, k]
+                        wk = wl[line] * w[n - 1, k]
                         for j in range(m):
                             acc[j] += wk * values[s + k, j]
                 for j in range(m):

@@ -176,6 +176,109 @@ def face_fluxes(w, grad, nbr, G, inv_h, full, kind, beta, p, eps, tags, min_dot,
                     flux[i, d, j] = y[j]
 
 
+@nb.njit(parallel=True, cache=True, fastmath=True)
+def face_fluxes_codim1(w, grad, nbr, G, inv_h, full, kind, beta, p, eps, tags, min_dot,
+                       flux, sqrt_g, coef):
+    """:func:`face_fluxes` for one level set (k = 1), closed forms only: the same result
+    with P = I - g g^T / |g|^2 written out and one square root per face."""
+    n_pts, m = w.shape
+    n_axes = inv_h.size
+    n = G.shape[1]
+    b2 = beta * beta
+    n_chunks, size = chunk_bounds(n_pts)
+    for c in nb.prange(n_chunks):
+        g = np.empty(n)
+        X = np.empty((n, m))
+        L = np.empty((m, m))
+        y = np.empty(m)
+        J = np.empty((n, m))
+        for i in range(c * size, min(n_pts, (c + 1) * size)):
+            if full[i]:
+                g0 = 0.0
+                for a in range(n):
+                    g0 += G[i, a, 0] * G[i, a, 0]
+                inv_g0 = 1.0 / g0
+                for j in range(m):
+                    dot = 0.0
+                    for a in range(n):
+                        dot += G[i, a, 0] * grad[i, a, j]
+                    for a in range(n):
+                        J[a, j] = grad[i, a, j] - dot * inv_g0 * G[i, a, 0]
+                if kind == PHARMONIC:
+                    sqrt_g[i] = np.sqrt(g0)
+                    for j in range(m):
+                        norm2 = eps * eps
+                        for a in range(n):
+                            norm2 += J[a, j] * J[a, j]
+                        coef[i, j] = 1.0 if p == 2.0 else norm2 ** (0.5 * p - 1.0)
+                elif m == 1:
+                    gamma = 1.0
+                    for a in range(n):
+                        gamma += b2 * J[a, 0] * J[a, 0]
+                    sqrt_g[i] = np.sqrt(g0 * gamma)
+                    coef[i, 0] = 1.0 / (gamma * np.sqrt(gamma))
+                else:
+                    gamma = beltrami_cholesky(J, beta, L)
+                    sqrt_g[i] = np.sqrt(g0 * gamma)
+                    for j in range(m):
+                        for r in range(m):
+                            y[r] = 1.0 if r == j else 0.0
+                        for r in range(m):
+                            acc = y[r]
+                            for t in range(r):
+                                acc -= L[r, t] * y[t]
+                            y[r] = acc / L[r, r]
+                        diag = 0.0
+                        for r in range(m):
+                            diag += y[r] * y[r]
+                        coef[i, j] = diag / np.sqrt(gamma)
+            else:
+                sqrt_g[i] = 1.0
+                for j in range(m):
+                    coef[i, j] = 1.0
+            for d in range(n_axes):
+                jn = nbr[i, 2 * d + 1]
+                if jn < 0 or not full[i] or not full[jn] or not _tags_agree(tags, i, jn, min_dot):
+                    for j in range(m):
+                        flux[i, d, j] = 0.0
+                    continue
+                g0f = 0.0
+                for a in range(n):
+                    g[a] = 0.5 * (G[i, a, 0] + G[jn, a, 0])
+                    g0f += g[a] * g[a]
+                inv_g0f = 1.0 / g0f
+                for j in range(m):
+                    dot = 0.0
+                    for a in range(n):
+                        if a == d:
+                            X[a, j] = (w[jn, j] - w[i, j]) * inv_h[d]
+                        else:
+                            X[a, j] = 0.5 * (grad[i, a, j] + grad[jn, a, j])
+                        dot += g[a] * X[a, j]
+                    dot *= inv_g0f
+                    for a in range(n):
+                        X[a, j] -= dot * g[a]
+                if kind == PHARMONIC:
+                    root = np.sqrt(g0f)
+                    for j in range(m):
+                        if p == 2.0:
+                            flux[i, d, j] = root * X[d, j]
+                        else:
+                            norm2 = eps * eps
+                            for a in range(n):
+                                norm2 += X[a, j] * X[a, j]
+                            flux[i, d, j] = root * X[d, j] * norm2 ** (0.5 * p - 1.0)
+                elif m == 1:
+                    gamma = 1.0
+                    for a in range(n):
+                        gamma += b2 * X[a, 0] * X[a, 0]
+                    flux[i, d, 0] = X[d, 0] * np.sqrt(g0f / gamma)
+                else:
+                    beltrami_flux_closed(X, beta, np.sqrt(g0f), d, L, y, y)
+                    for j in range(m):
+                        flux[i, d, j] = y[j]
+
+
 @nb.njit(parallel=True, cache=True)
 def divergence(flux, sqrt_g, nbr, inv_h, active, out):
     """out[i] = sqrt_g[i]^-1 sum_d (flux[i, d] - flux[i - e_d, d]) / h_d on active nodes."""
