@@ -1,5 +1,6 @@
 """A run killed with SIGKILL mid-way resumes, keeping every finished frame."""
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -50,12 +51,25 @@ def run(output, delay=0.0, calls=None):
                       times=np.arange(N_FRAMES) / 10.0, quiet=True)
 
 
-def _done(path):
+def _snapshot(path, name="out"):
+    """(done mask, data) of a partial file, read from a fresh copy: HDF5 shares one cached state between
+    all opens of the same file in a process, which would go stale while another process writes it."""
     try:
-        with h5py.File(path, "r", locking=False) as f:
-            return f["maps/out/done"][...].astype(bool)
-    except (OSError, KeyError):
-        return None
+        copy = path.with_name(f"snapshot-{time.monotonic_ns()}.h5")
+        shutil.copyfile(path, copy)
+    except FileNotFoundError:
+        return None, None
+    try:
+        with h5py.File(copy, "r", locking=False) as f:
+            return f[f"maps/{name}/done"][...].astype(bool), f[f"maps/{name}/data"][...]
+    except (OSError, KeyError):  # caught mid-setup: not ready yet
+        return None, None
+    finally:
+        copy.unlink()
+
+
+def _done(path, name="out"):
+    return _snapshot(path, name)[0]
 
 
 def test_sigkill_then_resume(tmp_path):
@@ -103,3 +117,38 @@ def test_error_mid_run_leaves_nothing(tmp_path):
         write_maps(out, key="k", config={}, mesh=mesh, n_frames=N_FRAMES, frame=lambda i: data[i], func=Failing(),
                    maps={}, result=("out", "", "step", {}), quiet=True)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_cortexflow_run_killed_and_resumed(tmp_path):
+    """The real command on a real (small) pipeline: SIGKILL mid-run, then `cortexflow run` again."""
+    from cortexflow import cli
+    from cortexflow.mesh import write_mesh
+    from data_synth.surfaces import icosphere, real_spherical_harmonic
+
+    v, f = icosphere(3, radius=50.0)
+    write_mesh(tmp_path / "sphere.obj", v, f)
+    y = real_spherical_harmonic(2, 1, v / 50.0)
+    np.save(tmp_path / "values.npy", np.stack([(1 + 0.1 * k) * y for k in range(30)]))
+    toml = tmp_path / "p.toml"
+    toml.write_text('[run]\noutput = "out.h5"\nreport = false\n[mesh]\npath = "sphere.obj"\n[levelset]\n'
+                    'spacing = 5.0\n[values]\npath = "values.npy"\n[regularize]\nflow = "heat"\ntime = 40.0\n')
+    out = tmp_path / "out.h5"
+    proc = subprocess.Popen([sys.executable, "-m", "cortexflow.cli", "run", str(toml), "--quiet"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        done = _done(partial_path(out), "regularized")
+        if done is not None and done.sum() >= 2:
+            break
+        time.sleep(0.02)
+    assert proc.poll() is None, proc.stderr.read()
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done, data = _snapshot(partial_path(out), "regularized")
+    assert 2 <= done.sum() < len(done)
+    kept = data[done]
+    assert cli.main(["run", str(toml), "--quiet"]) == 0
+    res = read(out)
+    assert res.complete and res.maps["regularized"].done.all()
+    np.testing.assert_array_equal(res.maps["regularized"].data[np.flatnonzero(done)], kept)  # kept, bit for bit
+    assert np.all(np.isfinite(res.maps["regularized"].data))
