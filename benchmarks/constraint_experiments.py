@@ -166,7 +166,7 @@ class HalfSphereField:
         return best["u"], best["time"], best["error"]
 
 
-def half_sphere_figure(exp: HalfSphereField, fields: dict, path: Path, n_arrows: int = 700):
+def half_sphere_figure(exp: HalfSphereField, fields: dict, path: Path, n_arrows: int = 400):
     """Quiver plots of the half sphere seen from above (orthographic projection on the xy plane)."""
     import matplotlib
     matplotlib.use("Agg")
@@ -181,8 +181,8 @@ def half_sphere_figure(exp: HalfSphereField, fields: dict, path: Path, n_arrows:
         v = exp.bm.sample(u, p)
         err = angle_deg(v, clean)
         v = v / np.linalg.norm(v, axis=1, keepdims=True)
-        q = ax.quiver(p[:, 0], p[:, 1], v[:, 0], v[:, 1], err, cmap="magma_r", clim=(0, 45), scale=28,
-                      width=0.006)
+        q = ax.quiver(p[:, 0], p[:, 1], v[:, 0], v[:, 1], err, cmap="plasma", clim=(0, 45), scale=20,
+                      width=0.007)
         ax.plot([0, 0], [-R, R], color="0.6", lw=0.8, ls="--")
         ax.set_aspect("equal")
         ax.set_axis_off()
