@@ -194,17 +194,12 @@ def _barycentric(points, vertices, faces, face):
     return np.stack([1 - w1 - w2, w1, w2], axis=1)
 
 
-def _solve3(c0, c1, c2, r):
-    """Solve [c0 c1 c2] x = r for stacks of 3x3 systems (Cramer); det for singularity checks."""
-    x12 = np.cross(c1, c2)
-    det = np.einsum("ij,ij->i", c0, x12)
-    safe = np.where(np.abs(det) > 1e-300, det, 1.0)
-    sol = np.stack([np.einsum("ij,ij->i", r, x12), np.einsum("ij,ij->i", c0, np.cross(r, c2)),
-                    np.einsum("ij,ij->i", c0, np.cross(c1, r))], axis=1) / safe[:, None]
-    return sol, det
+def _cross(a, b):
+    """Cross products of (3, N) column stacks."""
+    return np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
-def _smooth_projection(x, vertices, faces, vnormals, face, closest, sd, iters=6, hops=6, tol=1e-7):
+def _smooth_projection(x, vertices, faces, vnormals, face, closest, sd, iters=5, hops=6, tol=1e-7):
     """Refine polyhedral closest points to points c on the mesh with x - c along the
     interpolated vertex normal at c (Phong projection).
 
@@ -213,7 +208,7 @@ def _smooth_projection(x, vertices, faces, vnormals, face, closest, sd, iters=6,
     refined; along interpolated normals it is of order distance x edge^2. Newton on
     (barycentric coordinates, normal offset) per face, moving to the neighbouring
     face when the solution leaves the face. Nodes where that fails (focal points,
-    boundaries of the search) keep the polyhedral closest point.
+    no convergence, the search running out of hops) keep the polyhedral closest point.
 
     Returns the face (N,) and barycentric coordinates (N, 3) of the new closest
     points, and a mask (N,) of the nodes where the refinement failed.
@@ -223,40 +218,53 @@ def _smooth_projection(x, vertices, faces, vnormals, face, closest, sd, iters=6,
     bary = _barycentric(closest, vertices, faces, face)
     s = sd.copy()
     done = np.zeros(len(x), dtype=bool)
+    failed = np.zeros(len(x), dtype=bool)
+    scale = float(np.linalg.norm(vertices.max(0) - vertices.min(0)))
+    # (3, N) component stacks: every operation below runs on contiguous rows
+    xt = np.ascontiguousarray(x.T)
+    vt, nt = np.ascontiguousarray(vertices.T), np.ascontiguousarray(vnormals.T)
     for _ in range(hops):
         todo = np.flatnonzero(~done)
         if not len(todo):
             break
-        fi = faces[face[todo]]
-        a, b, c = (vertices[fi[:, i]] for i in range(3))
-        na, nb, nc = (vnormals[fi[:, i]] for i in range(3))
-        e1, e2, m1, m2 = b - a, c - a, nb - na, nc - na
-        w = bary[todo, 1:].copy()
+        fi = faces[face[todo]].T
+        a, b, c = vt[:, fi[0]], vt[:, fi[1]], vt[:, fi[2]]
+        na, m1, m2 = nt[:, fi[0]], nt[:, fi[1]] - nt[:, fi[0]], nt[:, fi[2]] - nt[:, fi[0]]
+        e1, e2 = b - a, c - a
+        target = xt[:, todo] - a
+        w1, w2 = bary[todo, 1].copy(), bary[todo, 2].copy()
         st = s[todo]
         ok = np.ones(len(todo), dtype=bool)
         for _ in range(iters):
-            n = na + w[:, :1] * m1 + w[:, 1:] * m2
-            resid = a + w[:, :1] * e1 + w[:, 1:] * e2 + st[:, None] * n - x[todo]
-            step, det = _solve3(e1 + st[:, None] * m1, e2 + st[:, None] * m2, n, -resid)
-            ok &= np.abs(det) > 1e-14 * np.einsum("ij,ij->i", e1, e1) * np.linalg.norm(e2, axis=1)
-            w += np.where(ok[:, None], step[:, :2], 0.0)
-            st += np.where(ok, step[:, 2], 0.0)
-        full = np.column_stack([1 - w.sum(1), w])
+            n = na + w1 * m1 + w2 * m2
+            r = target - (w1 * e1 + w2 * e2 + st * n)
+            c0, c1 = e1 + st * m1, e2 + st * m2
+            x12 = _cross(c1, n)
+            det = (c0 * x12).sum(0)
+            ok &= np.abs(det) > 1e-12 * (e1 * e1).sum(0) * np.sqrt((e2 * e2).sum(0))
+            inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+            w1 += (r * x12).sum(0) * inv
+            w2 += (c0 * _cross(r, n)).sum(0) * inv
+            st += (c0 * _cross(c1, r)).sum(0) * inv
+        n = na + w1 * m1 + w2 * m2
+        r = target - (w1 * e1 + w2 * e2 + st * n)
+        ok &= np.sqrt((r * r).sum(0)) <= 1e-9 * scale
+        full = np.stack([1 - w1 - w2, w1, w2], axis=1)
         inside = ok & np.all(full >= -tol, axis=1)
         bary[todo[ok]] = full[ok]
         s[todo[ok]] = st[ok]
         done[todo[inside]] = True
         # leave across the edge opposite the most negative coordinate (TT column j is edge (j, j+1))
-        move = todo[ok & ~inside]
-        k = np.argmin(full[ok & ~inside], axis=1)
+        leave = ok & ~inside
+        move = todo[leave]
+        k = np.argmin(full[leave], axis=1)
         nxt = tt[face[move], (k + 1) % 3]
         face[move] = np.where(nxt >= 0, nxt, face[move])
-        p = np.einsum("nij,ni->nj", vertices[faces[face[move]]], np.clip(full[ok & ~inside], 0, None))
+        p = np.einsum("nij,ni->nj", vertices[faces[face[move]]], np.clip(full[leave], 0, None))
         bary[move] = _barycentric(p, vertices, faces, face[move])
-        failed = todo[~ok]
-        done[failed] = True
-        s[failed] = np.nan
-    return face, bary, ~done | np.isnan(s)
+        failed[todo[~ok]] = True
+        done[todo[~ok]] = True
+    return face, bary, ~done | failed
 
 
 def mesh_level_set(vertices, faces, spacing: float | None = None, *, half_width: float | None = None,
@@ -281,6 +289,13 @@ def mesh_level_set(vertices, faces, spacing: float | None = None, *, half_width:
         faces, orientation). The band's vertices/faces are the repaired ones.
     allow_self_intersections : bool
         Build the band even if faces intersect (the sign is unreliable there).
+    projection : {"smooth", "polyhedral"}
+        How band nodes project onto the mesh. "smooth" (default): along the
+        interpolated vertex normals (Phong projection), which makes closest points
+        and normals vary smoothly across edges, so that a coarse mesh of a smooth
+        surface acts like the smooth surface. "polyhedral": libigl's exact closest
+        points on the triangles (the level sets of the true distance to the
+        polyhedron).
     name : str
         For messages.
 
@@ -317,6 +332,8 @@ def mesh_level_set(vertices, faces, spacing: float | None = None, *, half_width:
     band = Band(grid, flat)
     x = band.points
     vn = vertex_normals(v, f)
+    if projection not in ("smooth", "polyhedral"):
+        raise ValueError(f"{name}: projection must be 'smooth' or 'polyhedral', got {projection!r}")
     if projection == "smooth":
         face_s, bary_s, lost = _smooth_projection(x, v, f, vn, face, closest, sd)
     else:
