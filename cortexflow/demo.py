@@ -87,7 +87,9 @@ def run_demo(out_dir="cortexflow-demo", *, overwrite=False, quiet=False) -> dict
         raise OutputExistsError(f"{target}: the demo's output exists; pass --overwrite to run it again")
     out_dir.mkdir(parents=True, exist_ok=True)
     raw = {s: dict(t) for s, t in DEMO_CONFIG.items()}
-    (out_dir / "demo.toml").write_text(_toml(raw), encoding="utf-8")
+    # the file for `cortexflow run`, which writes the report and figures itself
+    (out_dir / "demo.toml").write_text(_toml({**raw, "run": {**raw["run"], "report": True, "figures": True}}),
+                                       encoding="utf-8")
     raw["run"]["output"] = str(target.absolute())
     raw["run"]["overwrite"] = bool(overwrite)
     result = run_pipeline(validate_config(raw, source="demo"), quiet=quiet, source="demo")

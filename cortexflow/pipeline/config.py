@@ -18,6 +18,7 @@ __all__ = ["ConfigError", "SCHEMA", "load_config", "validate_config", "FLOWS"]
 FLOWS = ("heat", "isotropic", "beltrami", "tv", "pharmonic")
 INTERPOLATION = ("spline", "surface-harmonic", "surface-biharmonic", "nearest", "idw")
 LAYOUTS = ("channels x time", "time x channels")
+CONSTRAINTS = ("none", "tangent", "unit")
 
 
 class ConfigError(ValueError):
@@ -114,6 +115,8 @@ SCHEMA = {
         "beta": Key(_NUM, 1.0, minimum=0.0, exclusive_minimum=True),
         "p": Key(_NUM, 1.5, minimum=1.0, maximum=2.0, help="exponent of the p-harmonic flow"),
         "epsilon": Key(_NUM, None, minimum=0.0, exclusive_minimum=True),
+        "constraint": Key(str, "none", choices=CONSTRAINTS, help="tangent: vectors tangent to the surface "
+                                                                  "(3 channels); unit: unit vectors"),
         "name": Key(str, "regularized"),
     },
 }

@@ -169,7 +169,7 @@ def _run(config, key, output, cache, quiet):
     warnings.extend(steps.fold_warnings(levelset))
     reg = config["regularize"]
     regularizer = steps.Regularizer(levelset, reg["flow"], time=reg["time"], fwhm=reg["fwhm"], beta=reg["beta"],
-                                    p=reg["p"], epsilon=reg["epsilon"])
+                                    p=reg["p"], epsilon=reg["epsilon"], constraint=reg["constraint"])
     computed = []
     out = steps.write_maps(
         output, key=key, config=config, mesh=mesh, n_frames=n_frames, frame=frame, func=regularizer, maps=maps,

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..flows import constraints as _constraints
 from ..io import Writer, read
 from .backends import run_frames
 
@@ -42,6 +43,8 @@ __all__ = [
 ]
 
 BUILTIN_PREFIX = "fsaverage5:"
+#: value constraints by name (classes of cortexflow.flows.constraints, made per frame)
+CONSTRAINTS = {"none": None, "tangent": _constraints.Tangent, "unit": _constraints.UnitNorm}
 _FS_SURFACES = {"pial": "pial", "white": "white_matter", "inflated": "inflated", "sphere": "sphere"}
 _FS_MAPS = {"thickness": "thickness", "sulc": "sulcal", "curv": "curvature", "area": "area"}
 _HEMIS = {"left": "left", "right": "right", "lh": "left", "rh": "right"}
@@ -204,6 +207,9 @@ class Regularizer:
         For the heat flow instead of ``time``: the FWHM of the equivalent Gaussian kernel.
     beta, p, epsilon : float, optional
         Flow parameters (see :func:`cortexflow.flows.flow_from_name`).
+    constraint : {'none', 'tangent', 'unit'}
+        Constraint on the values (:mod:`cortexflow.flows.constraints`): vectors tangent
+        to the surface (m = 3), or unit vectors.
 
     Examples
     --------
@@ -211,7 +217,7 @@ class Regularizer:
     >>> smoothed, diagnostics = reg(frame)                             # doctest: +SKIP
     """
 
-    def __init__(self, levelset, flow, *, time=None, fwhm=None, beta=None, p=None, epsilon=None):
+    def __init__(self, levelset, flow, *, time=None, fwhm=None, beta=None, p=None, epsilon=None, constraint="none"):
         from ..flows import flow_from_name
         from ..mesh.smoothing import fwhm_to_time
 
@@ -222,9 +228,13 @@ class Regularizer:
         self.time = fwhm_to_time(fwhm) if fwhm is not None else float(time)
         if not np.isfinite(self.time) or self.time <= 0:
             raise ValueError(f"Regularizer: time must be a finite number > 0, got {self.time}")
+        if constraint not in CONSTRAINTS:
+            raise ValueError(f"Regularizer: constraint must be one of {tuple(CONSTRAINTS)}, got {constraint!r}")
         self.flow = flow_from_name(flow, beta=beta, p=p, epsilon=epsilon)
+        self.constraint = constraint
         self.levelset = levelset
-        self.parameters = {"flow": flow, "time": self.time, "fwhm": fwhm, "spacing": levelset.spacing,
+        self.parameters = {"flow": flow, "time": self.time, "fwhm": fwhm, "constraint": constraint,
+                           "spacing": levelset.spacing,
                            "unit": levelset.unit, **{k: v for k, v in self.flow.parameters().items()}}
 
     def __call__(self, frame):
@@ -232,12 +242,16 @@ class Regularizer:
         from ..flows import regularize
         from ..mesh.transfer import band_to_vertices, vertex_to_band
 
-        res = regularize(self.levelset.manifold, vertex_to_band(self.levelset, frame), self.flow, self.time)
+        constraint = CONSTRAINTS[self.constraint]
+        res = regularize(self.levelset.manifold, vertex_to_band(self.levelset, frame), self.flow, self.time,
+                         constraint=None if constraint is None else constraint())
         out = band_to_vertices(self.levelset, res.u)
         energies = np.asarray(res.energies, dtype=float)
+        residuals = np.asarray(res.residuals, dtype=float)
         diag = {"energy_initial": energies[0] if energies.size else np.nan,
                 "energy_final": energies[-1] if energies.size else np.nan,
-                "seconds": res.seconds, "steps": res.steps, "residual": np.nan,
+                "seconds": res.seconds, "steps": res.steps,
+                "residual": residuals.max() if residuals.size else np.nan,
                 "energy": energies, "energy_time": np.asarray(res.times, dtype=float)}
         return out, diag
 
