@@ -167,3 +167,24 @@ def test_codimension_one_fast_path_equals_the_general_kernel(sphere_band, kind_f
         results.append((work.flux.copy(), work.sqrt_g.copy(), work.coef.copy()))
     for general, fast in zip(*results):
         assert np.max(np.abs(general - fast)) <= 1e-12 * max(1.0, np.max(np.abs(general)))
+
+
+def test_default_steps_damp_grid_scale_noise_like_the_exact_flow(sphere_band):
+    """Heat for a short time on white noise. A reference run with 100 steps damps the stiff
+    (grid-scale) modes as the exact flow does; one RKL2 super-step damps them only by ~0.6,
+    the default (at least 10 steps) is close to the reference."""
+    bm = sphere_band
+    rng = np.random.default_rng(3)
+    noise = bm.extend(rng.standard_normal(len(bm)))
+    points = _surface_points(2000)
+    at = lambda r: bm.sample(r.u, points)
+    kw = dict(record_energy=False)
+    reference = at(cf.regularize(bm, noise, cf.Heat(), 0.01, min_steps=100, **kw))
+    default = cf.regularize(bm, noise, cf.Heat(), 0.01, **kw)
+    single = at(cf.regularize(bm, noise, cf.Heat(), 0.01, min_steps=1, **kw))
+    assert default.steps >= 10
+    size = np.sqrt(np.mean(reference ** 2))
+    err_default = np.sqrt(np.mean((at(default) - reference) ** 2)) / size
+    err_single = np.sqrt(np.mean((single - reference) ** 2)) / size
+    assert err_default < 0.05, err_default
+    assert err_single > 4 * err_default, (err_single, err_default)

@@ -174,7 +174,8 @@ class FlowResult:
 
 
 def regularize(bm: BandedManifold, u0, flow: Flow, time: float, *, scheme: str = "rkl2", dt: float | None = None,
-               max_stages: int = 12, record_energy: bool = True, steady_tol: float | None = None,
+               max_stages: int = 12, min_steps: int = 10, record_energy: bool = True,
+               steady_tol: float | None = None,
                callback=None, progress: bool = False, constraint=None) -> FlowResult:
     """Run a flow on band data for a physical time.
 
@@ -196,6 +197,10 @@ def regularize(bm: BandedManifold, u0, flow: Flow, time: float, *, scheme: str =
         Euler at 0.9 of its stable limit. A dt that is unstable raises.
     max_stages : int
         Stages per RKL2 step when dt is chosen automatically.
+    min_steps : int
+        Fewest steps when dt is chosen automatically. A super-step damps the
+        stiffest (grid-scale) modes only by a factor of about 0.6, where the exact
+        flow removes them, so short denoising runs need several steps.
     record_energy : bool
         Record the flow's energy after every step.
     steady_tol : float, optional
@@ -230,6 +235,8 @@ def regularize(bm: BandedManifold, u0, flow: Flow, time: float, *, scheme: str =
         raise ValueError(f"regularize: scheme must be one of {SCHEMES}, got {scheme!r}")
     if int(max_stages) < 2:
         raise ValueError(f"regularize: max_stages must be >= 2, got {max_stages}")
+    if int(min_steps) < 1:
+        raise ValueError(f"regularize: min_steps must be >= 1, got {min_steps}")
     m = u.shape[1]
     op = ClosestPointOperator(bm, flow, m, constraint)
     dt_euler = 0.9 * 2.0 / spectral_radius(op)
@@ -246,13 +253,15 @@ def regularize(bm: BandedManifold, u0, flow: Flow, time: float, *, scheme: str =
     if not np.isfinite(step) or step <= 0:
         raise ValueError(f"regularize: dt must be a finite number > 0, got {dt}")
     n_steps = max(1, int(np.ceil(time / step - 1e-9))) if time > 0 else 0
+    if dt is None and time > 0:
+        n_steps = max(n_steps, int(min_steps))
     step = time / n_steps if n_steps else step
     stages = 1 if scheme == "euler" else rkl2_stages(step, dt_euler)
 
     u = bm.extend(u)
     residuals = []
     if constraint is not None:
-        residuals.append(constraint.reproject(bm, u))
+        residuals.append(constraint.reproject(bm, u, initial=True))
     times = [0.0]
     energies = [op.energy(u)] if record_energy else []
     ly0 = np.empty_like(u)
