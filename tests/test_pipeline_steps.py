@@ -1,0 +1,52 @@
+"""The pipeline steps used alone."""
+import numpy as np
+import pytest
+
+from cortexflow.mesh import Mesh, vertex_normals
+from cortexflow.pipeline import Regularizer, build_levelset, load_mesh, load_values
+from data_synth.surfaces import icosphere
+
+
+@pytest.fixture(scope="module")
+def sphere_levelset():
+    v, f = icosphere(2)
+    return build_levelset(Mesh(v, f, "m", "sphere"), spacing=0.2)
+
+
+def test_builtin_fsaverage5():
+    mesh = load_mesh("fsaverage5:pial_left")
+    assert mesh.vertices.shape == (10242, 3) and mesh.unit == "mm"
+    thickness = load_values("fsaverage5:thickness_left", mesh)
+    assert thickness.shape == (1, 10242, 1) and 1.5 < np.median(thickness) < 3.5  # mm
+
+
+@pytest.mark.parametrize("name", ["fsaverage5:pial", "fsaverage5:pial_middle", "fsaverage5:wm_left"])
+def test_builtin_names_checked(name):
+    with pytest.raises(ValueError, match="expected fsaverage5:<surface>_<hemi>"):
+        load_mesh(name)
+
+
+def test_regularizer_arguments(sphere_levelset):
+    with pytest.raises(ValueError, match="exactly one of time"):
+        Regularizer(sphere_levelset, "heat")
+    with pytest.raises(ValueError, match="exactly one of time"):
+        Regularizer(sphere_levelset, "heat", time=1.0, fwhm=1.0)
+    with pytest.raises(ValueError, match="only meaningful for the heat flow"):
+        Regularizer(sphere_levelset, "tv", fwhm=1.0)
+    with pytest.raises(ValueError, match="constraint must be one of"):
+        Regularizer(sphere_levelset, "heat", time=1.0, constraint="positive")
+    reg = Regularizer(sphere_levelset, "heat", fwhm=0.1)
+    assert reg.time == pytest.approx(0.1**2 / (16 * np.log(2)))
+
+
+def test_tangent_constraint_keeps_vectors_tangent(sphere_levelset):
+    v, f = sphere_levelset.vertices, sphere_levelset.faces
+    n = vertex_normals(v, f)
+    rng = np.random.default_rng(0)
+    field = rng.normal(size=v.shape)
+    field -= np.sum(field * n, axis=1, keepdims=True) * n
+    free, _ = Regularizer(sphere_levelset, "beltrami", time=0.01, beta=1.0)(field)
+    tangent, diag = Regularizer(sphere_levelset, "beltrami", time=0.01, beta=1.0, constraint="tangent")(field)
+    normal_part = lambda u: np.abs(np.sum(u * n, axis=1)).max() / np.linalg.norm(u, axis=1).max()
+    assert normal_part(tangent) < 0.05 and diag["residual"] < 1e-8
+    assert normal_part(tangent) < normal_part(free)
