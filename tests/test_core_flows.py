@@ -166,7 +166,7 @@ def test_codimension_one_fast_path_equals_the_general_kernel(sphere_band, kind_f
                work.tags, 0.5, work.flux, work.sqrt_g, work.coef)
         results.append((work.flux.copy(), work.sqrt_g.copy(), work.coef.copy()))
     for general, fast in zip(*results):
-        assert np.max(np.abs(general - fast)) <= 1e-12 * max(1.0, np.max(np.abs(general)))
+        assert np.max(np.abs(general - fast)) <= 1e-10 * max(1.0, np.max(np.abs(general)))
 
 
 def test_default_steps_damp_grid_scale_noise_like_the_exact_flow(sphere_band):

@@ -176,6 +176,32 @@ def face_fluxes(w, grad, nbr, G, inv_h, full, kind, beta, p, eps, tags, min_dot,
                     flux[i, d, j] = y[j]
 
 
+@nb.njit(inline="always", cache=True)
+def _metric3_adjugate(X, beta, adj):
+    """For three channels: adj = adjugate of I + beta^2 X^T X (3 x 3); returns its determinant gamma."""
+    n = X.shape[0]
+    b2 = beta * beta
+    a00 = a01 = a02 = a11 = a12 = a22 = 0.0
+    for a in range(n):
+        x0, x1, x2 = X[a, 0], X[a, 1], X[a, 2]
+        a00 += x0 * x0
+        a01 += x0 * x1
+        a02 += x0 * x2
+        a11 += x1 * x1
+        a12 += x1 * x2
+        a22 += x2 * x2
+    m00, m01, m02 = 1.0 + b2 * a00, b2 * a01, b2 * a02
+    m11, m12, m22 = 1.0 + b2 * a11, b2 * a12, 1.0 + b2 * a22
+    adj[0, 0] = m11 * m22 - m12 * m12
+    adj[0, 1] = m02 * m12 - m01 * m22
+    adj[0, 2] = m01 * m12 - m02 * m11
+    adj[1, 1] = m00 * m22 - m02 * m02
+    adj[1, 2] = m01 * m02 - m00 * m12
+    adj[2, 2] = m00 * m11 - m01 * m01
+    adj[1, 0], adj[2, 0], adj[2, 1] = adj[0, 1], adj[0, 2], adj[1, 2]
+    return m00 * adj[0, 0] + m01 * adj[0, 1] + m02 * adj[0, 2]
+
+
 @nb.njit(parallel=True, cache=True, fastmath=True)
 def face_fluxes_codim1(w, grad, nbr, G, inv_h, full, kind, beta, p, eps, tags, min_dot,
                        flux, sqrt_g, coef):
@@ -217,6 +243,12 @@ def face_fluxes_codim1(w, grad, nbr, G, inv_h, full, kind, beta, p, eps, tags, m
                         gamma += b2 * J[a, 0] * J[a, 0]
                     sqrt_g[i] = np.sqrt(g0 * gamma)
                     coef[i, 0] = 1.0 / (gamma * np.sqrt(gamma))
+                elif m == 3:
+                    gamma = _metric3_adjugate(J, beta, L)
+                    root = np.sqrt(gamma)
+                    sqrt_g[i] = np.sqrt(g0) * root
+                    for j in range(3):
+                        coef[i, j] = L[j, j] / (gamma * root)
                 else:
                     gamma = beltrami_cholesky(J, beta, L)
                     sqrt_g[i] = np.sqrt(g0 * gamma)
@@ -273,6 +305,11 @@ def face_fluxes_codim1(w, grad, nbr, G, inv_h, full, kind, beta, p, eps, tags, m
                     for a in range(n):
                         gamma += b2 * X[a, 0] * X[a, 0]
                     flux[i, d, 0] = X[d, 0] * np.sqrt(g0f / gamma)
+                elif m == 3:
+                    gamma = _metric3_adjugate(X, beta, L)
+                    scale = np.sqrt(g0f / gamma)
+                    for j in range(3):
+                        flux[i, d, j] = scale * (L[j, 0] * X[d, 0] + L[j, 1] * X[d, 1] + L[j, 2] * X[d, 2])
                 else:
                     beltrami_flux_closed(X, beta, np.sqrt(g0f), d, L, y, y)
                     for j in range(m):
