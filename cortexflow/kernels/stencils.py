@@ -92,6 +92,74 @@ def central_gradient(w, nbr, inv_2h, full, tags, min_dot, out):
                     out[i, d, j] = (w[hi, j] - w[lo, j]) * scale
 
 
+@nb.njit(inline="always", cache=True)
+def _metric3_adjugate(X, beta, adj):
+    """For three channels: adj = adjugate of I + beta^2 X^T X (3 x 3); returns its determinant gamma."""
+    n = X.shape[0]
+    b2 = beta * beta
+    a00 = a01 = a02 = a11 = a12 = a22 = 0.0
+    for a in range(n):
+        x0, x1, x2 = X[a, 0], X[a, 1], X[a, 2]
+        a00 += x0 * x0
+        a01 += x0 * x1
+        a02 += x0 * x2
+        a11 += x1 * x1
+        a12 += x1 * x2
+        a22 += x2 * x2
+    m00, m01, m02 = 1.0 + b2 * a00, b2 * a01, b2 * a02
+    m11, m12, m22 = 1.0 + b2 * a11, b2 * a12, 1.0 + b2 * a22
+    adj[0, 0] = m11 * m22 - m12 * m12
+    adj[0, 1] = m02 * m12 - m01 * m22
+    adj[0, 2] = m01 * m12 - m02 * m11
+    adj[1, 1] = m00 * m22 - m02 * m02
+    adj[1, 2] = m01 * m02 - m00 * m12
+    adj[2, 2] = m00 * m11 - m01 * m01
+    adj[1, 0], adj[2, 0], adj[2, 1] = adj[0, 1], adj[0, 2], adj[1, 2]
+    return m00 * adj[0, 0] + m01 * adj[0, 1] + m02 * adj[0, 2]
+
+
+@nb.njit(inline="always", cache=True)
+def _node_metric(J, g0, kind, beta, p, eps, L, y, coef, i):
+    """Volume element at a node from its projected gradients J, and the channels' diffusion
+    coefficients (coef[i, :]) that scale the stabilising penalty."""
+    n, m = J.shape
+    if kind == PHARMONIC:
+        for j in range(m):
+            norm2 = eps * eps
+            for a in range(n):
+                norm2 += J[a, j] * J[a, j]
+            coef[i, j] = 1.0 if p == 2.0 else norm2 ** (0.5 * p - 1.0)
+        return np.sqrt(g0)
+    if m == 3:
+        gamma = _metric3_adjugate(J, beta, L)
+        root = np.sqrt(gamma)
+        for j in range(3):
+            coef[i, j] = L[j, j] / (gamma * root)
+        return np.sqrt(g0) * root
+    gamma = beltrami_cholesky(J, beta, L)
+    for j in range(m):
+        # Diagonal entry j of (L L^T)^-1: forward-solve with e_j, take the squared norm.
+        for r in range(m):
+            acc = 1.0 if r == j else 0.0
+            for t in range(r):
+                acc -= L[r, t] * y[t]
+            y[r] = acc / L[r, r]
+        diag = 0.0
+        for r in range(m):
+            diag += y[r] * y[r]
+        coef[i, j] = diag / np.sqrt(gamma)
+    return np.sqrt(g0 * gamma)
+
+
+@nb.njit(inline="always", cache=True)
+def _open_face(nbr, full, tags, min_dot, i, d):
+    """The +e_d neighbour of node i if a flux may cross that face, else -1."""
+    jn = nbr[i, 2 * d + 1]
+    if jn < 0 or not full[i] or not full[jn] or not _tags_agree(tags, i, jn, min_dot):
+        return -1
+    return jn
+
+
 @nb.njit(parallel=True, cache=True)
 def face_fluxes(w, grad, nbr, G, inv_h, full, kind, beta, p, eps, tags, min_dot,
                 flux, sqrt_g, coef):
@@ -121,37 +189,14 @@ def face_fluxes(w, grad, nbr, G, inv_h, full, kind, beta, p, eps, tags, min_dot,
             if full[i]:
                 g0 = orthonormalize(G[i], Q)
                 project(Q, grad[i], J)
-                if kind == PHARMONIC:
-                    sqrt_g[i] = np.sqrt(g0)
-                    for j in range(m):
-                        norm2 = eps * eps
-                        for a in range(n):
-                            norm2 += J[a, j] * J[a, j]
-                        coef[i, j] = 1.0 if p == 2.0 else norm2 ** (0.5 * p - 1.0)
-                else:
-                    gamma = beltrami_cholesky(J, beta, L)
-                    sqrt_g[i] = np.sqrt(g0 * gamma)
-                    for j in range(m):
-                        for r in range(m):
-                            y[r] = 0.0
-                        y[j] = 1.0
-                        # Diagonal entry of (L L^T)^-1: solve with e_j, read component j.
-                        for r in range(m):
-                            acc = y[r]
-                            for t in range(r):
-                                acc -= L[r, t] * y[t]
-                            y[r] = acc / L[r, r]
-                        diag = 0.0
-                        for r in range(m):
-                            diag += y[r] * y[r]
-                        coef[i, j] = diag / np.sqrt(gamma)
+                sqrt_g[i] = _node_metric(J, g0, kind, beta, p, eps, L, y, coef, i)
             else:
                 sqrt_g[i] = 1.0
                 for j in range(m):
                     coef[i, j] = 1.0
             for d in range(n_axes):
-                jn = nbr[i, 2 * d + 1]
-                if jn < 0 or not full[i] or not full[jn] or not _tags_agree(tags, i, jn, min_dot):
+                jn = _open_face(nbr, full, tags, min_dot, i, d)
+                if jn < 0:
                     for j in range(m):
                         flux[i, d, j] = 0.0
                     continue
@@ -174,32 +219,6 @@ def face_fluxes(w, grad, nbr, G, inv_h, full, kind, beta, p, eps, tags, min_dot,
                         pharmonic_flux(J, p, eps, np.sqrt(g0f), d, y)
                 for j in range(m):
                     flux[i, d, j] = y[j]
-
-
-@nb.njit(inline="always", cache=True)
-def _metric3_adjugate(X, beta, adj):
-    """For three channels: adj = adjugate of I + beta^2 X^T X (3 x 3); returns its determinant gamma."""
-    n = X.shape[0]
-    b2 = beta * beta
-    a00 = a01 = a02 = a11 = a12 = a22 = 0.0
-    for a in range(n):
-        x0, x1, x2 = X[a, 0], X[a, 1], X[a, 2]
-        a00 += x0 * x0
-        a01 += x0 * x1
-        a02 += x0 * x2
-        a11 += x1 * x1
-        a12 += x1 * x2
-        a22 += x2 * x2
-    m00, m01, m02 = 1.0 + b2 * a00, b2 * a01, b2 * a02
-    m11, m12, m22 = 1.0 + b2 * a11, b2 * a12, 1.0 + b2 * a22
-    adj[0, 0] = m11 * m22 - m12 * m12
-    adj[0, 1] = m02 * m12 - m01 * m22
-    adj[0, 2] = m01 * m12 - m02 * m11
-    adj[1, 1] = m00 * m22 - m02 * m02
-    adj[1, 2] = m01 * m02 - m00 * m12
-    adj[2, 2] = m00 * m11 - m01 * m01
-    adj[1, 0], adj[2, 0], adj[2, 1] = adj[0, 1], adj[0, 2], adj[1, 2]
-    return m00 * adj[0, 0] + m01 * adj[0, 1] + m02 * adj[0, 2]
 
 
 @nb.njit(parallel=True, cache=True, fastmath=True)
@@ -230,47 +249,14 @@ def face_fluxes_codim1(w, grad, nbr, G, inv_h, full, kind, beta, p, eps, tags, m
                         dot += G[i, a, 0] * grad[i, a, j]
                     for a in range(n):
                         J[a, j] = grad[i, a, j] - dot * inv_g0 * G[i, a, 0]
-                if kind == PHARMONIC:
-                    sqrt_g[i] = np.sqrt(g0)
-                    for j in range(m):
-                        norm2 = eps * eps
-                        for a in range(n):
-                            norm2 += J[a, j] * J[a, j]
-                        coef[i, j] = 1.0 if p == 2.0 else norm2 ** (0.5 * p - 1.0)
-                elif m == 1:
-                    gamma = 1.0
-                    for a in range(n):
-                        gamma += b2 * J[a, 0] * J[a, 0]
-                    sqrt_g[i] = np.sqrt(g0 * gamma)
-                    coef[i, 0] = 1.0 / (gamma * np.sqrt(gamma))
-                elif m == 3:
-                    gamma = _metric3_adjugate(J, beta, L)
-                    root = np.sqrt(gamma)
-                    sqrt_g[i] = np.sqrt(g0) * root
-                    for j in range(3):
-                        coef[i, j] = L[j, j] / (gamma * root)
-                else:
-                    gamma = beltrami_cholesky(J, beta, L)
-                    sqrt_g[i] = np.sqrt(g0 * gamma)
-                    for j in range(m):
-                        for r in range(m):
-                            y[r] = 1.0 if r == j else 0.0
-                        for r in range(m):
-                            acc = y[r]
-                            for t in range(r):
-                                acc -= L[r, t] * y[t]
-                            y[r] = acc / L[r, r]
-                        diag = 0.0
-                        for r in range(m):
-                            diag += y[r] * y[r]
-                        coef[i, j] = diag / np.sqrt(gamma)
+                sqrt_g[i] = _node_metric(J, g0, kind, beta, p, eps, L, y, coef, i)
             else:
                 sqrt_g[i] = 1.0
                 for j in range(m):
                     coef[i, j] = 1.0
             for d in range(n_axes):
-                jn = nbr[i, 2 * d + 1]
-                if jn < 0 or not full[i] or not full[jn] or not _tags_agree(tags, i, jn, min_dot):
+                jn = _open_face(nbr, full, tags, min_dot, i, d)
+                if jn < 0:
                     for j in range(m):
                         flux[i, d, j] = 0.0
                     continue
