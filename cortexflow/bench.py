@@ -17,7 +17,8 @@ beltrami-step
     Cost per band point of one evaluation of the Beltrami velocity (extension,
     face fluxes, divergence, penalty) for m = 1 and m = 3 channels, next to the
     floor set by the bytes such an evaluation must move (its inputs read once, its
-    output written once) at the copy bandwidth measured in the same run.
+    output written once) at the copy bandwidth measured in the same run, and next
+    to the traffic of this implementation (its intermediate arrays included).
 
 Machines here are shared: every timing is the minimum over repeats, and the
 ratios (not the absolute times) are what to compare across runs.
@@ -175,12 +176,19 @@ def beltrami_step(h=0.05, channels=(1, 3), repeats=20, bandwidth=None):
         seconds, _ = _best_of(repeats, lambda: op(u, out))
         # Inputs read once: u, the extension plan (int32 line starts, float64 fractions),
         # the int32 neighbour table and the level-set gradients; output: the velocity.
-        bytes_per_point = 8 * m + 4 * 4 ** (n - 1) + 8 * n + 4 * 2 * n + 8 * n * k + 8 * m
+        plan, nbr, normals = 4 * 4 ** (n - 1) + 8 * n, 4 * 2 * n, 8 * n * k
+        bytes_per_point = 8 * m + plan + nbr + normals + 8 * m
+        # What this implementation moves, its intermediates included (one pass per kernel):
+        # extension, central gradients, face fluxes, divergence, penalty.
+        traffic = ((plan + 16 * m) + (nbr + 8 * m + 8 * n * m) + (nbr + normals + 8 * m + 16 * n * m + 8 + 8 * m)
+                   + (nbr + 8 * n * m + 8 + 8 * m) + 40 * m)
         floor = bytes_per_point / bandwidth
         rows.append({"case": f"beltrami-step-m{m}", "h": h, "band_points": len(bm), "channels": m,
                      "seconds": seconds, "ns_per_point": 1e9 * seconds / len(bm),
                      "bytes_per_point": bytes_per_point, "bandwidth_GBps": bandwidth / 1e9,
-                     "floor_ns_per_point": 1e9 * floor, "ratio_to_floor": seconds / len(bm) / floor})
+                     "floor_ns_per_point": 1e9 * floor, "ratio_to_floor": seconds / len(bm) / floor,
+                     "implementation_bytes_per_point": traffic,
+                     "ratio_to_implementation_traffic": seconds / len(bm) / (traffic / bandwidth)})
     return rows
 
 
@@ -200,7 +208,8 @@ def _table(rows):
             lines.append(f"{r['case']:<18} h={r['h']:<5} band={r['band_points']:>7}  "
                          f"{r['ns_per_point']:7.1f} ns/point   floor {r['floor_ns_per_point']:5.1f} ns/point "
                          f"({r['bytes_per_point']} B at {r['bandwidth_GBps']:.1f} GB/s)   "
-                         f"ratio {r['ratio_to_floor']:5.1f}x")
+                         f"ratio {r['ratio_to_floor']:5.1f}x   (vs its own {r['implementation_bytes_per_point']} B "
+                         f"of traffic: {r['ratio_to_implementation_traffic']:4.1f}x)")
     return "\n".join(lines)
 
 
