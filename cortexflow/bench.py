@@ -214,7 +214,7 @@ def _table(rows):
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="cortexflow bench", description=__doc__.split("\n\n")[0],
+    parser = argparse.ArgumentParser(prog="cortexflow bench", description="Speed of the core against a baseline measured in the same run.",
                                      formatter_class=argparse.RawDescriptionHelpFormatter,
                                      epilog="Prints a table, or one JSON object per line with --json.")
     parser.add_argument("--case", choices=["all", "sphere-heat", "beltrami-step", "stages"], default="all",
