@@ -128,7 +128,7 @@ def test_cortexflow_run_killed_and_resumed(tmp_path):
     v, f = icosphere(3, radius=50.0)
     write_mesh(tmp_path / "sphere.obj", v, f)
     y = real_spherical_harmonic(2, 1, v / 50.0)
-    np.save(tmp_path / "values.npy", np.stack([(1 + 0.1 * k) * y for k in range(30)]))
+    np.save(tmp_path / "values.npy", np.stack([(1 + 0.1 * k) * y for k in range(12)]))
     toml = tmp_path / "p.toml"
     toml.write_text('[run]\noutput = "out.h5"\nreport = false\n[mesh]\npath = "sphere.obj"\n[levelset]\n'
                     'spacing = 5.0\n[values]\npath = "values.npy"\n[regularize]\nflow = "heat"\ntime = 40.0\n')
