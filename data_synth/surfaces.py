@@ -232,3 +232,98 @@ def _zip_rings(sa, na, pa, sb, nb, pb):
             tris.append((sa + i % na, sb + j % nb, sb + (j + 1) % nb))
             j += 1
     return np.array(tris, dtype=np.int64)
+
+
+def mesh_heat_reference(vertices, faces, values, time: float, refine: int = 0, steps: int = 80):
+    """Mesh-intrinsic heat flow, the reference for the band: exp(t Delta) by Crank-Nicolson on
+    libigl's cotangent Laplacian with the Voronoi mass matrix.
+
+    Parameters
+    ----------
+    vertices, faces : arrays
+    values : (V,) or (V, m) array
+        Initial values at the vertices (the mesh's piecewise-linear function).
+    time : float
+    refine : int
+        Midpoint subdivisions before solving: the same polyhedral surface and the
+        same piecewise-linear initial function on a finer mesh, which removes the
+        coarse mesh's own discretisation error.
+    steps : int
+        Crank-Nicolson steps.
+
+    Returns
+    -------
+    (V,) or (V, m) array at the original vertices.
+    """
+    import igl
+    from scipy.sparse.linalg import splu
+
+    v = np.asarray(vertices, dtype=float)
+    u = np.asarray(values, dtype=float)
+    cols = u.reshape(len(v), -1)
+    f = np.asarray(faces, dtype=np.int64)
+    if refine:
+        # linear attributes ride along with the coordinates through midpoint subdivision
+        both, f = igl.upsample(np.column_stack([v, cols]), f, int(refine))
+        v, cols = both[:, :3].copy(), both[:, 3:]
+    L = igl.cotmatrix(v, f).tocsc()
+    M = igl.massmatrix(v, f, igl.MASSMATRIX_TYPE_VORONOI).tocsc()
+    dt = float(time) / steps
+    lu = splu((M - 0.5 * dt * L).tocsc())
+    B = (M + 0.5 * dt * L).tocsr()
+    out = cols.copy()
+    for _ in range(steps):
+        out = lu.solve(B @ out)
+    return out[: len(vertices)].reshape(u.shape)
+
+
+def sulcal_probe(vertices, faces, gap_outside, gap_range=(0.8, 3.0), n_seeds=20, bump_radius=4.0,
+                 min_separation=30.0, seed=0):
+    """Bumps on one bank of narrow sulci and the vertices of the opposite banks, for leak tests.
+
+    Seeds are vertices whose outward ray meets the opposite bank within
+    ``gap_range``; each carries a bump exp(-g^2 / (2 (bump_radius/2)^2)) in the
+    graph-geodesic distance g, cut at ``bump_radius``. The opposite bank of a seed
+    is the set of vertices within one gap of the ray's hit point that are more than
+    ``min_separation`` away from it along the mesh (so only a leak across the gap
+    can reach them within a short diffusion time).
+
+    Returns
+    -------
+    u0 : (V,) bumps
+    opposite : (V,) bool
+    seeds : (K,) int
+    """
+    import igl
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import dijkstra
+
+    v = np.asarray(vertices, dtype=float)
+    f = np.asarray(faces, dtype=np.int64)
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    w = np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1)
+    graph = sp.coo_matrix((w, (e[:, 0], e[:, 1])), shape=(len(v), len(v))).tocsr()
+    graph = graph.maximum(graph.T)
+    normals = np.asarray(igl.per_vertex_normals(v, f, igl.PER_VERTEX_NORMALS_WEIGHTING_TYPE_AREA))
+    rng = np.random.default_rng(seed)
+    candidates = rng.permutation(np.flatnonzero((gap_outside >= gap_range[0]) & (gap_outside <= gap_range[1])))
+    u0 = np.zeros(len(v))
+    opposite = np.zeros(len(v), dtype=bool)
+    taken = np.zeros(len(v), dtype=bool)
+    seeds = []
+    for s in candidates:
+        if len(seeds) == n_seeds:
+            break
+        if taken[s]:
+            continue
+        dist = dijkstra(graph, indices=s, limit=2 * min_separation)
+        hit = v[s] + gap_outside[s] * normals[s]
+        across = (np.linalg.norm(v - hit, axis=1) <= gap_outside[s]) & (dist > min_separation)
+        if not across.any() or (taken & across).any() or (opposite & (dist <= min_separation)).any():
+            continue
+        near = dist <= bump_radius
+        u0[near] = np.maximum(u0[near], np.exp(-dist[near] ** 2 / (2 * (bump_radius / 2) ** 2)))
+        opposite |= across
+        taken |= dist <= min_separation
+        seeds.append(s)
+    return u0, opposite, np.array(seeds, dtype=np.int64)

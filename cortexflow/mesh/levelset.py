@@ -317,6 +317,8 @@ def mesh_level_set(vertices, faces, spacing: float | None = None, *, half_width:
     >>> bool(abs(ls.distance).max() <= ls.half_width)
     True
     """
+    if projection not in ("smooth", "polyhedral"):
+        raise ValueError(f"{name}: projection must be 'smooth' or 'polyhedral', got {projection!r}")
     if repair:
         vertices, faces, _ = repair_mesh(vertices, faces, name)
     check_mesh(vertices, faces, require_closed=True, allow_self_intersections=allow_self_intersections, name=name)
@@ -332,8 +334,6 @@ def mesh_level_set(vertices, faces, spacing: float | None = None, *, half_width:
     band = Band(grid, flat)
     x = band.points
     vn = vertex_normals(v, f)
-    if projection not in ("smooth", "polyhedral"):
-        raise ValueError(f"{name}: projection must be 'smooth' or 'polyhedral', got {projection!r}")
     if projection == "smooth":
         face_s, bary_s, lost = _smooth_projection(x, v, f, vn, face, closest, sd)
     else:
