@@ -232,7 +232,9 @@ def _run_config(raw_or_path, args, source):
     if result.status == "up to date":
         _say(args.quiet, f"{result.output}: up to date (same configuration and inputs); nothing to do")
         return EXIT_OK
-    _say(args.quiet, f"wrote {result.output} ({result.frames} frames, {result.status})",
+    resumed = f", {result.frames - result.frames_computed} kept from the interrupted run" \
+        if result.status == "resumed" else ""
+    _say(args.quiet, f"wrote {result.output} ({result.frames} frames{resumed})",
          *([f"report: {result.report}"] if result.report else []),
          *[f"warning: {w}" for w in result.warnings])
     return EXIT_OK

@@ -120,7 +120,12 @@ def write_report(h5_path, out=None, *, warnings=None, summary=None, title=None) 
     parts.append("".join(f"<p class='warn'>{html.escape(w)}</p>" for w in notes) if notes else "<p>None.</p>")
     parts.append("<h2>Inputs</h2>")
     parts.append(_table([(role, i["name"], i["sha256"]) for role, i in res.inputs.items()],
-                        header=("role", "file", "SHA-256")) if res.inputs else "<p>No input files (built-in data).</p>")
+                        header=("role", "file", "SHA-256")) if res.inputs else "")
+    builtin = [f"{section} {res.config[section][key]}" for section, key in
+               (("mesh", "path"), ("values", "path"), ("sensors", "montage"))
+               if section in res.config and not res.inputs.get(section)]
+    if builtin:
+        parts.append("<p>Built-in data (shipped with nilearn and MNE): " + html.escape("; ".join(builtin)) + "</p>")
     if res.vertices is not None:
         parts.append(f"<p>Surface: {len(res.vertices)} vertices, {len(res.faces)} faces, unit {res.surface_unit}."
                      + (f" Sensors: {len(res.sensors['names'])}." if res.sensors else "")

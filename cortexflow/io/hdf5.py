@@ -238,12 +238,6 @@ class Writer:
             _preallocated(d, "energy", (n_frames, energy_samples), np.float64)
             _preallocated(d, "energy_time", (n_frames, energy_samples), np.float64)
 
-    def write_attrs(self, group, **attrs):
-        """Set attributes on a group (created if needed), JSON-encoding dicts and lists."""
-        g = _group(self._file, group)
-        for k, v in attrs.items():
-            g.attrs[k] = _json_attr(v) if isinstance(v, (dict, list, tuple)) else v
-
     def set_warnings(self, warnings):
         """Store the run's warnings (list of str) in the root attribute ``warnings``."""
         self._file.attrs["warnings"] = _json_attr([str(w) for w in warnings])

@@ -54,6 +54,10 @@ class RunResult:
     warnings: list = field(default_factory=list)
 
 
+# configuration keys that may name input files (hashed into the run key, listed with SHA-256)
+_FILE_KEYS = (("mesh", "path"), ("values", "path"), ("signals", "path"), ("sensors", "montage"))
+
+
 def _is_file(value):
     return bool(value) and not str(value).startswith(steps.BUILTIN_PREFIX)
 
@@ -63,7 +67,7 @@ def run_key(config: dict) -> str:
     what = {s: dict(t) for s, t in config.items()}
     what["run"] = {k: v for k, v in what["run"].items() if k not in EXECUTION_KEYS}
     files = {}
-    for section, key in (("mesh", "path"), ("values", "path"), ("signals", "path"), ("sensors", "montage")):
+    for section, key in _FILE_KEYS:
         value = config.get(section, {}).get(key)
         if _is_file(value) and Path(value).is_file():
             files[f"{section}.{key}"] = Path(value)
@@ -136,8 +140,8 @@ def _run(config, key, output, cache, quiet):
     resumed = partial_path(output).exists()
 
     mesh = steps.load_mesh(config["mesh"]["path"], unit=config["mesh"]["unit"])
-    inputs = {f"{s}": Path(config[s][k]) for s, k in (("mesh", "path"), ("values", "path"), ("signals", "path"))
-              if s in config and _is_file(config[s][k])}
+    inputs = {s: Path(config[s][k]) for s, k in _FILE_KEYS
+              if s in config and _is_file(config[s][k]) and Path(config[s][k]).is_file()}
     warnings = []
     maps, sensors, times = {}, None, None
     if "values" in config:
