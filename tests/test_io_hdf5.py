@@ -171,3 +171,17 @@ def test_sigkill_keeps_every_finished_frame(tmp_path):
         w.write_frame("m", i, np.full((5000, 3), float(i)))
     w.finish()
     np.testing.assert_array_equal(cio.read(path).maps["m"].data[:, 0, 0], np.arange(400))
+
+
+def test_describe_complete_and_partial(tmp_path):
+    path = tmp_path / "out.h5"
+    _write(path)
+    text = cio.describe(path)
+    assert "map 'regularized': 4 x 6 x 2" in text and "2 channels (Fz, Cz)" in text and "warning: a warning" in text
+    w = _write(tmp_path / "part.h5", finish=False)
+    w.close()
+    w = cio.Writer(tmp_path / "part.h5", key="k1", config={})
+    w._file["maps/regularized/done"][2] = 0  # as if killed before frame 2 finished
+    w.close()
+    text = cio.describe(cio.partial_path(tmp_path / "part.h5"))
+    assert "PARTIAL" in text and "3 of 4 frames done" in text

@@ -106,3 +106,9 @@ def test_real_regularizer_identical_across_backends(dask_client):
     assert not np.allclose(results["serial"], data)  # the flow did something
     assert np.array_equal(results["serial"], results["processes"])
     assert np.array_equal(results["serial"], results["dask"])
+
+
+def test_dask_scheduler_address(dask_client):
+    serial = _collect("serial")
+    remote = _collect("dask", scheduler=dask_client.scheduler.address)  # what --scheduler ADDRESS passes
+    assert all(np.array_equal(serial[i][0], remote[i][0]) for i in range(12))

@@ -152,3 +152,32 @@ def test_cortexflow_run_killed_and_resumed(tmp_path):
     assert res.complete and res.maps["regularized"].done.all()
     np.testing.assert_array_equal(res.maps["regularized"].data[np.flatnonzero(done)], kept)  # kept, bit for bit
     assert np.all(np.isfinite(res.maps["regularized"].data))
+
+
+def test_interrupt_keeps_partial_and_cli_exit_code(tmp_path, monkeypatch):
+    out = tmp_path / "out.h5"
+
+    class Interrupted:
+        def __call__(self, frame):
+            if frame[0, 0] == 3:
+                raise KeyboardInterrupt
+            return step(frame)
+
+    mesh = Mesh(np.zeros((V, 3)), np.array([[0, 1, 2]]), "mm", "")
+    data = np.arange(N_FRAMES, dtype=float)[:, None, None] * np.ones((1, V, 1))
+    with pytest.raises(KeyboardInterrupt):
+        write_maps(out, key="k", config={}, mesh=mesh, n_frames=N_FRAMES, frame=lambda i: data[i],
+                   func=Interrupted(), maps={}, result=("out", "", "step", {}), quiet=True)
+    assert list(_done(partial_path(out))) == [True] * 3 + [False] * (N_FRAMES - 3)
+
+    from cortexflow import cli
+    from cortexflow.pipeline import runner
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(runner, "_run", interrupted)
+    toml = tmp_path / "p.toml"
+    toml.write_text('[run]\noutput = "o.h5"\n[mesh]\npath = "m.obj"\n[values]\npath = "v.npy"\n'
+                    '[regularize]\nflow = "heat"\ntime = 1.0\n')
+    assert cli.main(["run", str(toml)]) == cli.EXIT_INTERRUPTED
