@@ -511,17 +511,14 @@ def describe(path) -> str:
              f"{res.cortexflow_version} on {res.created} (UTC)"]
     if not res.complete:
         lines.append("  PARTIAL: an interrupted run; `cortexflow run` with the same configuration resumes it")
-    reg = res.config.get("regularize")
-    if reg:
-        what = ", ".join(f"{k} = {v}" for k, v in reg.items() if v is not None and k != "name")
-        lines.append(f"  regularization: {what}")
     for role, info in res.inputs.items():
         lines.append(f"  input {role}: {info['name']} (sha256 {info['sha256'][:16]}...)")
     if res.vertices is not None:
         lines.append(f"  surface: {len(res.vertices)} vertices, {len(res.faces)} triangles, in {res.surface_unit}")
     if res.sensors:
         s = res.sensors
-        text = f"  sensors: {len(s['names'])} channels ({', '.join(s['names'][:6])}{', ...' if len(s['names']) > 6 else ''})"
+        more = ", ..." if len(s["names"]) > 6 else ""
+        text = f"  sensors: {len(s['names'])} channels ({', '.join(s['names'][:6])}{more})"
         if "data" in s:
             text += f", signals {_shape(s['data'])} (time x channels) in {s['unit']} at {s['sampling_rate']:g} Hz"
         lines.append(text)
@@ -529,7 +526,8 @@ def describe(path) -> str:
         lines.append(f"  times: {len(res.times)} frames from {res.times[0]:.4g} s to {res.times[-1]:.4g} s")
     if res.levelset:
         ls = res.levelset
-        lines.append(f"  level set: {len(ls['band_indices'])} band points of a {' x '.join(map(str, ls['shape'].tolist()))} grid, "
+        grid = " x ".join(map(str, ls["shape"].tolist()))
+        lines.append(f"  level set: {len(ls['band_indices'])} band points of a {grid} grid, "
                      f"spacing {ls['spacing'].tolist()} {ls['unit']}")
     for m in res.maps.values():
         done = int(m.done.sum())
