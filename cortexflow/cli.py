@@ -86,10 +86,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    p = sub.add_parser("run", help="run a pipeline described by a TOML file",
-                       description="Run a pipeline TOML file (see docs/user-guide.md). A finished output with the "
+    p = sub.add_parser("run", help="run pipelines described by TOML files",
+                       description="Run pipeline TOML files (see docs/user-guide.md), one after another (e.g. one per "
+                                   "subject); all are checked before the first starts. A finished output with the "
                                    "same configuration is left as it is; an interrupted run is resumed.")
-    p.add_argument("pipeline", metavar="PIPELINE.toml")
+    p.add_argument("pipeline", metavar="PIPELINE.toml", nargs="+")
     _add_execution(p)
 
     p = sub.add_parser("smooth", help="regularize per-vertex data on a mesh",
@@ -210,6 +211,7 @@ def _say(quiet, *lines):
 
 
 def _run_config(raw_or_path, args, source):
+    """Run one configuration (a dict, or a TOML path) with the command-line overrides; print a summary."""
     from .pipeline import load_config, run_pipeline, validate_config
 
     if isinstance(raw_or_path, dict):
@@ -267,7 +269,13 @@ def main(argv=None) -> int:
 
     try:
         if args.command == "run":
-            return _run_config(Path(args.pipeline), args, args.pipeline)
+            from .pipeline import load_config
+
+            for path in args.pipeline:  # every file is checked before any work starts
+                load_config(path)
+            for path in args.pipeline:
+                _run_config(Path(path), args, path)
+            return EXIT_OK
         if args.command == "smooth":
             return _run_config(_smooth_config(args), args, "cortexflow smooth")
         if args.command == "map":

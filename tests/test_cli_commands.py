@@ -104,6 +104,13 @@ time = 20.0
     assert np.all(d["energy_final"] <= d["energy_initial"])  # the flow decreases its energy
     assert (tmp_path / "eeg.html").exists()
 
+    # several pipelines (e.g. subjects): all are validated before any runs
+    (tmp_path / "bad.toml").write_text("[run]\noutput = 'x.h5'\n")
+    assert cli.main(["run", str(tmp_path / "eeg.toml"), str(tmp_path / "bad.toml")]) == cli.EXIT_BAD_INPUT
+    assert "missing section [mesh]" in capsys.readouterr().err and not (tmp_path / "x.h5").exists()
+    assert cli.main(["run", str(tmp_path / "eeg.toml"), str(tmp_path / "eeg.toml")]) == 0
+    assert capsys.readouterr().out.count("up to date") == 2
+
 
 def test_bench_delegates(monkeypatch):
     seen = {}
@@ -112,3 +119,29 @@ def test_bench_delegates(monkeypatch):
     monkeypatch.setitem(sys.modules, "cortexflow.bench", fake)
     assert cli.main(["bench", "--quick", "--json"]) == 7
     assert seen["argv"] == ["--quick", "--json"]
+
+
+def test_map_array_signals(tmp_path, capsys):
+    """`cortexflow map` with an array file: layout, rate, unit and channel names given on the command line."""
+    from cortexflow.pipeline.steps import load_montage
+    from cortexflow.sensors import fit_sphere
+
+    montage = load_montage("fsaverage_1005")
+    centre = fit_sphere(montage.positions)[0] * 1000.0
+    v, f = icosphere(3, radius=60.0, center=centre)
+    write_mesh(tmp_path / "brain.obj", v, f)
+    names = list(load_montage("biosemi64").names)
+    rng = np.random.default_rng(0)
+    np.save(tmp_path / "eeg.npy", rng.normal(scale=5.0, size=(4, len(names))))  # time x channels, uV
+    out = tmp_path / "eeg.h5"
+    code = cli.main(["map", str(tmp_path / "brain.obj"), "--montage", "fsaverage_1005", "--signals",
+                     str(tmp_path / "eeg.npy"), "--layout", "time x channels", "--sfreq", "500", "--signal-unit",
+                     "uV", "--channels", ",".join(names), "--out", str(out), "--flow", "heat", "--time", "20",
+                     "--spacing", "6", "--method", "idw", "--no-report", "--quiet"])
+    assert code == 0, capsys.readouterr().err
+    res = read(out)
+    assert res.sensors["names"] == names and res.sensors["sampling_rate"] == 500.0
+    np.testing.assert_allclose(res.sensors["data"], np.load(tmp_path / "eeg.npy") * 1e-6)  # stored in volts
+    assert res.maps["interpolated"].parameters == {"method": "idw"}
+    assert res.maps["regularized"].data.shape == (4, len(v), 1)
+    assert not out.with_suffix(".html").exists()
