@@ -277,14 +277,14 @@ def mesh_heat_reference(vertices, faces, values, time: float, refine: int = 0, s
     return out[: len(vertices)].reshape(u.shape)
 
 
-def sulcal_probe(vertices, faces, gap_outside, gap_range=(0.8, 3.0), n_seeds=20, bump_radius=4.0,
-                 min_separation=30.0, seed=0):
+def sulcal_probe(vertices, faces, gap_outside, gap_range=(0.5, 3.0), n_seeds=30, bump_radius=4.0,
+                 min_separation=15.0, seed=0):
     """Bumps on one bank of narrow sulci and the vertices of the opposite banks, for leak tests.
 
     Seeds are vertices whose outward ray meets the opposite bank within
     ``gap_range``; each carries a bump exp(-g^2 / (2 (bump_radius/2)^2)) in the
     graph-geodesic distance g, cut at ``bump_radius``. The opposite bank of a seed
-    is the set of vertices within one gap of the ray's hit point that are more than
+    is the set of vertices within two gaps of the ray's hit point that are more than
     ``min_separation`` away from it along the mesh (so only a leak across the gap
     can reach them within a short diffusion time).
 
@@ -318,7 +318,7 @@ def sulcal_probe(vertices, faces, gap_outside, gap_range=(0.8, 3.0), n_seeds=20,
             continue
         dist = dijkstra(graph, indices=s, limit=2 * min_separation)
         hit = v[s] + gap_outside[s] * normals[s]
-        across = (np.linalg.norm(v - hit, axis=1) <= gap_outside[s]) & (dist > min_separation)
+        across = (np.linalg.norm(v - hit, axis=1) <= 2 * gap_outside[s]) & (dist > min_separation)
         if not across.any() or (taken & across).any() or (opposite & (dist <= min_separation)).any():
             continue
         near = dist <= bump_radius

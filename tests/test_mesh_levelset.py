@@ -51,7 +51,7 @@ def test_closest_points_and_normals(sphere4):
     err_poly = np.max(np.linalg.norm(pc / np.linalg.norm(pc, axis=1, keepdims=True) - radial, axis=1))
     assert err_smooth < 0.25 * err_poly
     assert ls.n_polyhedral == 0
-    # normals: unit, outward, along x - c; tags: outward face normals
+    # normals: unit, outward, along x - c; tags: the unit outward normals
     nrm = bm.normals[:, :, 0]
     np.testing.assert_allclose(np.linalg.norm(nrm, axis=1), 1.0)
     assert np.min(np.einsum("ij,ij->i", nrm, radial)) > 0.99

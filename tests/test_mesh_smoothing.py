@@ -1,22 +1,13 @@
 """The whole path mesh -> band -> flow -> vertices against exact and mesh-intrinsic references."""
-import igl
 import numpy as np
 import pytest
-import scipy.sparse as sp
-from scipy.sparse.linalg import expm_multiply
 
 from cortexflow import BandedManifold, Heat, regularize
 from cortexflow.mesh import mesh_level_set
 from cortexflow.mesh.smoothing import as_frames, fwhm_to_time, smooth_vertex_values
 from cortexflow.mesh.transfer import band_to_vertices, vertex_to_band
-from data_synth.surfaces import folded_sphere, icosphere, real_spherical_harmonic
-
-
-def cotan_heat(vertices, faces, u0, time):
-    """Mesh-intrinsic reference: exp(t M^-1 L) u0 with libigl's cotangent Laplacian and Voronoi mass."""
-    L = igl.cotmatrix(vertices, faces)
-    M = igl.massmatrix(vertices, faces, igl.MASSMATRIX_TYPE_VORONOI)
-    return expm_multiply(time * (sp.diags(1.0 / M.diagonal()) @ L), u0)
+from data_synth.surfaces import (folded_sphere, icosphere, mesh_heat_reference, real_spherical_harmonic,
+                                 sulcal_probe)
 
 
 def test_spherical_harmonics_decay_exactly():
@@ -64,7 +55,7 @@ def test_no_leak_across_a_narrow_sulcus():
     ls = mesh_level_set(v, f, spacing=0.05, unit="m")
     assert ls.folds.unresolved[fs.bank != 0].mean() > 0.98
     band = band_to_vertices(ls, regularize(ls.manifold, vertex_to_band(ls, u0), Heat(), t).u)[:, 0]
-    ref = cotan_heat(v, f, u0, t)
+    ref = mesh_heat_reference(v, f, u0, t)
     lower = fs.bank == -1
     assert band[lower].max() <= ref[lower].max() + 0.02 * np.ptp(u0)
     # the indicator did diffuse along its own bank
@@ -75,3 +66,50 @@ def test_no_leak_across_a_narrow_sulcus():
     untagged = BandedManifold(bm.band, bm.closest, bm.normals)
     leak = untagged.sample(regularize(untagged, vertex_to_band(ls, u0), Heat(), t).u, v)[:, 0]
     assert np.max(np.abs(leak[lower] - ref[lower])) > 0.03 * np.ptp(u0)
+
+
+def test_smooth_field_matches_mesh_reference_on_a_folded_sphere():
+    # a sulcus the grid resolves (gap 4 h): the band's heat flow is the surface's
+    fs = folded_sphere(gap=0.2, depth=0.4, spacing=0.02)
+    v, f = fs.vertices, fs.faces
+    u0 = np.cos(2 * v[:, 0]) * np.sin(1.5 * v[:, 1] + 0.3) + 0.5 * np.cos(2.5 * v[:, 2])
+    t = 0.01
+    out, info = smooth_vertex_values(v, f, u0, "heat", time=t, spacing=0.05, unit="m")
+    ref = mesh_heat_reference(v, f, u0, t)
+    assert np.linalg.norm(out[0, :, 0] - ref) <= 0.10 * np.linalg.norm(ref - u0)
+    assert np.linalg.norm(ref - u0) > 0.02 * np.linalg.norm(u0)  # the flow changed something
+
+
+# fsaverage5 (nilearn, offline): the real cortex at h = 0.5 mm; minutes, so marked slow.
+# benchmarks/bench_levelset.py --accuracy runs the same comparison and reports the numbers.
+
+@pytest.fixture(scope="module")
+def fsaverage5_heat():
+    from nilearn.datasets import load_fsaverage
+
+    mesh = load_fsaverage()["pial"].parts["left"]
+    v, f = np.asarray(mesh.coordinates, float), np.asarray(mesh.faces, np.int64)
+    ls = mesh_level_set(v, f, spacing=0.5, name="fsaverage5 lh.pial")
+    return v, f, ls
+
+
+@pytest.mark.slow
+def test_fsaverage5_no_leak_across_sulci(fsaverage5_heat):
+    v, f, ls = fsaverage5_heat
+    bumps, opposite, seeds = sulcal_probe(v, f, ls.folds.gap_outside)
+    assert len(seeds) >= 10 and opposite.sum() > 0
+    out = band_to_vertices(ls, regularize(ls.manifold, vertex_to_band(ls, bumps), Heat(), 4.0).u)
+    ref = mesh_heat_reference(v, f, bumps, 4.0, refine=2)
+    assert np.max(out[opposite] - ref[opposite]) <= 0.02 * np.ptp(bumps)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="measured 20% at h = 0.5 mm (docs/benchmarks-meshes.md); the target is 10%")
+def test_fsaverage5_heat_matches_mesh_reference(fsaverage5_heat):
+    v, f, ls = fsaverage5_heat
+    c = v.mean(0)
+    u0 = (np.cos(2 * np.pi * (v[:, 0] - c[0]) / 50) * np.sin(2 * np.pi * (v[:, 1] - c[1]) / 60)
+          + 0.5 * np.cos(2 * np.pi * (v[:, 2] - c[2]) / 45))
+    out = band_to_vertices(ls, regularize(ls.manifold, vertex_to_band(ls, u0), Heat(), 4.0).u)[:, 0]
+    ref = mesh_heat_reference(v, f, u0, 4.0, refine=2)
+    assert np.linalg.norm(out - ref) <= 0.10 * np.linalg.norm(ref - u0)

@@ -7,9 +7,9 @@ distance, closest points and closest faces at those nodes alone. Work and memory
 are proportional to the band, never to the bounding box.
 
 The result carries a :class:`cortexflow.manifold.BandedManifold` whose normals
-are the unit gradient of the signed distance and whose tags are the unit outward
-normals of the closest faces: nodes of opposite banks of a sulcus have opposite
-tags, so the flows' stencils and interpolation never mix them. :func:`fold_report`
+are the unit gradient of the level-set function and whose tags are the unit
+outward normals at the closest points: nodes of opposite banks of a sulcus have
+opposite tags, so the flows' stencils and interpolation never mix them. :func:`fold_report`
 says where the banks come closer than the band's reach.
 """
 from __future__ import annotations
@@ -136,7 +136,8 @@ def default_spacing(vertices, faces) -> float:
     """A grid spacing that resolves the mesh: half the median edge length, made finer (down to
     an eighth of it) where 5% of the vertices see the opposite bank closer than four spacings.
 
-    On fsaverage5's pial surface (median edge about 3 mm) this gives 0.5 mm.
+    On fsaverage5's left pial surface (median edge 3.0 mm, 5% of the gaps below 3.0 mm)
+    this gives 0.75 mm.
     """
     v = np.asarray(vertices, dtype=float)
     f = np.asarray(faces, dtype=np.int64)
@@ -269,7 +270,7 @@ def _smooth_projection(x, vertices, faces, vnormals, face, closest, sd, iters=5,
 
 def mesh_level_set(vertices, faces, spacing: float | None = None, *, half_width: float | None = None,
                    unit: str = "mm", repair: bool = True, allow_self_intersections: bool = False,
-                   projection: str = "smooth", name: str = "mesh") -> MeshLevelSet:
+                   projection: str = "smooth", tag_by: str = "normal", name: str = "mesh") -> MeshLevelSet:
     """The narrow-band level set of a closed triangle mesh.
 
     Parameters
@@ -296,6 +297,11 @@ def mesh_level_set(vertices, faces, spacing: float | None = None, *, half_width:
         surface acts like the smooth surface. "polyhedral": libigl's exact closest
         points on the triangles (the level sets of the true distance to the
         polyhedron).
+    tag_by : {"normal", "face"}
+        Tags that keep opposite banks apart: the node's unit normal (default; it
+        turns smoothly across the mesh's edges, so only genuinely opposite sheets
+        are separated) or the outward normal of the closest face (which also cuts
+        the stencils at every crease sharper than 60 degrees).
     name : str
         For messages.
 
@@ -319,6 +325,8 @@ def mesh_level_set(vertices, faces, spacing: float | None = None, *, half_width:
     """
     if projection not in ("smooth", "polyhedral"):
         raise ValueError(f"{name}: projection must be 'smooth' or 'polyhedral', got {projection!r}")
+    if tag_by not in ("normal", "face"):
+        raise ValueError(f"{name}: tag_by must be 'normal' or 'face', got {tag_by!r}")
     if repair:
         vertices, faces, _ = repair_mesh(vertices, faces, name)
     check_mesh(vertices, faces, require_closed=True, allow_self_intersections=allow_self_intersections, name=name)
@@ -342,15 +350,15 @@ def mesh_level_set(vertices, faces, spacing: float | None = None, *, half_width:
     bary = np.where(lost[:, None], bary_p / bary_p.sum(1, keepdims=True), bary_s)
     face = np.where(lost, face, face_s)
     closest = np.einsum("nij,ni->nj", v[f[face]], bary)
-    face_normals = np.asarray(igl.per_face_normals(v, f, np.array([0.0, 0.0, 1.0])))
-    tags = face_normals[face]
+    face_normals = np.asarray(igl.per_face_normals(v, f, np.array([0.0, 0.0, 1.0])))[face]
     # grad d: the interpolated normal the node was projected along; for the few polyhedral
     # fall-backs (x - c) / d, or the face normal on the surface itself
     normals = np.einsum("nij,ni->nj", vn[f[face]], bary)
     on_surface = np.abs(sd) < 1e-9 * h
-    poly = np.where(on_surface[:, None], tags, (x - closest) / np.where(on_surface, 1.0, sd)[:, None])
+    poly = np.where(on_surface[:, None], face_normals, (x - closest) / np.where(on_surface, 1.0, sd)[:, None])
     normals = np.where(lost[:, None], poly, normals)
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    tags = normals if tag_by == "normal" else face_normals
     manifold = BandedManifold(band, closest, normals[:, :, None], tags=tags, name=name)
     folds = fold_report(v, f, h, reach, band=band, tags=tags)
     return MeshLevelSet(manifold, sd, face, bary, v, f, h, width, unit, folds, int(lost.sum()))
