@@ -1,9 +1,12 @@
-"""Cortex meshes: reading, checks and repair, narrow-band level sets, and data transfer
-between mesh vertices and the band."""
+"""Cortex meshes: reading, checks and repair, narrow-band level sets, data transfer between
+mesh vertices and the band, and the smoothing of per-vertex data."""
 from .checks import MeshError, MeshReport, check_mesh, check_units, inspect_mesh, repair_mesh
 from .io import Mesh, convert_length, read_mesh, read_vertex_values, write_mesh
 from .levelset import FoldReport, MeshLevelSet, default_spacing, fold_report, mesh_level_set, vertex_normals
+from .smoothing import as_frames, fwhm_to_time, smooth_vertex_values
+from .transfer import band_to_vertices, vertex_to_band
 
 __all__ = ["MeshError", "MeshReport", "check_mesh", "check_units", "inspect_mesh", "repair_mesh",
            "Mesh", "convert_length", "read_mesh", "read_vertex_values", "write_mesh",
-           "FoldReport", "MeshLevelSet", "default_spacing", "fold_report", "mesh_level_set", "vertex_normals"]
+           "FoldReport", "MeshLevelSet", "default_spacing", "fold_report", "mesh_level_set", "vertex_normals",
+           "as_frames", "fwhm_to_time", "smooth_vertex_values", "band_to_vertices", "vertex_to_band"]
