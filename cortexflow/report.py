@@ -13,11 +13,12 @@ import json
 import os
 from pathlib import Path
 
+import h5py
 import matplotlib.pyplot as plt
 import numpy as np
 
 from . import figures
-from .io import read
+from .io import frame_rms, read
 
 __all__ = ["write_report", "report_path", "display_frame", "result_figures"]
 
@@ -27,10 +28,13 @@ def report_path(h5_path) -> Path:
     return Path(h5_path).with_suffix(".html")
 
 
-def display_frame(data) -> int:
-    """The frame with the largest RMS (the most informative one to show) of (T, V, m) data."""
-    data = np.asarray(data, dtype=float)
-    rms = np.sqrt(np.nanmean(data.reshape(data.shape[0], -1) ** 2, axis=1))
+def display_frame(h5_path) -> int:
+    """The frame with the largest RMS (the most informative one to show) of the file's first map."""
+    with h5py.File(h5_path, "r") as f:
+        names = list(f.get("maps", {}))
+    if not names:
+        return 0
+    rms = frame_rms(h5_path, names[0])
     return int(np.nanargmax(rms)) if np.any(np.isfinite(rms)) else 0
 
 
@@ -57,16 +61,18 @@ def _fmt(x) -> str:
     return "—" if x is None or (isinstance(x, float) and not np.isfinite(x)) else f"{x:.4g}"
 
 
-def result_figures(res) -> dict:
-    """The figures of a read file: ``"maps"`` (up to four maps at the most informative frame, lateral and
-    medial views) and ``"energy_<map>"`` (energy along the flow for up to six frames)."""
+def result_figures(h5_path) -> dict:
+    """The figures of a file: ``"maps"`` (up to four maps at the most informative frame, lateral and
+    medial views) and ``"energy_<map>"`` (energy along the flow for up to six frames).
+    Only that one frame of the maps is read."""
+    t = display_frame(h5_path)
+    res = read(h5_path, frames=[t])
     out = {}
     if res.maps and res.vertices is not None:
         first = next(iter(res.maps.values()))
-        t = display_frame(first.data)
         when = f", t = {res.times[t]:.4g} s" if res.times is not None and len(res.times) > t else ""
         vec = first.data.shape[2] > 1
-        shown = {name: _scalar(m.data[t]) for name, m in list(res.maps.items())[:4]}
+        shown = {name: _scalar(m.data[0]) for name, m in list(res.maps.items())[:4]}
         out["maps"] = figures.surface_maps_figure(res.vertices, res.faces, shown, unit=first.unit,
                                                   cmap="viridis" if vec else "RdBu_r",
                                                   title=f"frame {t}{when}" + (" (vector norm)" if vec else ""))
@@ -105,7 +111,7 @@ def write_report(h5_path, out=None, *, warnings=None, summary=None, title=None) 
     -------
     Path of the report.
     """
-    res = read(h5_path)
+    res = read(h5_path, frames=[])  # metadata and diagnostics; the figures read their one frame
     out = report_path(h5_path) if out is None else Path(out)
     notes = list(res.warnings) + list(warnings or [])
     parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(title or res.path.name)}"
@@ -132,9 +138,10 @@ def write_report(h5_path, out=None, *, warnings=None, summary=None, title=None) 
                      + (f" Level-set band: {len(res.levelset['band_indices'])} grid points at spacing "
                         f"{res.levelset['spacing'].tolist()} {res.levelset['unit']}." if res.levelset else "") + "</p>")
     parts.append("<h2>Maps</h2>")
-    parts.append(_table([(m.name, "×".join(map(str, m.data.shape)), m.unit, m.step, json.dumps(m.parameters))
+    parts.append(_table([(m.name, "×".join(map(str, (len(m.done),) + m.data.shape[1:])), m.unit, m.step,
+                          json.dumps(m.parameters))
                          for m in res.maps.values()], header=("map", "shape (T, V, m)", "unit", "step", "parameters")))
-    figs = result_figures(res)
+    figs = result_figures(h5_path)
     if "maps" in figs:
         parts.append("<h2>Before and after</h2>" + _img(figures.png_bytes(figs.pop("maps")), "maps"))
     parts.append("<h2>Diagnostics</h2>")

@@ -185,3 +185,13 @@ def test_describe_complete_and_partial(tmp_path):
     w.close()
     text = cio.describe(cio.partial_path(tmp_path / "part.h5"))
     assert "PARTIAL" in text and "3 of 4 frames done" in text
+
+
+def test_read_selected_frames_and_rms(tmp_path):
+    path = tmp_path / "out.h5"
+    _write(path)
+    part = cio.read(path, frames=[1, 3])
+    np.testing.assert_array_equal(part.maps["regularized"].data[:, 0, 0], [1, 3])
+    assert part.sensors["data"].shape == (2, 2) and len(part.times) == 4 and len(part.maps["regularized"].done) == 4
+    assert cio.read(path, frames=[]).maps["regularized"].data.shape == (0, 6, 2)
+    np.testing.assert_allclose(cio.frame_rms(path, "regularized", block=3), [0, 1, 2, 3])

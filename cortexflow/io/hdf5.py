@@ -33,6 +33,7 @@ __all__ = [
     "Result",
     "MapData",
     "read",
+    "frame_rms",
     "describe",
     "sha256",
     "partial_path",
@@ -419,15 +420,19 @@ class Result:
     levelset: dict | None = None
 
 
-def read(path, *, maps=None) -> Result:
+def read(path, *, maps=None, frames=None) -> Result:
     """Read a cortexflow HDF5 file (complete or partial).
 
     Parameters
     ----------
     path : path-like
     maps : iterable of str, optional
-        Names of the maps to load (default: all). Map data are loaded in full;
-        for long recordings open the file with h5py and slice ``/maps/<name>/data``.
+        Names of the maps to load (default: all).
+    frames : int, slice or increasing sequence of int, optional
+        Frames of the map data and of ``/sensors/data`` to load (default: all);
+        ``times``, ``done`` masks and diagnostics are always whole. For long
+        recordings this keeps memory bounded, as does slicing ``/maps/<name>/data``
+        with h5py.
 
     Raises
     ------
@@ -450,6 +455,7 @@ def read(path, *, maps=None) -> Result:
         if version.split(".")[0] != FORMAT_VERSION.split(".")[0]:
             raise FormatError(f"{path}: format_version {version!r} is not readable by this reader "
                               f"(knows {FORMAT_VERSION})")
+        sel = slice(None) if frames is None else ([frames] if isinstance(frames, (int, np.integer)) else frames)
         res = Result(
             path=path,
             format_version=version,
@@ -472,7 +478,7 @@ def read(path, *, maps=None) -> Result:
                 "position_unit": str(s["positions"].attrs.get("unit", "")),
             }
             if "data" in s:
-                res.sensors.update(data=s["data"][...], unit=str(s["data"].attrs.get("unit", "")),
+                res.sensors.update(data=s["data"][sel], unit=str(s["data"].attrs.get("unit", "")),
                                    sampling_rate=float(s["data"].attrs.get("sampling_rate", np.nan)))
         if "times" in f:
             res.times = f["times"][...]
@@ -488,7 +494,7 @@ def read(path, *, maps=None) -> Result:
                 diag = {k: v[...] for k, v in f["diagnostics"][name].items()}
             res.maps[name] = MapData(
                 name=name,
-                data=g["data"][...],
+                data=g["data"][sel],
                 unit=str(g.attrs.get("unit", "")),
                 step=str(g.attrs.get("step", "")),
                 parameters=json.loads(g.attrs.get("parameters", "{}")),
@@ -498,6 +504,17 @@ def read(path, *, maps=None) -> Result:
         if wanted is not None and wanted - set(res.maps):
             raise KeyError(f"{path}: no map named {sorted(wanted - set(res.maps))}; has {sorted(res.maps)}")
     return res
+
+
+def frame_rms(path, name, block=64) -> np.ndarray:
+    """Root-mean-square of every frame of map ``name`` (T,), read ``block`` frames at a time."""
+    with h5py.File(path, "r") as f:
+        data = f["maps"][name]["data"]
+        out = np.empty(data.shape[0])
+        for start in range(0, data.shape[0], block):
+            chunk = data[start:start + block]
+            out[start:start + len(chunk)] = np.sqrt(np.mean(chunk.reshape(len(chunk), -1) ** 2, axis=1))
+    return out
 
 
 def _shape(a):

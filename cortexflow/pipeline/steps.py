@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from ..flows import constraints as _constraints
-from ..io import Writer, read
+from ..io import Writer
 from .backends import run_frames
 
 __all__ = [
@@ -359,7 +359,7 @@ def render(h5_path, *, report=True, figures=True, warnings=None, summary=None, t
     made = {"report": None, "figures": []}
     if figures:
         stem = h5_path.with_suffix("")
-        for name, fig in result_figures(read(h5_path)).items():
+        for name, fig in result_figures(h5_path).items():
             made["figures"].append(save(fig, f"{stem}_{name}.png"))
     if report:
         made["report"] = write_report(h5_path, warnings=warnings, summary=summary, title=title)
