@@ -96,14 +96,14 @@ def _group(parent, name):
 
 
 def _preallocated(group, name, shape, dtype):
-    """A contiguous dataset with all its storage allocated now (writes then touch raw data only)."""
+    """A contiguous dataset with all its storage allocated now (writes then touch raw data only).
+    Its content is undefined until written."""
     dcpl = h5py.h5p.create(h5py.h5p.DATASET_CREATE)
     dcpl.set_alloc_time(h5py.h5d.ALLOC_TIME_EARLY)
-    dcpl.set_fill_time(h5py.h5d.FILL_TIME_ALLOC)
+    # no fill: creating a long recording's file costs nothing (sparse); the done mask says what is valid
+    dcpl.set_fill_time(h5py.h5d.FILL_TIME_NEVER)
     dcpl.set_obj_track_times(False)
     dtype = np.dtype(dtype)
-    fill = np.array([np.nan if dtype.kind == "f" else 0], dtype=dtype)
-    dcpl.set_fill_value(fill)
     space = h5py.h5s.create_simple(tuple(int(s) for s in shape))
     dsid = h5py.h5d.create(group.id, name.encode(), h5py.h5t.py_create(dtype), space, dcpl=dcpl)
     return h5py.Dataset(dsid)
