@@ -36,7 +36,7 @@ DEMO_CONFIG = {
     "mesh": {"path": "fsaverage5:pial_left"},
     "levelset": {"spacing": 2.0},
     "sensors": {"montage": "fsaverage_1005", "channels": "biosemi64"},
-    "synthetic": {"dipoles": 3, "frames": 10, "sfreq": 250.0, "noise": 0.5, "seed": 1},
+    "synthetic": {"dipoles": 3, "frames": 8, "sfreq": 250.0, "noise": 0.5, "seed": 1},
     "interpolate": {"method": "spline"},
     # EEG is in volts and the cortex in mm, so beta is in mm/V: 1e7 makes gradients of 0.1 uV/mm count
     "regularize": {"flow": "beltrami", "beta": 1e7, "time": 32.0},
