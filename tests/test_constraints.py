@@ -36,9 +36,9 @@ class Recording:
         if self.project:
             self.inner.project_velocity(bm, u, v)
 
-    def reproject(self, bm, u):
+    def reproject(self, bm, u, initial=False):
         self.before.append(self.inner._residual(bm.closest, bm.normals, u)[1])
-        return self.inner.reproject(bm, u)
+        return self.inner.reproject(bm, u, initial=initial)
 
 
 # --- the projections on plain arrays ----------------------------------------------------------

@@ -13,9 +13,9 @@ def _fibonacci_sphere(count):
     return np.c_[r * np.cos(phi), r * np.sin(phi), z]
 
 
-def _relative_error(manifold, h, box, initial, exact, t, points, flow=None, hops=1):
+def _relative_error(manifold, h, box, initial, exact, t, points, flow=None, hops=1, **options):
     bm = cf.BandedManifold.from_implicit(manifold, h, box[0], box[1], hops=hops)
-    result = cf.regularize(bm, bm.extend_function(initial), flow or cf.Heat(), t, record_energy=False)
+    result = cf.regularize(bm, bm.extend_function(initial), flow or cf.Heat(), t, record_energy=False, **options)
     got = bm.sample(result.u, points)[:, 0]
     want = exact(points)
     return np.max(np.abs(got - want)) / np.max(np.abs(want))
@@ -49,11 +49,13 @@ def test_sphere_projected_isotropic_flow_converges():
 
 
 def test_sphere_degree_two_harmonic_decays_as_exp_minus_6t():
+    """Faster-decaying content needs shorter steps than the default for its time error (about
+    0.075 lambda^3 dt^2 t, docs/math.md) to stay below the spatial error: 40 steps here."""
     f = lambda x: x[:, 0] * x[:, 1]
-    hs = [0.2, 0.1]
-    errors = [_relative_error(SPHERE, h, BOX3, f, lambda p: np.exp(-6 * 0.2) * f(p), 0.2, SPHERE_POINTS)
-              for h in hs]
-    assert errors[-1] < 2e-2, errors
+    hs = [0.1, 0.05]
+    errors = [_relative_error(SPHERE, h, BOX3, f, lambda p: np.exp(-6 * 0.2) * f(p), 0.2, SPHERE_POINTS,
+                              min_steps=40) for h in hs]
+    assert errors[-1] < 1e-3, errors
     assert _order(errors, hs) >= 1.8, errors
 
 
