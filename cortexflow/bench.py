@@ -12,7 +12,9 @@ sphere-heat
     sphere.
 stages
     The same sphere case with explicit Euler and with RKL2 at several stage
-    counts per step: error and operator evaluations (how the default was chosen).
+    counts per step: error and operator evaluations (how the default was chosen);
+    then the degree-2 harmonic xy (t = 0.2) with 10, 40 and 160 steps (time error
+    of faster-decaying content).
 beltrami-step
     Cost per band point of one evaluation of the Beltrami velocity (extension,
     face fluxes, divergence, penalty) for m = 1 and m = 3 channels, next to the
@@ -147,6 +149,16 @@ def stage_choice(h=0.05, t=0.5, stage_counts=(6, 8, 12, 16, 20)):
         rows.append({"case": "stages", "h": h, "band_points": len(bm), "scheme": scheme, "max_stages": stages,
                      "steps": res.steps, "stages": res.stages, "evaluations": res.steps * res.stages,
                      "error": err, "seconds": res.seconds})
+    # Faster-decaying content: the degree-2 harmonic xy (exp(-6 t)), t = 0.2, by step count.
+    f = lambda x: x[:, 0] * x[:, 1]
+    exact2 = np.exp(-6 * 0.2) * f(points)
+    u2 = bm.extend_function(f)
+    for steps in (10, 40, 160):
+        res = cf.regularize(bm, u2, cf.Heat(), 0.2, min_steps=steps, record_energy=False)
+        err = float(np.max(np.abs(bm.sample(res.u, points).reshape(-1) - exact2)) / np.max(np.abs(exact2)))
+        rows.append({"case": "stages", "h": h, "band_points": len(bm), "scheme": "rkl2 xy", "max_stages": 12,
+                     "steps": res.steps, "stages": res.stages, "evaluations": res.steps * res.stages,
+                     "error": err, "seconds": res.seconds})
     return rows
 
 
@@ -196,7 +208,7 @@ def _table(rows):
     lines = []
     for r in rows:
         if r["case"] == "stages":
-            lines.append(f"{r['case']:<18} h={r['h']:<5} {r['scheme']:>5} max_stages={r['max_stages']:<3} "
+            lines.append(f"{r['case']:<18} h={r['h']:<5} {r['scheme']:>8} max_stages={r['max_stages']:<3} "
                          f"{r['steps']:>5} steps x {r['stages']:>2} = {r['evaluations']:>5} evaluations   "
                          f"error {r['error']:.2e}   {r['seconds']:7.3f} s")
         elif r["case"] == "sphere-heat":
