@@ -145,7 +145,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _execution(args, run):
-    run["overwrite"] = bool(args.overwrite)
+    """Apply the execution options of the command line to a ``[run]`` table."""
+    if args.overwrite:
+        run["overwrite"] = True
     if args.scheduler:
         run["backend"], run["scheduler"] = "dask", args.scheduler
     elif args.backend:
@@ -216,21 +218,10 @@ def _run_config(raw_or_path, args, source):
 
     if isinstance(raw_or_path, dict):
         cfg = validate_config(raw_or_path, source=source)
-        result = run_pipeline(cfg, quiet=args.quiet, source=source)
     else:
         cfg = load_config(raw_or_path)
-        over = {}
-        if args.overwrite:
-            over["overwrite"] = True
-        if args.scheduler:
-            over.update(backend="dask", scheduler=args.scheduler)
-        elif args.backend:
-            over["backend"] = args.backend
-        if args.workers:
-            over["workers"] = args.workers
-        if args.no_report:
-            cfg["run"]["report"] = cfg["run"]["figures"] = False
-        result = run_pipeline(cfg, quiet=args.quiet, source=str(raw_or_path), **over)
+        _execution(args, cfg["run"])
+    result = run_pipeline(cfg, quiet=args.quiet, source=source)
     if result.status == "up to date":
         _say(args.quiet, f"{result.output}: up to date (same configuration and inputs); nothing to do")
         return EXIT_OK
