@@ -25,6 +25,8 @@ from .checks import check_mesh, repair_mesh
 
 __all__ = ["MeshLevelSet", "FoldReport", "mesh_level_set", "default_spacing", "fold_report", "vertex_normals"]
 
+_CHUNK = 250_000  # band nodes per batch of the smooth projection
+
 
 @dataclass
 class FoldReport:
@@ -342,10 +344,13 @@ def mesh_level_set(vertices, faces, spacing: float | None = None, *, half_width:
     band = Band(grid, flat)
     x = band.points
     vn = vertex_normals(v, f)
+    face_s, bary_s, lost = face.copy(), np.zeros((len(x), 3)), np.ones(len(x), dtype=bool)
     if projection == "smooth":
-        face_s, bary_s, lost = _smooth_projection(x, v, f, vn, face, closest, sd)
-    else:
-        face_s, bary_s, lost = face, np.zeros((len(x), 3)), np.ones(len(x), dtype=bool)
+        # in chunks: the Newton temporaries are a few dozen (3, n) arrays
+        for i in range(0, len(x), _CHUNK):
+            part = slice(i, i + _CHUNK)
+            face_s[part], bary_s[part], lost[part] = _smooth_projection(x[part], v, f, vn, face[part],
+                                                                        closest[part], sd[part])
     bary_p = np.clip(_barycentric(closest, v, f, face), 0.0, None)
     bary = np.where(lost[:, None], bary_p / bary_p.sum(1, keepdims=True), bary_s)
     face = np.where(lost, face, face_s)
