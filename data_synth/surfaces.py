@@ -16,7 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["icosphere", "real_spherical_harmonic", "FoldedSphere", "folded_sphere"]
+__all__ = ["icosphere", "real_spherical_harmonic", "FoldedSphere", "folded_sphere", "mesh_heat_reference",
+           "sulcal_probe"]
 
 
 def icosphere(subdivisions: int = 4, radius: float = 1.0, center=(0.0, 0.0, 0.0)):

@@ -99,3 +99,17 @@ def test_repairs_orientation_welding_and_degenerate_faces(sphere):
     v4, f4, done = repair_mesh(soup, faces)
     assert len(v4) == len(v) and len(f4) == len(f) and len(done) == 3
     check_mesh(v4, f4)
+
+
+def test_synthetic_folded_sphere_is_clean():
+    from data_synth.surfaces import folded_sphere
+
+    fs = folded_sphere(sulci=(-0.4, 0.3), gap=0.05, depth=0.3, spacing=0.03)
+    rep = check_mesh(fs.vertices, fs.faces)
+    assert rep.components == 1 and rep.signed_volume > 0 and rep.self_intersecting_faces == 0
+    assert set(np.unique(fs.bank)) == {-2, -1, 0, 1, 2}
+    # banks are flat and exactly a gap apart
+    for k in (1, 2):
+        upper, lower = fs.vertices[fs.bank == k, 2], fs.vertices[fs.bank == -k, 2]
+        np.testing.assert_allclose(upper.min() - lower.max(), fs.gap, atol=1e-12)
+        assert np.ptp(upper) < 1e-12 and np.ptp(lower) < 1e-12
