@@ -98,7 +98,7 @@ def test_fsaverage5_no_leak_across_sulci(fsaverage5_heat):
     v, f, ls = fsaverage5_heat
     bumps, opposite, seeds = sulcal_probe(v, f, ls.folds.gap_outside)
     assert len(seeds) >= 10 and opposite.sum() > 0
-    out = band_to_vertices(ls, regularize(ls.manifold, vertex_to_band(ls, bumps), Heat(), 4.0).u)
+    out = band_to_vertices(ls, regularize(ls.manifold, vertex_to_band(ls, bumps), Heat(), 4.0).u)[:, 0]
     ref = mesh_heat_reference(v, f, bumps, 4.0, refine=2)
     assert np.max(out[opposite] - ref[opposite]) <= 0.02 * np.ptp(bumps)
 
