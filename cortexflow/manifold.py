@@ -478,7 +478,8 @@ class BandedManifold:
         return self._masks[key]
 
     def integrate(self, f: np.ndarray) -> float:
-        return float(np.dot(self.quadrature_weights(), np.asarray(f, dtype=float)))
+        """Integral over M of band data f (N,) (no BLAS: see ``flows.stepping.spectral_radius``)."""
+        return float(np.sum(self.quadrature_weights() * np.asarray(f, dtype=float)))
 
 
 def _band_nodes(manifold: ImplicitManifold, grid: Grid, reach: float) -> np.ndarray:

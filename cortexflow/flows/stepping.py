@@ -101,9 +101,11 @@ def spectral_radius(op: ClosestPointOperator, iterations: int = 40, seed: int = 
         y = np.empty_like(x)
         estimate = 0.0
         for _ in range(iterations):
-            x /= np.linalg.norm(x)
+            # Norms without BLAS: BLAS threads spinning next to the kernels' OpenMP threads
+            # slow both down by an order of magnitude on a small machine.
+            x /= np.sqrt(np.sum(x * x))
             linear(x, y)
-            estimate = float(np.linalg.norm(y))
+            estimate = float(np.sqrt(np.sum(y * y)))
             x, y = y, x
         cache[key] = estimate
     return cache[key] * op.flow.stiffness()
