@@ -5,8 +5,8 @@
 1. nilearn's fsaverage5 pial surface (left hemisphere, shipped with nilearn, mm);
 2. MNE's ``fsaverage_1005`` montage restricted to the 64 channels of ``biosemi64``
    (same frame as fsaverage5, metres);
-3. synthetic EEG from three current dipoles on the cortex (homogeneous sphere head,
-   0.5 µV sensor noise; :func:`data_synth.eeg.simulate_eeg`), whose exact potential
+3. synthetic EEG from three current dipoles on the cortex (MNE's four-shell sphere head,
+   0.25 µV sensor noise; :func:`data_synth.eeg.simulate_eeg`), whose exact potential
    at every cortex vertex (radially projected onto the head sphere) is the ground truth;
 4. spherical-spline interpolation onto the cortex vertices;
 5. Beltrami regularization of every frame on the cortex's narrow-band level set;
@@ -36,10 +36,10 @@ DEMO_CONFIG = {
     "mesh": {"path": "fsaverage5:pial_left"},
     "levelset": {"spacing": 2.0},
     "sensors": {"montage": "fsaverage_1005", "channels": "biosemi64"},
-    "synthetic": {"dipoles": 3, "frames": 8, "sfreq": 250.0, "noise": 0.5, "seed": 1},
+    "synthetic": {"dipoles": 3, "frames": 8, "sfreq": 250.0, "noise": 0.25, "model": "mne-sphere", "seed": 1},
     "interpolate": {"method": "spline"},
-    # EEG is in volts and the cortex in mm, so beta is in mm/V: 1e7 makes gradients of 0.1 uV/mm count
-    "regularize": {"flow": "beltrami", "beta": 1e7, "time": 32.0},
+    # EEG is in volts and the cortex in mm, so beta is in mm/V: 1e6 makes gradients of 1 uV/mm count
+    "regularize": {"flow": "beltrami", "beta": 1e6, "time": 100.0},
 }
 
 

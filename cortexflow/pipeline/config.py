@@ -104,6 +104,8 @@ SCHEMA = {
         "sfreq": Key(_NUM, 250.0, minimum=0.0, exclusive_minimum=True),
         "noise": Key(_NUM, 0.5, minimum=0.0, help="sensor noise standard deviation, microvolts"),
         "seed": Key(int, 0),
+        "model": Key(str, "mne-sphere", choices=("homogeneous", "mne-sphere"),
+                     help="forward model: MNE's four-shell sphere (skull smoothing) or a homogeneous sphere"),
     },
     "interpolate": {
         "method": Key(str, "spline", choices=INTERPOLATION),

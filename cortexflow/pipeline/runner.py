@@ -206,7 +206,7 @@ def _eeg_inputs(config, mesh, warnings):
 
         y = config["synthetic"]
         eeg = simulate_eeg(montage, n_dipoles=y["dipoles"], sfreq=y["sfreq"], n_times=y["frames"],
-                           noise=y["noise"] * 1e-6, seed=y["seed"])
+                           noise=y["noise"] * 1e-6, model=y["model"], seed=y["seed"])
         sig = eeg.signals
         truth = eeg.potentials_at(mesh.vertices, unit=mesh.unit)
     report = check_coregistration(montage, mesh.vertices, mesh.faces, surface_unit=mesh.unit)
