@@ -282,37 +282,43 @@ class InterpolationPlan:
     frac: np.ndarray
 
     @classmethod
-    def build(cls, band: Band, targets, name: str = "targets") -> "InterpolationPlan":
+    def build(cls, band: Band, targets, name: str = "targets", chunk: int = 65536) -> "InterpolationPlan":
         grid = band.grid
         n = grid.ndim
         targets = _as_points(targets, n, name)
         rel = (targets - grid.origin) / grid.spacing
         cell = np.floor(rel).astype(np.int64)
-        frac = rel - cell
+        frac = np.ascontiguousarray(rel - cell)
         base = cell - 1
+        inside = np.all((base >= 0) & (base + 3 < grid.shape), axis=1)
+        base_flat = np.where(inside, grid.flat_index(np.where(inside[:, None], base, 0)), -1)
+        # Flat offsets of the 4^(n-1) grid lines of a stencil (all but the last axis vary).
         digits = np.stack(np.meshgrid(*[np.arange(4)] * (n - 1), indexing="ij"), axis=-1).reshape(-1, n - 1) \
             if n > 1 else np.zeros((1, 0), dtype=np.int64)
-        starts = base[:, None, :].repeat(len(digits), axis=1)
-        starts[:, :, : n - 1] += digits[None]
-        inside = np.all((starts >= 0) & (starts + np.r_[np.zeros(n - 1, int), 3] < grid.shape), axis=-1)
-        flat = np.where(inside, grid.flat_index(np.where(inside[..., None], starts, 0)), -1)
-        pos = band.lookup_flat(flat)
-        ok = pos >= 0
-        last = np.minimum(pos.astype(np.int64) + 3, len(band) - 1)
-        ok &= band.flat[last] == flat + 3
+        offsets = digits @ grid.strides[: n - 1]
+        line_start = np.empty((len(targets), len(offsets)), dtype=np.int32)
+        ok = inside.copy()
+        for lo in range(0, len(targets), chunk):
+            hi = min(len(targets), lo + chunk)
+            flat = np.where(inside[lo:hi, None], base_flat[lo:hi, None] + offsets[None, :], -1)
+            pos = band.lookup_flat(flat)
+            last = np.minimum(pos.astype(np.int64) + 3, len(band) - 1)
+            ok[lo:hi] &= np.all((pos >= 0) & (band.flat[last] == flat + 3), axis=1)
+            line_start[lo:hi] = pos
         if not np.all(ok):
-            bad = np.flatnonzero(~np.all(ok, axis=1))
+            bad = np.flatnonzero(~ok)
             raise StencilError(
                 f"{name}: the cubic interpolation stencil of {bad.size} of {len(targets)} points is not inside the "
                 f"band (first at {targets[bad[0]]}); the points must lie on or near the manifold and the band must "
                 f"be at least {required_half_width(n, 1):.2f} grid spacings wide")
-        return cls(pos.astype(np.int32), np.ascontiguousarray(frac))
+        return cls(line_start, frac)
 
     def nodes(self) -> np.ndarray:
         """(Q, 4^n) band positions of all stencil nodes."""
         return (self.line_start[:, :, None] + np.arange(4, dtype=np.int32)).reshape(len(self.line_start), -1)
 
-    def apply(self, values: np.ndarray, out: np.ndarray | None = None, node_tags=None, target_tags=None):
+    def apply(self, values: np.ndarray, out: np.ndarray | None = None, node_tags=None, target_tags=None,
+              min_dot: float = TAG_MIN_DOT):
         values = np.ascontiguousarray(values, dtype=float)
         squeeze = values.ndim == 1
         if squeeze:
@@ -323,7 +329,7 @@ class InterpolationPlan:
             kernel = cubic_interpolate_3d if self.frac.shape[1] == 3 else cubic_interpolate
             kernel(values, self.line_start, self.frac, out)
         else:
-            cubic_interpolate_tagged(values, self.line_start, self.frac, node_tags, target_tags, TAG_MIN_DOT, out)
+            cubic_interpolate_tagged(values, self.line_start, self.frac, node_tags, target_tags, min_dot, out)
         return out[:, 0] if squeeze else out
 
 
@@ -340,10 +346,13 @@ class BandedManifold:
         Gradients of the k level-set functions at the nodes (any non-zero length;
         only their span and Gram determinant enter, as in the paper).
     tags : (N, q) array, optional
-        Nodes whose tags have a dot product below 0.5 are never mixed by the
-        interpolation or the stencils (for a cortex: the outward normal at the
-        closest face, which separates the two banks of a sulcus).
+        Nodes whose tags have a dot product below ``tag_min_dot`` are never mixed
+        by the interpolation or the stencils (for a cortex: the outward normal,
+        which separates the two banks of a sulcus).
     name : str
+    tag_min_dot : float
+        Threshold on the tags' dot product (default 0.5: normals more than 60
+        degrees apart belong to different sheets).
 
     Notes
     -----
@@ -357,6 +366,7 @@ class BandedManifold:
     normals: np.ndarray
     tags: np.ndarray | None = None
     name: str = "banded manifold"
+    tag_min_dot: float = TAG_MIN_DOT
     _plan: InterpolationPlan = field(init=False, repr=False)
 
     def __post_init__(self):
@@ -378,6 +388,8 @@ class BandedManifold:
             self.tags = np.ascontiguousarray(self.tags, dtype=float)
             if self.tags.ndim != 2 or self.tags.shape[0] != N:
                 raise ValueError(f"BandedManifold: tags must be ({N}, q), got {self.tags.shape}")
+        if not (-1.0 <= self.tag_min_dot <= 1.0):
+            raise ValueError(f"BandedManifold: tag_min_dot must be in [-1, 1], got {self.tag_min_dot}")
         self._plan = InterpolationPlan.build(self.band, self.closest, "closest points of the band")
         self._masks = {}
 
@@ -435,7 +447,7 @@ class BandedManifold:
     def extend(self, u: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """The closest-point extension E u: every node takes the value at its closest point."""
         tags = self.tags
-        return self._plan.apply(u, out, tags, tags)
+        return self._plan.apply(u, out, tags, tags, self.tag_min_dot)
 
     def extend_function(self, f: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
         """Band data from a function on M, constant along the normal space: f(closest)."""
@@ -446,7 +458,8 @@ class BandedManifold:
         plan = InterpolationPlan.build(self.band, points, "sample points")
         if self.tags is not None and point_tags is None:
             raise ValueError("sample: this band has tags; pass point_tags (P, q) for the sample points")
-        return plan.apply(u, None, self.tags, None if point_tags is None else np.ascontiguousarray(point_tags, float))
+        return plan.apply(u, None, self.tags, None if point_tags is None else np.ascontiguousarray(point_tags, float),
+                          self.tag_min_dot)
 
     def active(self, hops: int) -> np.ndarray:
         """Nodes where a flow with the given stencil reach is evaluated; checks closure once."""

@@ -48,7 +48,7 @@ class Workspace:
         self.fw = np.zeros((N, m))
         self.coef = np.ones((N, m))
         self.tags = bm.tags if bm.tags is not None else np.zeros((N, 0))
-        self.min_dot = TAG_MIN_DOT
+        self.min_dot = getattr(bm, "tag_min_dot", TAG_MIN_DOT)
 
 
 class ClosestPointOperator:
