@@ -123,12 +123,13 @@ def test_tangent_and_unit_residuals_every_step_on_the_sphere(sphere_bm, flow):
         regularize(sphere_bm, u0, flow, 0.03, constraint=free, scheme="euler")
         if isinstance(constraint, Tangent):  # against the domain's normals directly
             assert np.max(np.abs(np.einsum("pn,pn->p", res.u, sphere_bm.normals[:, :, 0]))) <= 1e-10
-            assert max(rec.before[1:]) <= 1e-12  # a linear constraint: projected steps stay on it
-            assert max(free.before[1:]) > 1e-3
+            # before[0]: the input, before[1]: after the extension, then one entry per step
+            assert max(rec.before[2:]) <= 1e-12  # a linear constraint: projected steps stay on it
+            assert max(free.before[2:]) > 1e-3
         else:
             assert np.max(np.abs(np.linalg.norm(res.u, axis=1) - 1)) <= 1e-10
             # projected steps drift off the sphere only at second order in the step
-            assert np.median(rec.before[1:]) < min(0.01, 0.2 * np.median(free.before[1:]))
+            assert np.median(rec.before[2:]) < min(0.01, 0.2 * np.median(free.before[2:]))
 
 
 def test_tangent_unit_fields_on_a_circle_point_along_it(circle_bm):

@@ -260,10 +260,12 @@ def regularize(bm: BandedManifold, u0, flow: Flow, time: float, *, scheme: str =
     step = time / n_steps if n_steps else step
     stages = 1 if scheme == "euler" else rkl2_stages(step, dt_euler)
 
-    u = bm.extend(u)
     residuals = []
     if constraint is not None:
-        residuals.append(constraint.reproject(bm, u, initial=True))
+        constraint.reproject(bm, u, initial=True)  # warns about the input's own violation
+    u = bm.extend(u)
+    if constraint is not None:
+        residuals.append(constraint.reproject(bm, u))  # and removes the extension's interpolation error
     times = [0.0]
     energies = [op.energy(u)] if record_energy else []
     ly0 = np.empty_like(u)
