@@ -34,15 +34,9 @@ import time
 
 import numpy as np
 
+from data_synth.surfaces import sphere_points
+
 __all__ = ["main", "sphere_heat", "beltrami_step", "stage_choice", "copy_bandwidth"]
-
-
-def _fibonacci_sphere(count):
-    i = np.arange(count) + 0.5
-    z = 1 - 2 * i / count
-    phi = np.pi * (1 + 5 ** 0.5) * i
-    r = np.sqrt(1 - z ** 2)
-    return np.c_[r * np.cos(phi), r * np.sin(phi), z]
 
 
 def _best_of(repeats, fn):
@@ -97,7 +91,7 @@ def sphere_heat(h=0.05, t=0.5, repeats=3, baseline_repeats=2):
 
     sphere = cf.ImplicitManifold.sphere()
     bm = cf.BandedManifold.from_implicit(sphere, h, [-1] * 3, [1] * 3, hops=1)
-    points = _fibonacci_sphere(4000)
+    points = sphere_points(4000)
     exact = np.exp(-2 * t) * points[:, 2]
     u0 = bm.extend_function(lambda x: x[:, 2])
 
@@ -109,7 +103,8 @@ def sphere_heat(h=0.05, t=0.5, repeats=3, baseline_repeats=2):
     ours = min(runs, key=lambda r: r.seconds)
     # The power iteration for the stable step is part of solving; it is cached after the first run.
     setup, _ = _best_of(1, lambda: cf.flows.stepping.spectral_radius(
-        cf.flows.stepping.ClosestPointOperator(bm, cf.Heat(), 1), iterations=41))
+        cf.flows.stepping.ClosestPointOperator(bm, cf.Heat(), 1), iterations=cf.flows.stepping.POWER_ITERATIONS,
+        seed=1))
 
     E = _extension_matrix(bm)
     L = _laplacian_matrix(bm)
@@ -138,7 +133,7 @@ def stage_choice(h=0.05, t=0.5, stage_counts=(6, 8, 12, 16, 20)):
     import cortexflow as cf
 
     bm = cf.BandedManifold.from_implicit(cf.ImplicitManifold.sphere(), h, [-1] * 3, [1] * 3, hops=1)
-    points = _fibonacci_sphere(4000)
+    points = sphere_points(4000)
     exact = np.exp(-2 * t) * points[:, 2]
     u0 = bm.extend_function(lambda x: x[:, 2])
     rows = []

@@ -55,6 +55,15 @@ def _midpoint_subdivide(v, f):
     return v, f
 
 
+def sphere_points(count: int, radius: float = 1.0) -> np.ndarray:
+    """``count`` nearly uniform points on the sphere of given radius (Fibonacci lattice), (count, 3)."""
+    i = np.arange(count) + 0.5
+    z = 1 - 2 * i / count
+    phi = np.pi * (1 + 5 ** 0.5) * i
+    r = np.sqrt(1 - z ** 2)
+    return radius * np.c_[r * np.cos(phi), r * np.sin(phi), z]
+
+
 def real_spherical_harmonic(l: int, m: int, points, center=(0.0, 0.0, 0.0)):
     """Orthonormal real spherical harmonic Y_lm evaluated at the directions of ``points``.
 

@@ -3,14 +3,7 @@ import numpy as np
 import pytest
 
 import cortexflow as cf
-
-
-def _fibonacci_sphere(count):
-    i = np.arange(count) + 0.5
-    z = 1 - 2 * i / count
-    phi = np.pi * (1 + 5 ** 0.5) * i
-    r = np.sqrt(1 - z ** 2)
-    return np.c_[r * np.cos(phi), r * np.sin(phi), z]
+from data_synth.surfaces import sphere_points
 
 
 def _relative_error(manifold, h, box, initial, exact, t, points, flow=None, hops=1, **options):
@@ -26,7 +19,7 @@ def _order(errors, spacings):
 
 
 SPHERE = cf.ImplicitManifold.sphere()
-SPHERE_POINTS = _fibonacci_sphere(3000)
+SPHERE_POINTS = sphere_points(3000)
 BOX3 = ([-1] * 3, [1] * 3)
 
 

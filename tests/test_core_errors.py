@@ -76,3 +76,17 @@ def test_banded_manifold_validates_arrays(bm):
     bad[0, 0, 0] = np.nan
     with pytest.raises(ValueError, match="normals contains NaN"):
         cf.BandedManifold(bm.band, bm.closest, bad)
+
+
+@pytest.mark.parametrize("manifold, hops", [(cf.ImplicitManifold.sphere(), 1), (cf.ImplicitManifold.sphere(), 2),
+                                            (cf.ImplicitManifold.circle(), 1)], ids=["sphere", "sphere-2hop", "circle"])
+def test_default_power_iteration_is_close_to_the_converged_spectral_radius(manifold, hops):
+    """The stable step rests on 20 power iterations and a 0.85 safety factor: the estimate must
+    be within 8% of the converged one (it approaches it from below)."""
+    from cortexflow.flows.stepping import POWER_ITERATIONS, ClosestPointOperator, spectral_radius
+
+    bm = cf.BandedManifold.from_implicit(manifold, 0.1, [-1] * 3, [1] * 3, hops=hops)
+    flow = cf.Heat() if hops == 1 else cf.Isotropic()
+    quick = spectral_radius(ClosestPointOperator(bm, flow, 1), iterations=POWER_ITERATIONS)
+    converged = spectral_radius(ClosestPointOperator(bm, flow, 1), iterations=300)
+    assert 0.92 * converged <= quick <= converged * (1 + 1e-9)

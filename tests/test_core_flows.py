@@ -4,6 +4,7 @@ import pytest
 
 import cortexflow as cf
 from cortexflow.flows.stepping import ClosestPointOperator
+from data_synth.surfaces import sphere_points
 
 SPHERE = cf.ImplicitManifold.sphere()
 
@@ -11,14 +12,6 @@ SPHERE = cf.ImplicitManifold.sphere()
 @pytest.fixture(scope="module")
 def sphere_band():
     return cf.BandedManifold.from_implicit(SPHERE, 0.1, [-1] * 3, [1] * 3)
-
-
-def _surface_points(count=4000):
-    i = np.arange(count) + 0.5
-    z = 1 - 2 * i / count
-    phi = np.pi * (1 + 5 ** 0.5) * i
-    r = np.sqrt(1 - z ** 2)
-    return np.c_[r * np.cos(phi), r * np.sin(phi), z]
 
 
 def _velocity(bm, flow, u):
@@ -49,7 +42,7 @@ def test_beltrami_with_tiny_beta_is_the_heat_flow(sphere_band, m):
     # And the time evolution: Beltrami(1e-4) and heat agree to discretization error at t = 0.5.
     res_b = cf.regularize(sphere_band, u[:, :1], cf.Beltrami(1e-4), 0.5, record_energy=False)
     res_h = cf.regularize(sphere_band, u[:, :1], cf.Heat(), 0.5, record_energy=False)
-    points = _surface_points(500)
+    points = sphere_points(500)
     diff = sphere_band.sample(res_b.u, points) - sphere_band.sample(res_h.u, points)
     assert np.max(np.abs(diff)) < 1e-2 * np.max(np.abs(sphere_band.sample(res_h.u, points)))
 
@@ -92,7 +85,7 @@ def _cap_experiment(bm, flow, u0, clean_points, points, target_noise, t_max):
 
 def test_tv_and_large_beta_beltrami_keep_a_noisy_cap_sharper_than_heat(sphere_band):
     bm = sphere_band
-    points = _surface_points()
+    points = sphere_points(4000)
     cap = lambda x: (x[:, 2] > CAP_LEVEL).astype(float)
     rng = np.random.default_rng(0)
     u0 = bm.extend(bm.extend_function(cap) + 0.3 * rng.standard_normal(len(bm)))
@@ -115,7 +108,7 @@ def test_three_channel_beltrami_keeps_common_edges_aligned(sphere_band):
     run channel by channel lets the weak edge wash out, at no better noise level.
     """
     bm = sphere_band
-    points = _surface_points()
+    points = sphere_points(4000)
     rng = np.random.default_rng(2)
     jumps = np.array([1.0, 0.25, -0.5])
     edge = lambda x: (x[:, 2] > CAP_LEVEL).astype(float)[:, None] * jumps
@@ -176,7 +169,7 @@ def test_default_steps_damp_grid_scale_noise_like_the_exact_flow(sphere_band):
     bm = sphere_band
     rng = np.random.default_rng(3)
     noise = bm.extend(rng.standard_normal(len(bm)))
-    points = _surface_points(2000)
+    points = sphere_points(2000)
     at = lambda r: bm.sample(r.u, points)
     kw = dict(record_energy=False)
     reference = at(cf.regularize(bm, noise, cf.Heat(), 0.01, min_steps=100, **kw))

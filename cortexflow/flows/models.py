@@ -30,7 +30,13 @@ class Flow:
         return {}
 
     def velocity(self, bm, w, work, out):
+        """F(w) on the band, and the nodes' diffusion coefficients in ``work.coef``."""
         raise NotImplementedError
+
+    def penalized_velocity(self, bm, u, w, work, penalty, out):
+        """F(w) - penalty coef (u - w): the stabilised closest-point velocity at state u, w = E u."""
+        self.velocity(bm, w, work, work.fw)
+        stencils.penalized_velocity(work.fw, u, w, penalty, work.coef, out)
 
     def energy_density(self, bm, w, work) -> np.ndarray:
         raise NotImplementedError
@@ -70,9 +76,9 @@ class Heat(Flow):
     hops = 1
     name = "heat"
 
-    def velocity(self, bm, w, work, out):
-        stencils.laplacian(w, bm.band.neighbors, 1.0 / bm.band.grid.spacing ** 2, bm.active(1),
-                           work.tags, work.min_dot, out)
+    def penalized_velocity(self, bm, u, w, work, penalty, out):
+        stencils.laplacian(w, u, bm.band.neighbors, 1.0 / bm.band.grid.spacing ** 2, bm.active(1),
+                           work.tags, work.min_dot, penalty, out)
 
     def energy_density(self, bm, w, work):
         full = _central(bm, w, work)

@@ -70,8 +70,7 @@ class ClosestPointOperator:
 
     def __call__(self, u, out):
         w = self.bm.extend(u, self.work.extended)
-        self.flow.velocity(self.bm, w, self.work, self.work.fw)
-        stencils.penalized_velocity(self.work.fw, u, w, self.penalty, self.work.coef, out)
+        self.flow.penalized_velocity(self.bm, u, w, self.work, self.penalty, out)
         if self.constraint is not None:
             self.constraint.project_velocity(self.bm, u, out)
         return out
@@ -81,7 +80,14 @@ class ClosestPointOperator:
         return self.bm.integrate(self.flow.energy_density(self.bm, w, self.work))
 
 
-def spectral_radius(op: ClosestPointOperator, iterations: int = 40, seed: int = 0) -> float:
+# The power iteration approaches rho from below: after 20 iterations it is within a few percent
+# of its converged value (tests/test_core_errors.py checks 8% on sphere and circle bands), and
+# the safety factor on the Euler limit covers that as well as the usual margin.
+POWER_ITERATIONS = 20
+EULER_SAFETY = 0.85
+
+
+def spectral_radius(op: ClosestPointOperator, iterations: int = POWER_ITERATIONS, seed: int = 0) -> float:
     """Estimate of the largest |eigenvalue| of the linear(ised) operator, by power iteration.
 
     For nonlinear flows the iteration runs on the linear flow of the same
@@ -196,7 +202,7 @@ def regularize(bm: BandedManifold, u0, flow: Flow, time: float, *, scheme: str =
     dt : float, optional
         Step length. Default: RKL2 steps of ``max_stages`` stages at the stable
         limit, shortened so that a whole number of steps reaches ``time``;
-        Euler at 0.9 of its stable limit. A dt that is unstable raises.
+        Euler at 0.85 of its estimated stable limit. A dt that is unstable raises.
     max_stages : int
         Stages per RKL2 step when dt is chosen automatically.
     min_steps : int
@@ -241,7 +247,7 @@ def regularize(bm: BandedManifold, u0, flow: Flow, time: float, *, scheme: str =
         raise ValueError(f"regularize: min_steps must be >= 1, got {min_steps}")
     m = u.shape[1]
     op = ClosestPointOperator(bm, flow, m, constraint)
-    dt_euler = 0.9 * 2.0 / spectral_radius(op)
+    dt_euler = EULER_SAFETY * 2.0 / spectral_radius(op)
     if scheme == "euler":
         step = dt_euler if dt is None else float(dt)
         if step > dt_euler * (1 + 1e-9):

@@ -39,27 +39,27 @@ def _tags_agree(tags, a, b, min_dot):
 
 
 @nb.njit(parallel=True, cache=True)
-def laplacian(w, nbr, inv_h2, active, tags, min_dot, out):
-    """(2n+1)-point Laplacian of w on active nodes, 0 elsewhere."""
+def laplacian(w, u, nbr, inv_h2, active, tags, min_dot, penalty, out):
+    """(2n+1)-point Laplacian of w on active nodes, minus penalty (u - w) everywhere.
+
+    The heat flow's whole stabilised velocity in one pass (its diffusion coefficient is 1).
+    """
     n_pts, m = w.shape
     n = inv_h2.size
     n_chunks, size = chunk_bounds(n_pts)
     for c in nb.prange(n_chunks):
         for i in range(c * size, min(n_pts, (c + 1) * size)):
-            if not active[i]:
-                for j in range(m):
-                    out[i, j] = 0.0
-                continue
             for j in range(m):
-                s = 0.0
-                for d in range(n):
-                    lo = nbr[i, 2 * d]
-                    hi = nbr[i, 2 * d + 1]
-                    if not _tags_agree(tags, i, lo, min_dot):
-                        lo = i
-                    if not _tags_agree(tags, i, hi, min_dot):
-                        hi = i
-                    s += (w[lo, j] + w[hi, j] - 2.0 * w[i, j]) * inv_h2[d]
+                s = -penalty * (u[i, j] - w[i, j])
+                if active[i]:
+                    for d in range(n):
+                        lo = nbr[i, 2 * d]
+                        hi = nbr[i, 2 * d + 1]
+                        if not _tags_agree(tags, i, lo, min_dot):
+                            lo = i
+                        if not _tags_agree(tags, i, hi, min_dot):
+                            hi = i
+                        s += (w[lo, j] + w[hi, j] - 2.0 * w[i, j]) * inv_h2[d]
                 out[i, j] = s
 
 
