@@ -67,8 +67,9 @@ def _add_flow(p):
     g.add_argument("--p", type=_number(float, 1.0, exclusive=False, maximum=2.0), default=1.5,
                    help="p-harmonic exponent in [1, 2] (default 1.5)")
     g.add_argument("--epsilon", type=_number(float, 0.0), help="TV / p-harmonic regularization of |grad u|")
-    g.add_argument("--constraint", choices=("none", "tangent", "unit"), default="none",
-                   help="values constraint: tangent (3-vectors tangent to the surface) or unit (unit vectors)")
+    g.add_argument("--constraint", choices=("none", "tangent", "unit", "tangent+unit"), default="none",
+                   help="values constraint: tangent (3-vectors tangent to the surface), unit (unit vectors), "
+                        "or both (unit tangent directions; a closed surface forces zeros somewhere)")
     g.add_argument("--spacing", type=_number(float, 0.0), help="grid spacing in mesh units "
                                                                 "(default: chosen from the mesh)")
     g.add_argument("--unit", default="mm", choices=("mm", "cm", "m"), help="length unit of the mesh (default mm)")

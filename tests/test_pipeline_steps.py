@@ -50,3 +50,13 @@ def test_tangent_constraint_keeps_vectors_tangent(sphere_levelset):
     normal_part = lambda u: np.abs(np.sum(u * n, axis=1)).max() / np.linalg.norm(u, axis=1).max()
     assert normal_part(tangent) < 0.05 and diag["residual"] < 1e-8
     assert normal_part(tangent) < normal_part(free)
+
+
+def test_tangent_and_unit_constraints_together_by_name():
+    from cortexflow.flows.constraints import Combined, Tangent, UnitNorm, constraint_from_names
+    from cortexflow.pipeline.config import CONSTRAINTS
+
+    assert "tangent+unit" in CONSTRAINTS
+    both = constraint_from_names("tangent+unit")
+    assert isinstance(both, Combined)
+    assert [type(c) for c in both.parts] == [Tangent, UnitNorm]

@@ -13,12 +13,13 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
+from .steps import CONSTRAINTS
+
 __all__ = ["ConfigError", "SCHEMA", "load_config", "validate_config", "FLOWS"]
 
 FLOWS = ("heat", "isotropic", "beltrami", "tv", "pharmonic")
 INTERPOLATION = ("spline", "surface-harmonic", "surface-biharmonic", "nearest", "idw")
 LAYOUTS = ("channels x time", "time x channels")
-CONSTRAINTS = ("none", "tangent", "unit")
 
 
 class ConfigError(ValueError):

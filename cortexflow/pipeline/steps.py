@@ -44,7 +44,7 @@ __all__ = [
 
 BUILTIN_PREFIX = "fsaverage5:"
 #: value constraints by name (classes of cortexflow.flows.constraints, made per frame)
-CONSTRAINTS = {"none": None, "tangent": _constraints.Tangent, "unit": _constraints.UnitNorm}
+CONSTRAINTS = ("none", "tangent", "unit", "tangent+unit")
 _FS_SURFACES = {"pial": "pial", "white": "white_matter", "inflated": "inflated", "sphere": "sphere"}
 _FS_MAPS = {"thickness": "thickness", "sulc": "sulcal", "curv": "curvature", "area": "area"}
 _HEMIS = {"left": "left", "right": "right", "lh": "left", "rh": "right"}
@@ -242,9 +242,8 @@ class Regularizer:
         from ..flows import regularize
         from ..mesh.transfer import band_to_vertices, vertex_to_band
 
-        constraint = CONSTRAINTS[self.constraint]
         res = regularize(self.levelset.manifold, vertex_to_band(self.levelset, frame), self.flow, self.time,
-                         constraint=None if constraint is None else constraint())
+                         constraint=_constraints.constraint_from_names(self.constraint))
         out = band_to_vertices(self.levelset, res.u)
         energies = np.asarray(res.energies, dtype=float)
         residuals = np.asarray(res.residuals, dtype=float)
