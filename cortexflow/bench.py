@@ -85,7 +85,7 @@ def _laplacian_matrix(bm):
                          shape=(len(bm), len(bm)))
 
 
-def sphere_heat(h=0.05, t=0.5, repeats=3, baseline_repeats=2):
+def sphere_heat(h=0.05, t=0.5, repeats=5, baseline_repeats=2):
     """The sphere-heat case: returns a dict (see the module docstring)."""
     import cortexflow as cf
 

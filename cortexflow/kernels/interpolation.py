@@ -35,7 +35,7 @@ def _line_weights(frac, q, n, w, wl):
         wl[line] = prod
 
 
-@nb.njit(parallel=True, cache=True, fastmath=True)
+@nb.njit(parallel=True, cache=True)
 def cubic_interpolate(values, line_start, frac, out):
     """``out[q] = sum_nodes w(frac[q]) * values[node]`` for every target q.
 
@@ -62,9 +62,12 @@ def cubic_interpolate(values, line_start, frac, out):
                 out[q, j] = acc
 
 
+# fastmath only here: it lets the 16-line sum vectorise (about 20% of a heat step). On the flux
+# kernel it made freshly compiled and cached code differ in the last bits, which broke the
+# bit-identical results across backends (tests/test_pipeline_backends.py, cold numba cache).
 @nb.njit(parallel=True, cache=True, fastmath=True)
 def cubic_interpolate_3d(values, line_start, frac, out):
-    """:func:`cubic_interpolate` unrolled for n = 3 (the cortex case): same result, about twice as fast."""
+    """:func:`cubic_interpolate` unrolled for n = 3 (the cortex case): same result to rounding, about twice as fast."""
     n_targets = line_start.shape[0]
     m = values.shape[1]
     n_chunks, size = chunk_bounds(n_targets)

@@ -221,7 +221,7 @@ def face_fluxes(w, grad, nbr, G, inv_h, full, kind, beta, p, eps, tags, min_dot,
                     flux[i, d, j] = y[j]
 
 
-@nb.njit(parallel=True, cache=True, fastmath=True)
+@nb.njit(parallel=True, cache=True)
 def face_fluxes_codim1(w, grad, nbr, G, inv_h, full, kind, beta, p, eps, tags, min_dot,
                        flux, sqrt_g, coef):
     """:func:`face_fluxes` for one level set (k = 1), closed forms only: the same result
