@@ -99,28 +99,6 @@ class Grid:
         index = np.asarray(index)
         return np.all((index >= 0) & (index < self.shape), axis=-1)
 
-    def nodes_within(self, centers, radius, chunk=200_000) -> np.ndarray:
-        """Sorted unique flat indices of nodes within ``radius`` (per axis box) of any centre.
-
-        ``centers`` is (N, n). Work is proportional to N times the number of nodes
-        in one box, never to the grid's size.
-        """
-        centers = np.asarray(centers, dtype=float)
-        reach = np.ceil(np.asarray(radius, dtype=float) / self.spacing).astype(np.int64)
-        offsets = np.stack(
-            np.meshgrid(*[np.arange(-r, r + 1) for r in reach], indexing="ij"), axis=-1
-        ).reshape(-1, self.ndim)
-        found = []
-        step = max(1, chunk // max(1, len(offsets)))
-        for start in range(0, len(centers), step):
-            base = np.rint((centers[start:start + step] - self.origin) / self.spacing).astype(np.int64)
-            cand = (base[:, None, :] + offsets[None, :, :]).reshape(-1, self.ndim)
-            cand = cand[self.contains(cand)]
-            found.append(np.unique(self.flat_index(cand)))
-        if not found:
-            return np.zeros(0, dtype=np.int64)
-        return np.unique(np.concatenate(found))
-
 
 class Band:
     """A set of grid nodes with neighbour tables.
@@ -169,15 +147,6 @@ class Band:
     def points(self) -> np.ndarray:
         """(N, n) coordinates of the band's nodes."""
         return self.grid.coordinates(self.index)
-
-    def lookup(self, index) -> np.ndarray:
-        """Band positions of (..., n) multi-indices, -1 where a node is not in the band."""
-        index = np.asarray(index, dtype=np.int64)
-        shape = index.shape[:-1]
-        index = index.reshape(-1, self.ndim)
-        inside = self.grid.contains(index)
-        flat = np.where(inside, self.grid.flat_index(np.where(inside[:, None], index, 0)), -1)
-        return self.lookup_flat(flat).reshape(shape)
 
     def lookup_flat(self, flat) -> np.ndarray:
         """Band positions of flat indices, -1 where absent (negative input counts as absent)."""
