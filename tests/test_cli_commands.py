@@ -75,7 +75,7 @@ def test_run_synthetic_eeg_pipeline(tmp_path, capsys):
     centre = fit_sphere(load_montage("fsaverage_1005").positions)[0] * 1000.0  # mm
     v, f = icosphere(3, radius=60.0, center=centre)
     write_mesh(tmp_path / "brain.obj", v, f)
-    (tmp_path / "eeg.toml").write_text(f"""
+    (tmp_path / "eeg.toml").write_text("""
 [run]
 output = "eeg.h5"
 [mesh]

@@ -1,6 +1,5 @@
 """Accuracy against exact solutions, with observed convergence orders over two resolutions or more."""
 import numpy as np
-import pytest
 
 import cortexflow as cf
 from data_synth.surfaces import sphere_points
