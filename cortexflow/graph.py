@@ -95,7 +95,7 @@ class GraphDomain:
         self.height = height
         self.normals = np.concatenate([-grad, np.ones((len(x), 1))], axis=1)[:, :, None].copy()
         self.area_element = np.sqrt(1.0 + np.sum(grad ** 2, axis=1))
-        self._masks = {}
+        self._cache = {}
 
     @property
     def ndim(self) -> int:
@@ -116,14 +116,14 @@ class GraphDomain:
 
     def active(self, hops: int) -> np.ndarray:
         key = ("active", hops)
-        if key not in self._masks:
+        if key not in self._cache:
             nb = self.band.neighbors
             mask = np.all(nb >= 0, axis=1)
             if hops == 2:
                 second = nb[np.maximum(nb, 0)]
                 mask &= np.all(second.reshape(len(nb), -1) >= 0, axis=1)
-            self._masks[key] = mask
-        return self._masks[key]
+            self._cache[key] = mask
+        return self._cache[key]
 
     def extend(self, u, out=None):
         """Identity: data on a parametrised surface need no normal extension."""

@@ -391,7 +391,7 @@ class BandedManifold:
         if not (-1.0 <= self.tag_min_dot <= 1.0):
             raise ValueError(f"BandedManifold: tag_min_dot must be in [-1, 1], got {self.tag_min_dot}")
         self._plan = InterpolationPlan.build(self.band, self.closest, "closest points of the band")
-        self._masks = {}
+        self._cache = {}
 
     # --- construction -------------------------------------------------------------
     @classmethod
@@ -463,7 +463,7 @@ class BandedManifold:
 
     def active(self, hops: int) -> np.ndarray:
         """Nodes where a flow with the given stencil reach is evaluated; checks closure once."""
-        if hops not in self._masks:
+        if hops not in self._cache:
             mask = self.band.has_full_stencil(hops)
             used = np.unique(self._plan.nodes())
             if not np.all(mask[used]):
@@ -472,8 +472,8 @@ class BandedManifold:
                     f"{self.name}: the band is too thin for a stencil of reach {hops}: {missing.size} nodes used by "
                     f"the closest-point extension lack neighbours (first at {self.band.points[missing[0]]}); "
                     f"build the band with half_width >= {required_half_width(self.ndim, hops):.2f} grid spacings")
-            self._masks[hops] = mask
-        return self._masks[hops]
+            self._cache[hops] = mask
+        return self._cache[hops]
 
     def quadrature_weights(self, width: float = 2.0) -> np.ndarray:
         """Weights w such that sum(w * f) approximates the integral of f over M (paper eq. 2).
@@ -482,13 +482,13 @@ class BandedManifold:
         normal-space coordinates r = Q^T (x - cp(x)), times the cell volume.
         """
         key = ("quad", width)
-        if key not in self._masks:
+        if key not in self._cache:
             eps = width * self.band.grid.spacing.max()
             q, _ = np.linalg.qr(self.normals)
             r = np.einsum("pnk,pn->pk", q, self.band.points - self.closest)
             delta = np.where(np.abs(r) < eps, (1 + np.cos(np.pi * r / eps)) / (2 * eps), 0.0)
-            self._masks[key] = np.prod(delta, axis=1) * np.prod(self.band.grid.spacing)
-        return self._masks[key]
+            self._cache[key] = np.prod(delta, axis=1) * np.prod(self.band.grid.spacing)
+        return self._cache[key]
 
     def integrate(self, f: np.ndarray) -> float:
         """Integral over M of band data f (N,) (no BLAS: see ``flows.stepping.spectral_radius``)."""

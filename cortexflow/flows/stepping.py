@@ -97,11 +97,10 @@ def spectral_radius(op: ClosestPointOperator, iterations: int = POWER_ITERATIONS
     from .models import PHarmonic
 
     key = ("spectral radius", op.flow.hops, iterations, seed)
-    cache = op.bm._masks
+    cache = op.bm._cache
     if key not in cache:
-        linear = op if op.flow.hops == 1 else ClosestPointOperator(op.bm, PHarmonic(2.0), 1)
-        if op.flow.hops == 1 and op.work.fw.shape[1] != 1:
-            linear = ClosestPointOperator(op.bm, op.flow, 1)
+        # One channel, no value constraint: the linear flow of the same stencil.
+        linear = ClosestPointOperator(op.bm, op.flow if op.flow.hops == 1 else PHarmonic(2.0), 1)
         rng = np.random.default_rng(seed)
         x = rng.standard_normal((len(op.bm), 1))
         y = np.empty_like(x)
