@@ -5,6 +5,7 @@ and the heat flow against libigl's cotangent-Laplacian reference.
     python benchmarks/bench_levelset.py --spacing 1.0 0.5     # several spacings
     python benchmarks/bench_levelset.py --accuracy            # + heat flow at t = 4 mm^2 vs reference
     python benchmarks/bench_levelset.py --accuracy --tag-by face --projection polyhedral   # variants
+    python benchmarks/bench_levelset.py --accuracy --tag-min-dot 0.5   # a stricter sheet separation
 
 Every case runs in a fresh process so that its peak memory is its own. Prints a
 table, then one JSON object per case.
@@ -33,7 +34,8 @@ def _smooth_field(v):
             + 0.5 * np.cos(2 * np.pi * (v[:, 2] - c[2]) / 45))
 
 
-def _case(spacing, accuracy, projection, tag_by):
+def _case(spacing, accuracy, projection, tag_by, tag_min_dot=None):
+    from cortexflow.manifold import TAG_MIN_DOT
     from cortexflow.mesh import mesh_level_set
 
     import igl
@@ -44,12 +46,15 @@ def _case(spacing, accuracy, projection, tag_by):
     creases = float(np.mean(np.einsum("ij,ikj->ik", fn, fn[tt]) < 0.5))
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     start = time.perf_counter()
-    ls = mesh_level_set(v, f, spacing, projection=projection, tag_by=tag_by, name="fsaverage5 lh.pial")
+    tag_min_dot = TAG_MIN_DOT if tag_min_dot is None else tag_min_dot
+    ls = mesh_level_set(v, f, spacing, projection=projection, tag_by=tag_by, tag_min_dot=tag_min_dot,
+                        name="fsaverage5 lh.pial")
     seconds = time.perf_counter() - start
     bm = ls.manifold
     arrays = [bm.band.flat, bm.band.index, bm.band.neighbors, bm.closest, bm.normals, bm.tags, ls.distance,
               ls.closest_face, ls.barycentric]
     row = {"case": "fsaverage5 lh.pial", "spacing_mm": spacing, "projection": projection, "tag_by": tag_by,
+           "tag_min_dot": tag_min_dot,
            "band_nodes": len(bm),
            "half_width_h": ls.half_width, "seconds_level_set": round(seconds, 2),
            "band_arrays_MB": round(sum(a.nbytes for a in arrays) / 2**20, 1),
@@ -95,13 +100,15 @@ def main(argv=None):
     parser.add_argument("--spacing", type=float, nargs="+", default=[0.5])
     parser.add_argument("--projection", default="smooth", choices=["smooth", "polyhedral"])
     parser.add_argument("--tag-by", default="normal", choices=["normal", "face"])
+    parser.add_argument("--tag-min-dot", type=float, default=None,
+                        help="threshold on the tags' dot product (default: cortexflow.manifold.TAG_MIN_DOT)")
     parser.add_argument("--accuracy", action="store_true")
     args = parser.parse_args(argv)
     ctx = mp.get_context("spawn")
     rows = []
     for h in args.spacing:
         with ctx.Pool(1) as pool:
-            rows.append(pool.apply(_case, (h, args.accuracy, args.projection, args.tag_by)))
+            rows.append(pool.apply(_case, (h, args.accuracy, args.projection, args.tag_by, args.tag_min_dot)))
     cols = ["spacing_mm", "band_nodes", "seconds_level_set", "band_arrays_MB", "peak_rss_MB",
             "fraction_vertices_bands_touch", "fraction_vertices_unresolved", "fraction_band_nodes_at_contact"]
     if args.accuracy:

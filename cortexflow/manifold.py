@@ -14,11 +14,15 @@ from typing import Callable, Sequence
 import numpy as np
 
 from .grid import Band, Grid, StencilError
-from .kernels.interpolation import cubic_interpolate, cubic_interpolate_3d, cubic_interpolate_tagged
+from .kernels.interpolation import (apply_rows, cubic_interpolate, cubic_interpolate_3d, quadratic_fit_weights,
+                                   stencil_tags_agree)
 
-__all__ = ["ImplicitManifold", "BandedManifold", "InterpolationPlan", "required_half_width"]
+__all__ = ["ImplicitManifold", "BandedManifold", "InterpolationPlan", "TagFallback", "required_half_width"]
 
-TAG_MIN_DOT = 0.5
+TAG_MIN_DOT = 0.0
+# Width (in grid spacings) of the Gaussian weights of the least-squares fallback: the
+# central cell's nodes dominate, the outer ring of the 4^n stencil still constrains the fit.
+FIT_WIDTH = 1.0
 
 
 def required_half_width(ndim: int, hops: int) -> float:
@@ -317,20 +321,55 @@ class InterpolationPlan:
         """(Q, 4^n) band positions of all stencil nodes."""
         return (self.line_start[:, :, None] + np.arange(4, dtype=np.int32)).reshape(len(self.line_start), -1)
 
-    def apply(self, values: np.ndarray, out: np.ndarray | None = None, node_tags=None, target_tags=None,
-              min_dot: float = TAG_MIN_DOT):
+    def tag_fallback(self, node_tags, target_tags, min_dot: float = TAG_MIN_DOT) -> "TagFallback":
+        """The targets whose stencil holds nodes of another sheet, and their least-squares rows.
+
+        A node belongs to another sheet when its tag's dot product with the target's tag
+        is below ``min_dot``. Those targets take the weighted least-squares quadratic over
+        the stencil's other nodes
+        (:func:`cortexflow.kernels.interpolation.quadratic_fit_weights`): third order, like
+        the cubic where it is smooth, and no value crosses between sheets.
+        """
+        node_tags = np.ascontiguousarray(node_tags, dtype=float)
+        target_tags = np.ascontiguousarray(target_tags, dtype=float)
+        if target_tags.shape != (len(self.line_start), node_tags.shape[1]):
+            raise ValueError(f"tag_fallback: target tags must be ({len(self.line_start)}, {node_tags.shape[1]}), "
+                             f"got {target_tags.shape}")
+        agree = np.empty(len(self.line_start), dtype=bool)
+        stencil_tags_agree(self.line_start, node_tags, target_tags, float(min_dot), agree)
+        targets = np.flatnonzero(~agree)
+        weights = np.empty((len(targets), 4 * self.line_start.shape[1]))
+        quadratic_fit_weights(self.line_start, self.frac, targets, node_tags, target_tags, float(min_dot), FIT_WIDTH,
+                              weights)
+        nodes = (self.line_start[targets, :, None] + np.arange(4, dtype=np.int32)).reshape(len(targets), weights.shape[1])
+        return TagFallback(targets, np.ascontiguousarray(nodes), weights)
+
+    def apply(self, values: np.ndarray, out: np.ndarray | None = None, fallback: "TagFallback | None" = None):
+        """Interpolate band values (N,) or (N, m) at the targets; ``fallback`` rows replace the cubic where given."""
         values = np.ascontiguousarray(values, dtype=float)
         squeeze = values.ndim == 1
         if squeeze:
             values = values[:, None]
         if out is None:
             out = np.empty((len(self.line_start), values.shape[1]))
-        if node_tags is None:
-            kernel = cubic_interpolate_3d if self.frac.shape[1] == 3 else cubic_interpolate
-            kernel(values, self.line_start, self.frac, out)
-        else:
-            cubic_interpolate_tagged(values, self.line_start, self.frac, node_tags, target_tags, min_dot, out)
+        kernel = cubic_interpolate_3d if self.frac.shape[1] == 3 else cubic_interpolate
+        kernel(values, self.line_start, self.frac, out)
+        if fallback is not None and len(fallback.targets):
+            apply_rows(values, fallback.targets, fallback.nodes, fallback.weights, out)
         return out[:, 0] if squeeze else out
+
+
+@dataclass
+class TagFallback:
+    """Least-squares interpolation rows for the targets whose cubic stencil crosses sheets.
+
+    targets (B,) int64 positions in the plan; nodes (B, 4^n) int32 band positions;
+    weights (B, 4^n), zero on the nodes of other sheets (a row of zeros: no node agrees, NaN).
+    """
+
+    targets: np.ndarray
+    nodes: np.ndarray
+    weights: np.ndarray
 
 
 @dataclass
@@ -351,8 +390,10 @@ class BandedManifold:
         which separates the two banks of a sulcus).
     name : str
     tag_min_dot : float
-        Threshold on the tags' dot product (default 0.5: normals more than 60
-        degrees apart belong to different sheets).
+        Threshold on the tags' dot product (default 0: normals more than 90
+        degrees apart face each other, as the banks of a sulcus do, and belong to
+        different sheets; the far side of a tight crown, where the normals turn
+        by less, stays in the stencils).
 
     Notes
     -----
@@ -446,8 +487,16 @@ class BandedManifold:
 
     def extend(self, u: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """The closest-point extension E u: every node takes the value at its closest point."""
-        tags = self.tags
-        return self._plan.apply(u, out, tags, tags, self.tag_min_dot)
+        return self._plan.apply(u, out, self._extension_fallback())
+
+    def _extension_fallback(self) -> "TagFallback | None":
+        """The extension's least-squares rows (cached per threshold: they depend on the geometry alone)."""
+        if self.tags is None:
+            return None
+        key = ("tag fallback", self.tag_min_dot)
+        if key not in self._cache:
+            self._cache[key] = self._plan.tag_fallback(self.tags, self.tags, self.tag_min_dot)
+        return self._cache[key]
 
     def extend_function(self, f: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
         """Band data from a function on M, constant along the normal space: f(closest)."""
@@ -458,8 +507,8 @@ class BandedManifold:
         plan = InterpolationPlan.build(self.band, points, "sample points")
         if self.tags is not None and point_tags is None:
             raise ValueError("sample: this band has tags; pass point_tags (P, q) for the sample points")
-        return plan.apply(u, None, self.tags, None if point_tags is None else np.ascontiguousarray(point_tags, float),
-                          self.tag_min_dot)
+        fallback = None if self.tags is None else plan.tag_fallback(self.tags, point_tags, self.tag_min_dot)
+        return plan.apply(u, None, fallback)
 
     def active(self, hops: int) -> np.ndarray:
         """Nodes where a flow with the given stencil reach is evaluated; checks closure once."""

@@ -108,3 +108,55 @@ def test_unrolled_3d_interpolation_equals_the_generic_kernel(m):
     cubic_interpolate(values, plan.line_start, plan.frac, a)
     cubic_interpolate_3d(values, plan.line_start, plan.frac, b)
     assert np.max(np.abs(a - b)) < 1e-13
+
+
+def _two_sheet_box(n):
+    """A full box band, tags +e_0 on nodes with x_0 < 0.05 and -e_0 beyond (two 'sheets')."""
+    grid = Grid([-1.0] * n, 0.1, [21] * n)
+    band = Band(grid, np.arange(np.prod(grid.shape)))
+    tags = np.zeros((len(band), n))
+    tags[:, 0] = np.where(band.points[:, 0] < 0.05, 1.0, -1.0)
+    return band, tags
+
+
+@pytest.mark.parametrize("n", [2, 3])
+def test_tag_fallback_is_exact_for_quadratics_and_never_reads_the_other_sheet(n):
+    band, tags = _two_sheet_box(n)
+    x = band.points
+    other = tags[:, 0] < 0
+    rng = np.random.default_rng(n)
+    # Targets on the first sheet whose stencils cross the cut at x_0 = 0.05: three layers of
+    # the first sheet in the stencil determine a quadratic; two (the last cell) a function
+    # linear across the cut and quadratic along it.
+    cases = [((-0.1, 0.0), lambda p: 1 + p[:, 0] - 2 * p[:, 1] ** 2 + 3 * p[:, 0] * p[:, -1] + p[:, 0] ** 2),
+             ((0.0, 0.04), lambda p: 1 + p[:, 0] - 2 * p[:, 1] ** 2 + 3 * p[:, 0] * p[:, -1])]
+    for (lo, hi), f in cases:
+        targets = rng.uniform(-0.6, 0.6, (200, n))
+        targets[:, 0] = rng.uniform(lo, hi, 200)
+        plan = InterpolationPlan.build(band, targets)
+        fallback = plan.tag_fallback(tags, np.tile(np.eye(n)[0], (200, 1)), 0.5)
+        assert len(fallback.targets) == 200
+        got = plan.apply(np.where(other, 1e6, f(x)), fallback=fallback)  # other-sheet values never enter
+        assert np.max(np.abs(got - f(targets))) < 1e-5
+        np.testing.assert_allclose(fallback.weights.sum(1), 1.0, atol=1e-6)
+        assert np.all(fallback.weights[other[fallback.nodes]] == 0)
+    # away from the cut every node agrees: the cubic is kept
+    far = InterpolationPlan.build(band, rng.uniform(-0.6, -0.25, (50, n)))
+    assert len(far.tag_fallback(tags, np.tile(np.eye(n)[0], (50, 1)), 0.5).targets) == 0
+
+
+def test_tag_fallback_is_third_order_for_smooth_data():
+    errors = []
+    for h in (0.1, 0.05):
+        grid = Grid([-1.0] * 3, h, [int(round(2 / h)) + 1] * 3)
+        band = Band(grid, np.arange(np.prod(grid.shape)))
+        tags = np.zeros((len(band), 3))
+        tags[:, 0] = np.where(band.points[:, 0] < h / 2, 1.0, -1.0)
+        rng = np.random.default_rng(0)
+        targets = np.column_stack([rng.uniform(-h, 0.0, 200), rng.uniform(-0.5, 0.5, (200, 2))])
+        plan = InterpolationPlan.build(band, targets)
+        fallback = plan.tag_fallback(tags, np.tile([1.0, 0.0, 0.0], (200, 1)), 0.5)
+        assert len(fallback.targets) == 200
+        f = lambda p: np.sin(2 * p[:, 0] + p[:, 1]) * np.cos(3 * p[:, 2])
+        errors.append(np.max(np.abs(plan.apply(f(band.points), fallback=fallback) - f(targets))))
+    assert np.log2(errors[0] / errors[1]) > 2.7

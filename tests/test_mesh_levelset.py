@@ -92,11 +92,11 @@ def test_fold_report_on_known_sulcus():
     rho = np.hypot(fs.vertices[:, 0], fs.vertices[:, 1])
     far = (np.abs(fs.vertices[:, 2]) > 0.5) & (fs.bank == 0)
     assert not np.any(rep.unresolved[far])
-    # band nodes where tags differ by more than 60 degrees (the core's stencils are cut there):
-    # mostly between the banks, the rest at the lips (radius = gap < spacing), nowhere else
+    # band nodes where tags differ by more than 90 degrees (the core's stencils are cut there):
+    # about half between the banks, the rest at the lips (radius = gap < spacing), nowhere else
     p = rep.contact_points
     z = np.abs(p[:, 2])
-    assert np.mean(z < fs.gap / 2 + ls.spacing) > 0.5
+    assert np.mean(z < fs.gap / 2 + ls.spacing) > 0.4
     assert np.all(z < fs.gap / 2 + fs.gap + rep.reach)
     assert np.all(np.hypot(p[:, 0], p[:, 1]) > rho[fs.bank == 1].min() - fs.gap - rep.reach)
     s = rep.summary()

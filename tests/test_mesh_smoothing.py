@@ -104,8 +104,6 @@ def test_fsaverage5_no_leak_across_sulci(fsaverage5_heat):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured 14.5% against the refined reference at h = 0.5 mm "
-                                       "(docs/benchmarks-meshes.md); the target is 10%")
 def test_fsaverage5_heat_matches_mesh_reference(fsaverage5_heat):
     v, f, ls = fsaverage5_heat
     c = v.mean(0)

@@ -96,7 +96,7 @@ def spectral_radius(op: ClosestPointOperator, iterations: int = POWER_ITERATIONS
     """
     from .models import PHarmonic
 
-    key = ("spectral radius", op.flow.hops, iterations, seed)
+    key = ("spectral radius", op.flow.hops, getattr(op.bm, "tag_min_dot", None), iterations, seed)
     cache = op.bm._cache
     if key not in cache:
         # One channel, no value constraint: the linear flow of the same stencil.

@@ -5,6 +5,12 @@ Each target point carries the band positions where the 4^(n-1) grid lines of its
 sorted by flat index) and its fractional position in the stencil's central cell.
 Weights are computed on the fly from that position, so the kernel moves
 4 * 4^(n-1) + 8 n bytes of plan per point instead of 12 * 4^n.
+
+Where tags say that some nodes of a stencil belong to another sheet (the opposite
+bank of a thin fold, or the far side of a sharp crown), the target instead takes a
+weighted least-squares quadratic over the nodes that agree: its weights depend on
+the geometry alone, so they are computed once (:func:`quadratic_fit_weights`) and
+applied as explicit rows (:func:`apply_rows`).
 """
 import numba as nb
 import numpy as np
@@ -91,28 +97,17 @@ def cubic_interpolate_3d(values, line_start, frac, out):
 
 
 @nb.njit(parallel=True, cache=True)
-def cubic_interpolate_tagged(values, line_start, frac, node_tags, target_tags, min_dot, out):
-    """As :func:`cubic_interpolate`, but nodes whose tag has a dot product below
-    ``min_dot`` with the target's tag are excluded.
+def stencil_tags_agree(line_start, node_tags, target_tags, min_dot, out):
+    """``out[q]``: every node of q's stencil has a tag whose dot product with q's tag is at least ``min_dot``.
 
-    Where any node of a cubic stencil is excluded, the target falls back to
-    multilinear interpolation over the valid nodes of the central cell
-    (renormalised, all weights positive) so that values from the other side of a
-    thin fold never enter; where none is valid, to the nearest valid stencil node.
+    line_start : (Q, 4^(n-1)) int32, node_tags : (N, t), target_tags : (Q, t), out : (Q,) bool (written).
     """
-    n_targets = line_start.shape[0]
-    n_lines = line_start.shape[1]
-    n = frac.shape[1]
-    m = values.shape[1]
+    n_targets, n_lines = line_start.shape
     q_dim = node_tags.shape[1]
     n_chunks, size = chunk_bounds(n_targets)
     for c in nb.prange(n_chunks):
-        w = np.empty((n, 4))
-        wl = np.empty(n_lines)
-        acc = np.empty(m)
-        digits = np.empty(n, dtype=np.int64)
         for q in range(c * size, min(n_targets, (c + 1) * size)):
-            all_valid = True
+            agree = True
             for line in range(n_lines):
                 s = line_start[q, line]
                 for k in range(4):
@@ -120,63 +115,139 @@ def cubic_interpolate_tagged(values, line_start, frac, node_tags, target_tags, m
                     for t in range(q_dim):
                         dot += node_tags[s + k, t] * target_tags[q, t]
                     if dot < min_dot:
-                        all_valid = False
-            for j in range(m):
-                acc[j] = 0.0
-            if all_valid:
-                _line_weights(frac, q, n, w, wl)
-                for line in range(n_lines):
-                    s = line_start[q, line]
-                    for k in range(4):
-                        wk = wl[line] * w[n - 1, k]
-                        for j in range(m):
-                            acc[j] += wk * values[s + k, j]
-                for j in range(m):
-                    out[q, j] = acc[j]
-                continue
-            # Multilinear over the central cell (stencil digits 1 and 2 on every axis).
-            total = 0.0
-            best = -1
-            best_dist = 1e300
+                        agree = False
+            out[q] = agree
+
+
+@nb.njit(inline="always", cache=True)
+def _quadratic_basis(off, phi):
+    """Monomials of total degree <= 2 of the offset ``off`` (n,): 1, x_a, x_a x_b (a <= b)."""
+    n = off.size
+    phi[0] = 1.0
+    for a in range(n):
+        phi[1 + a] = off[a]
+    col = 1 + n
+    for a in range(n):
+        for b in range(a, n):
+            phi[col] = off[a] * off[b]
+            col += 1
+
+
+@nb.njit(parallel=True, cache=True)
+def quadratic_fit_weights(line_start, frac, targets, node_tags, target_tags, min_dot, width, weights):
+    """Interpolation weights of a weighted least-squares quadratic over the agreeing nodes of a stencil.
+
+    For each listed target q = targets[b], the nodes of its 4^n stencil whose tags agree
+    with q's (dot >= min_dot) get the weights of the value at q of the quadratic that fits
+    them best under Gaussian weights exp(-|offset|^2 / width^2) (offsets in grid spacings);
+    the other nodes get zero. The fit reproduces quadratics exactly and uses no value from
+    a disagreeing node. Where the agreeing nodes do not determine a quadratic (two layers
+    of them, or one), a ridge makes the fit linear (or flat) in the undetermined
+    directions. ``weights[b]`` sums to 1 (all zero if no node agrees).
+
+    targets : (B,) int64 positions in the plan, weights : (B, 4^n) float64 (written),
+    ordered like :meth:`cortexflow.manifold.InterpolationPlan.nodes`.
+    """
+    n_fit = targets.size
+    n_lines = line_start.shape[1]
+    n = frac.shape[1]
+    q_dim = node_tags.shape[1]
+    P = 1 + n + n * (n + 1) // 2
+    n_chunks, size = chunk_bounds(n_fit)
+    for c in nb.prange(n_chunks):
+        off = np.empty(n)
+        phis = np.empty((4 * n_lines, P))
+        fit_w = np.empty(4 * n_lines)
+        M = np.empty((P, P))
+        coef = np.empty(P)
+        digits = np.empty(n, dtype=np.int64)
+        for b in range(c * size, min(n_fit, (c + 1) * size)):
+            q = targets[b]
+            for i in range(P):
+                for j in range(P):
+                    M[i, j] = 0.0
             for line in range(n_lines):
                 rest = line
                 for d in range(n - 2, -1, -1):
-                    digits[d] = rest % 4
-                    rest //= 4
+                    digits[d] = rest & 3
+                    rest >>= 2
                 s = line_start[q, line]
                 for k in range(4):
                     digits[n - 1] = k
-                    node = s + k
+                    node = 4 * line + k
                     dot = 0.0
                     for t in range(q_dim):
-                        dot += node_tags[node, t] * target_tags[q, t]
-                    if dot < min_dot:
-                        continue
-                    dist = 0.0
-                    inner = True
-                    wk = 1.0
+                        dot += node_tags[s + k, t] * target_tags[q, t]
+                    r2 = 0.0
                     for d in range(n):
-                        off = digits[d] - 1 - frac[q, d]
-                        dist += off * off
-                        if digits[d] == 1:
-                            wk *= 1.0 - frac[q, d]
-                        elif digits[d] == 2:
-                            wk *= frac[q, d]
-                        else:
-                            inner = False
-                    if dist < best_dist:
-                        best_dist = dist
-                        best = node
-                    if inner:
-                        total += wk
-                        for j in range(m):
-                            acc[j] += wk * values[node, j]
-            if total > 1e-12:
-                for j in range(m):
-                    out[q, j] = acc[j] / total
-            elif best >= 0:
-                for j in range(m):
-                    out[q, j] = values[best, j]
-            else:
-                for j in range(m):
-                    out[q, j] = np.nan
+                        off[d] = digits[d] - 1 - frac[q, d]
+                        r2 += off[d] * off[d]
+                    fit_w[node] = np.exp(-r2 / (width * width)) if dot >= min_dot else 0.0
+                    _quadratic_basis(off, phis[node])
+                    wk = fit_w[node]
+                    if wk > 0.0:
+                        for i in range(P):
+                            for j in range(i + 1):
+                                M[i, j] += wk * phis[node, i] * phis[node, j]
+            total = M[0, 0]
+            if total <= 0.0:
+                for node in range(4 * n_lines):
+                    weights[b, node] = 0.0
+                continue
+            # Where the quadratic terms are undetermined they go to zero, not the linear ones:
+            # a ridge a million times stronger on them; the tiny one on the linear terms
+            # only keeps the factorisation defined on a single layer of nodes.
+            for i in range(1, 1 + n):
+                M[i, i] += 1e-12 * total
+            for i in range(1 + n, P):
+                M[i, i] += 1e-6 * total
+            # Cholesky (lower, in place), then solve M coef = e_0
+            for j in range(P):
+                acc = M[j, j]
+                for k in range(j):
+                    acc -= M[j, k] * M[j, k]
+                M[j, j] = np.sqrt(acc)
+                for i in range(j + 1, P):
+                    acc = M[i, j]
+                    for k in range(j):
+                        acc -= M[i, k] * M[j, k]
+                    M[i, j] = acc / M[j, j]
+            for i in range(P):
+                acc = 1.0 if i == 0 else 0.0
+                for k in range(i):
+                    acc -= M[i, k] * coef[k]
+                coef[i] = acc / M[i, i]
+            for i in range(P - 1, -1, -1):
+                acc = coef[i]
+                for k in range(i + 1, P):
+                    acc -= M[k, i] * coef[k]
+                coef[i] = acc / M[i, i]
+            for node in range(4 * n_lines):
+                acc = 0.0
+                if fit_w[node] > 0.0:
+                    for i in range(P):
+                        acc += coef[i] * phis[node, i]
+                weights[b, node] = fit_w[node] * acc
+
+
+@nb.njit(parallel=True, cache=True)
+def apply_rows(values, targets, nodes, weights, out):
+    """``out[targets[b]] = sum_k weights[b, k] * values[nodes[b, k]]``; NaN where a row is all zero.
+
+    values : (N, m), targets : (B,) int64, nodes : (B, K) int32, weights : (B, K), out : (Q, m).
+    """
+    n_rows, width = nodes.shape
+    m = values.shape[1]
+    n_chunks, size = chunk_bounds(n_rows)
+    for c in nb.prange(n_chunks):
+        for b in range(c * size, min(n_rows, (c + 1) * size)):
+            q = targets[b]
+            empty = True
+            for k in range(width):
+                if weights[b, k] != 0.0:
+                    empty = False
+            for j in range(m):
+                acc = 0.0
+                for k in range(width):
+                    acc += weights[b, k] * values[nodes[b, k], j]
+                out[q, j] = np.nan if empty else acc

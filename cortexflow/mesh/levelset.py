@@ -20,7 +20,7 @@ import igl
 import numpy as np
 
 from ..grid import Band, Grid
-from ..manifold import BandedManifold, required_half_width
+from ..manifold import TAG_MIN_DOT, BandedManifold, required_half_width
 from .checks import check_mesh, repair_mesh
 
 __all__ = ["MeshLevelSet", "FoldReport", "mesh_level_set", "default_spacing", "fold_report", "vertex_normals"]
@@ -48,8 +48,9 @@ class FoldReport:
         one bank reaches nodes of the other; only the tags keep them apart and the
         accuracy there is lower.
     contact_nodes : (K,) int64
-        Band nodes with an axis neighbour whose tag has a dot product below 0.5
-        with theirs (empty if the report was made without a band).
+        Band nodes with an axis neighbour whose tag has a dot product below the
+        manifold's ``tag_min_dot`` with theirs (the stencils are cut there; empty
+        if the report was made without a band).
     contact_points : (K, 3) float64
         Their coordinates.
     """
@@ -272,7 +273,8 @@ def _smooth_projection(x, vertices, faces, vnormals, face, closest, sd, iters=5,
 
 def mesh_level_set(vertices, faces, spacing: float | None = None, *, half_width: float | None = None,
                    unit: str = "mm", repair: bool = True, allow_self_intersections: bool = False,
-                   projection: str = "smooth", tag_by: str = "normal", name: str = "mesh") -> MeshLevelSet:
+                   projection: str = "smooth", tag_by: str = "normal", tag_min_dot: float = TAG_MIN_DOT,
+                   name: str = "mesh") -> MeshLevelSet:
     """The narrow-band level set of a closed triangle mesh.
 
     Parameters
@@ -303,7 +305,10 @@ def mesh_level_set(vertices, faces, spacing: float | None = None, *, half_width:
         Tags that keep opposite banks apart: the node's unit normal (default; it
         turns smoothly across the mesh's edges, so only genuinely opposite sheets
         are separated) or the outward normal of the closest face (which also cuts
-        the stencils at every crease sharper than 60 degrees).
+        the stencils at every crease sharper than 90 degrees).
+    tag_min_dot : float
+        Nodes whose tags have a smaller dot product are never mixed (default 0:
+        sheets whose normals are more than 90 degrees apart face each other).
     name : str
         For messages.
 
@@ -364,18 +369,18 @@ def mesh_level_set(vertices, faces, spacing: float | None = None, *, half_width:
     normals = np.where(lost[:, None], poly, normals)
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
     tags = normals if tag_by == "normal" else face_normals
-    manifold = BandedManifold(band, closest, normals[:, :, None], tags=tags, name=name)
-    folds = fold_report(v, f, h, reach, band=band, tags=tags)
+    manifold = BandedManifold(band, closest, normals[:, :, None], tags=tags, name=name, tag_min_dot=tag_min_dot)
+    folds = fold_report(v, f, h, reach, band=band, tags=tags, min_dot=manifold.tag_min_dot)
     return MeshLevelSet(manifold, sd, face, bary, v, f, h, width, unit, folds, int(lost.sum()))
 
 
 def fold_report(vertices, faces, spacing: float, reach: float, band: Band | None = None,
-                tags=None) -> FoldReport:
+                tags=None, min_dot: float = TAG_MIN_DOT) -> FoldReport:
     """Where the banks of a surface come closer than a band of ``reach`` on a grid of ``spacing``.
 
     Per vertex, rays along the outward and inward vertex normal measure the gap to
-    the next bank; with a band and its tags, nodes whose axis neighbours carry an
-    opposite tag mark where the two banks' bands meet.
+    the next bank; with a band and its tags, nodes whose axis neighbours carry a tag
+    with a dot product below ``min_dot`` mark where the two banks' bands meet.
     """
     v = np.asarray(vertices, dtype=float)
     f = np.asarray(faces, dtype=np.int64)
@@ -385,7 +390,7 @@ def fold_report(vertices, faces, spacing: float, reach: float, band: Band | None
     if band is not None and tags is not None:
         nb = band.neighbors
         dots = np.einsum("nj,nkj->nk", tags, tags[np.maximum(nb, 0)])
-        contact = np.flatnonzero(np.any((nb >= 0) & (dots < 0.5), axis=1))
+        contact = np.flatnonzero(np.any((nb >= 0) & (dots < min_dot), axis=1))
     points = band.points[contact] if band is not None else np.zeros((0, 3))
     return FoldReport(float(spacing), float(reach), out_gap, in_gap, gap < 2 * reach, gap < 4 * spacing,
                       contact, points, len(band) if band is not None else 0)
