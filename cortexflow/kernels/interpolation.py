@@ -16,6 +16,7 @@ import numba as nb
 import numpy as np
 
 from ._parallel import chunk_bounds
+from .pointwise import cholesky_solve_row
 
 
 @nb.njit(inline="always", cache=True)
@@ -160,6 +161,8 @@ def quadratic_fit_weights(line_start, frac, targets, node_tags, target_tags, min
         fit_w = np.empty(4 * n_lines)
         M = np.empty((P, P))
         coef = np.empty(P)
+        e0 = np.zeros((1, P))
+        e0[0, 0] = 1.0
         digits = np.empty(n, dtype=np.int64)
         for b in range(c * size, min(n_fit, (c + 1) * size)):
             q = targets[b]
@@ -201,7 +204,7 @@ def quadratic_fit_weights(line_start, frac, targets, node_tags, target_tags, min
                 M[i, i] += 1e-12 * total
             for i in range(1 + n, P):
                 M[i, i] += 1e-6 * total
-            # Cholesky (lower, in place), then solve M coef = e_0
+            # Cholesky (lower triangle, in place), then M coef = e_0
             for j in range(P):
                 acc = M[j, j]
                 for k in range(j):
@@ -212,16 +215,7 @@ def quadratic_fit_weights(line_start, frac, targets, node_tags, target_tags, min
                     for k in range(j):
                         acc -= M[i, k] * M[j, k]
                     M[i, j] = acc / M[j, j]
-            for i in range(P):
-                acc = 1.0 if i == 0 else 0.0
-                for k in range(i):
-                    acc -= M[i, k] * coef[k]
-                coef[i] = acc / M[i, i]
-            for i in range(P - 1, -1, -1):
-                acc = coef[i]
-                for k in range(i + 1, P):
-                    acc -= M[k, i] * coef[k]
-                coef[i] = acc / M[i, i]
+            cholesky_solve_row(M, e0, 0, coef)
             for node in range(4 * n_lines):
                 acc = 0.0
                 if fit_w[node] > 0.0:
