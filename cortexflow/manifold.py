@@ -327,8 +327,8 @@ class InterpolationPlan:
         A node belongs to another sheet when its tag's dot product with the target's tag
         is below ``min_dot``. Those targets take the weighted least-squares quadratic over
         the stencil's other nodes
-        (:func:`cortexflow.kernels.interpolation.quadratic_fit_weights`): third order, like
-        the cubic where it is smooth, and no value crosses between sheets.
+        (:func:`cortexflow.kernels.interpolation.quadratic_fit_weights`): exact for quadratics,
+        third order (the cubic is fourth), and no value crosses between sheets.
         """
         node_tags = np.ascontiguousarray(node_tags, dtype=float)
         target_tags = np.ascontiguousarray(target_tags, dtype=float)
