@@ -69,10 +69,10 @@ def cubic_interpolate(values, line_start, frac, out):
                 out[q, j] = acc
 
 
-# fastmath only here: it lets the 16-line sum vectorise (about 20% of a heat step). On the flux
-# kernel it made freshly compiled and cached code differ in the last bits, which broke the
-# bit-identical results across backends (tests/test_pipeline_backends.py, cold numba cache).
-@nb.njit(parallel=True, cache=True, fastmath=True)
+# Fused multiply-adds only ('contract'): full fastmath (reassociation) made results differ in
+# the last bits between processes, which breaks the bit-identical backends
+# (tests/test_pipeline_backends.py on a cold numba cache).
+@nb.njit(parallel=True, cache=True, fastmath={"contract"})
 def cubic_interpolate_3d(values, line_start, frac, out):
     """:func:`cubic_interpolate` unrolled for n = 3 (the cortex case): same result to rounding, about twice as fast."""
     n_targets = line_start.shape[0]
@@ -87,14 +87,18 @@ def cubic_interpolate_3d(values, line_start, frac, out):
             for a in range(4):
                 for b in range(4):
                     wab[4 * a + b] = w[0, a] * w[1, b]
-            c0, c1, c2, c3 = w[2, 0], w[2, 1], w[2, 2], w[2, 3]
             for j in range(m):
-                acc = 0.0
+                # four independent sums, one per node along the line, combined at the end:
+                # more parallel work per point without reassociating any sum
+                a0 = a1 = a2 = a3 = 0.0
                 for line in range(16):
                     s = line_start[q, line]
-                    acc += wab[line] * (c0 * values[s, j] + c1 * values[s + 1, j]
-                                        + c2 * values[s + 2, j] + c3 * values[s + 3, j])
-                out[q, j] = acc
+                    wl = wab[line]
+                    a0 += wl * values[s, j]
+                    a1 += wl * values[s + 1, j]
+                    a2 += wl * values[s + 2, j]
+                    a3 += wl * values[s + 3, j]
+                out[q, j] = w[2, 0] * a0 + w[2, 1] * a1 + w[2, 2] * a2 + w[2, 3] * a3
 
 
 @nb.njit(parallel=True, cache=True)
