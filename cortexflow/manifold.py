@@ -364,7 +364,8 @@ class TagFallback:
     """Least-squares interpolation rows for the targets whose cubic stencil crosses sheets.
 
     targets (B,) int64 positions in the plan; nodes (B, 4^n) int32 band positions;
-    weights (B, 4^n), zero on the nodes of other sheets (a row of zeros: no node agrees, NaN).
+    weights (B, 4^n), zero on the nodes of other sheets (a row of zeros: no node agrees;
+    :class:`BandedManifold` refuses those, :meth:`InterpolationPlan.apply` gives NaN there).
     """
 
     targets: np.ndarray
@@ -495,8 +496,20 @@ class BandedManifold:
             return None
         key = ("tag fallback", self.tag_min_dot)
         if key not in self._cache:
-            self._cache[key] = self._plan.tag_fallback(self.tags, self.tags, self.tag_min_dot)
+            self._cache[key] = self._tag_fallback(self._plan, self.tags, self.closest, "closest points of the band")
         return self._cache[key]
+
+    def _tag_fallback(self, plan: InterpolationPlan, target_tags, points, what: str) -> "TagFallback":
+        """The plan's least-squares rows; refuses targets with no stencil node on their own sheet."""
+        fallback = plan.tag_fallback(self.tags, target_tags, self.tag_min_dot)
+        empty = np.flatnonzero(~np.any(fallback.weights != 0, axis=1))
+        if len(empty):
+            first = np.asarray(points)[fallback.targets[empty[0]]]
+            raise StencilError(
+                f"{self.name}: {len(empty)} {what} have no node of their own sheet in their interpolation stencil "
+                f"(first at {first}; tags with a dot product below {self.tag_min_dot} count as another sheet): "
+                "the grid is too coarse for the folds there; use a finer spacing")
+        return fallback
 
     def extend_function(self, f: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
         """Band data from a function on M, constant along the normal space: f(closest)."""
@@ -507,7 +520,7 @@ class BandedManifold:
         plan = InterpolationPlan.build(self.band, points, "sample points")
         if self.tags is not None and point_tags is None:
             raise ValueError("sample: this band has tags; pass point_tags (P, q) for the sample points")
-        fallback = None if self.tags is None else plan.tag_fallback(self.tags, point_tags, self.tag_min_dot)
+        fallback = None if self.tags is None else self._tag_fallback(plan, point_tags, points, "sample points")
         return plan.apply(u, None, fallback)
 
     def active(self, hops: int) -> np.ndarray:

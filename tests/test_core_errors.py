@@ -90,3 +90,15 @@ def test_default_power_iteration_is_close_to_the_converged_spectral_radius(manif
     quick = spectral_radius(ClosestPointOperator(bm, flow, 1), iterations=POWER_ITERATIONS)
     converged = spectral_radius(ClosestPointOperator(bm, flow, 1), iterations=300)
     assert 0.92 * converged <= quick <= converged * (1 + 1e-9)
+
+
+def test_points_with_no_node_of_their_own_sheet_are_refused(bm):
+    """A stencil whose every node carries another sheet's tag has nothing to interpolate: a clear
+    error (it used to be NaN, which surfaced later as an 'unstable' flow)."""
+    normals = bm.normals[:, :, 0] / np.linalg.norm(bm.normals[:, :, 0], axis=1, keepdims=True)
+    tagged = cf.BandedManifold(bm.band, bm.closest, bm.normals, tags=normals, name="tagged sphere")
+    points = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+    u = np.ones(len(tagged))
+    np.testing.assert_allclose(tagged.sample(u, points, point_tags=points), 1.0)
+    with pytest.raises(StencilError, match="tagged sphere: 2 sample points have no node of their own sheet"):
+        tagged.sample(u, points, point_tags=-points)
