@@ -69,15 +69,20 @@ def test_no_leak_across_a_narrow_sulcus():
 
 
 def test_smooth_field_matches_mesh_reference_on_a_folded_sphere():
-    # a sulcus the grid resolves (gap 4 h): the band's heat flow is the surface's
+    # a sulcus the grid resolves (gap 4 h): the band's heat flow is the surface's, and it
+    # converges to it as the grid is refined (the lips and the fundus keep tags in the stencils)
     fs = folded_sphere(gap=0.2, depth=0.4, spacing=0.02)
     v, f = fs.vertices, fs.faces
     u0 = np.cos(2 * v[:, 0]) * np.sin(1.5 * v[:, 1] + 0.3) + 0.5 * np.cos(2.5 * v[:, 2])
     t = 0.01
-    out, info = smooth_vertex_values(v, f, u0, "heat", time=t, spacing=0.05, unit="m")
     ref = mesh_heat_reference(v, f, u0, t)
-    assert np.linalg.norm(out[0, :, 0] - ref) <= 0.10 * np.linalg.norm(ref - u0)
     assert np.linalg.norm(ref - u0) > 0.02 * np.linalg.norm(u0)  # the flow changed something
+    errors = []
+    for h in (0.05, 0.035):
+        out, info = smooth_vertex_values(v, f, u0, "heat", time=t, spacing=h, unit="m")
+        errors.append(np.linalg.norm(out[0, :, 0] - ref) / np.linalg.norm(ref - u0))
+    assert errors[0] <= 0.10
+    assert np.log(errors[0] / errors[1]) / np.log(0.05 / 0.035) >= 2.0
 
 
 # fsaverage5 (nilearn, offline): the real cortex at h = 0.5 mm; minutes, so marked slow.
