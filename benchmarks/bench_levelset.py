@@ -20,6 +20,8 @@ import time
 
 import numpy as np
 
+from cortexflow.manifold import TAG_MIN_DOT
+
 
 def _fsaverage5_pial():
     from nilearn.datasets import load_fsaverage
@@ -34,8 +36,7 @@ def _smooth_field(v):
             + 0.5 * np.cos(2 * np.pi * (v[:, 2] - c[2]) / 45))
 
 
-def _case(spacing, accuracy, projection, tag_by, tag_min_dot=None):
-    from cortexflow.manifold import TAG_MIN_DOT
+def _case(spacing, accuracy, projection, tag_by, tag_min_dot):
     from cortexflow.mesh import mesh_level_set
 
     import igl
@@ -46,7 +47,6 @@ def _case(spacing, accuracy, projection, tag_by, tag_min_dot=None):
     creases = float(np.mean(np.einsum("ij,ikj->ik", fn, fn[tt]) < 0.5))
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     start = time.perf_counter()
-    tag_min_dot = TAG_MIN_DOT if tag_min_dot is None else tag_min_dot
     ls = mesh_level_set(v, f, spacing, projection=projection, tag_by=tag_by, tag_min_dot=tag_min_dot,
                         name="fsaverage5 lh.pial")
     seconds = time.perf_counter() - start
@@ -100,8 +100,8 @@ def main(argv=None):
     parser.add_argument("--spacing", type=float, nargs="+", default=[0.5])
     parser.add_argument("--projection", default="smooth", choices=["smooth", "polyhedral"])
     parser.add_argument("--tag-by", default="normal", choices=["normal", "face"])
-    parser.add_argument("--tag-min-dot", type=float, default=None,
-                        help="threshold on the tags' dot product (default: cortexflow.manifold.TAG_MIN_DOT)")
+    parser.add_argument("--tag-min-dot", type=float, default=TAG_MIN_DOT,
+                        help=f"threshold on the tags' dot product (default {TAG_MIN_DOT})")
     parser.add_argument("--accuracy", action="store_true")
     args = parser.parse_args(argv)
     ctx = mp.get_context("spawn")

@@ -317,9 +317,10 @@ class InterpolationPlan:
                 f"be at least {required_half_width(n, 1):.2f} grid spacings wide")
         return cls(line_start, frac)
 
-    def nodes(self) -> np.ndarray:
-        """(Q, 4^n) band positions of all stencil nodes."""
-        return (self.line_start[:, :, None] + np.arange(4, dtype=np.int32)).reshape(len(self.line_start), -1)
+    def nodes(self, targets=None) -> np.ndarray:
+        """(Q, 4^n) band positions of all stencil nodes (of the listed targets only, if given)."""
+        starts = self.line_start if targets is None else self.line_start[targets]
+        return (starts[:, :, None] + np.arange(4, dtype=np.int32)).reshape(len(starts), 4 * starts.shape[1])
 
     def tag_fallback(self, node_tags, target_tags, min_dot: float = TAG_MIN_DOT) -> "TagFallback":
         """The targets whose stencil holds nodes of another sheet, and their least-squares rows.
@@ -341,8 +342,7 @@ class InterpolationPlan:
         weights = np.empty((len(targets), 4 * self.line_start.shape[1]))
         quadratic_fit_weights(self.line_start, self.frac, targets, node_tags, target_tags, float(min_dot), FIT_WIDTH,
                               weights)
-        nodes = (self.line_start[targets, :, None] + np.arange(4, dtype=np.int32)).reshape(len(targets), weights.shape[1])
-        return TagFallback(targets, np.ascontiguousarray(nodes), weights)
+        return TagFallback(targets, self.nodes(targets), weights)
 
     def apply(self, values: np.ndarray, out: np.ndarray | None = None, fallback: "TagFallback | None" = None):
         """Interpolate band values (N,) or (N, m) at the targets; ``fallback`` rows replace the cubic where given."""

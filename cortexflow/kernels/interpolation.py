@@ -101,6 +101,15 @@ def cubic_interpolate_3d(values, line_start, frac, out):
                 out[q, j] = w[2, 0] * a0 + w[2, 1] * a1 + w[2, 2] * a2 + w[2, 3] * a3
 
 
+@nb.njit(inline="always", cache=True)
+def _tag_dot(node_tags, node, target_tags, q):
+    """Dot product of a node's tag and a target's tag."""
+    dot = 0.0
+    for t in range(node_tags.shape[1]):
+        dot += node_tags[node, t] * target_tags[q, t]
+    return dot
+
+
 @nb.njit(parallel=True, cache=True)
 def stencil_tags_agree(line_start, node_tags, target_tags, min_dot, out):
     """``out[q]``: every node of q's stencil has a tag whose dot product with q's tag is at least ``min_dot``.
@@ -108,7 +117,6 @@ def stencil_tags_agree(line_start, node_tags, target_tags, min_dot, out):
     line_start : (Q, 4^(n-1)) int32, node_tags : (N, t), target_tags : (Q, t), out : (Q,) bool (written).
     """
     n_targets, n_lines = line_start.shape
-    q_dim = node_tags.shape[1]
     n_chunks, size = chunk_bounds(n_targets)
     for c in nb.prange(n_chunks):
         for q in range(c * size, min(n_targets, (c + 1) * size)):
@@ -116,10 +124,7 @@ def stencil_tags_agree(line_start, node_tags, target_tags, min_dot, out):
             for line in range(n_lines):
                 s = line_start[q, line]
                 for k in range(4):
-                    dot = 0.0
-                    for t in range(q_dim):
-                        dot += node_tags[s + k, t] * target_tags[q, t]
-                    if dot < min_dot:
+                    if _tag_dot(node_tags, s + k, target_tags, q) < min_dot:
                         agree = False
             out[q] = agree
 
@@ -156,7 +161,6 @@ def quadratic_fit_weights(line_start, frac, targets, node_tags, target_tags, min
     n_fit = targets.size
     n_lines = line_start.shape[1]
     n = frac.shape[1]
-    q_dim = node_tags.shape[1]
     P = 1 + n + n * (n + 1) // 2
     n_chunks, size = chunk_bounds(n_fit)
     for c in nb.prange(n_chunks):
@@ -182,9 +186,7 @@ def quadratic_fit_weights(line_start, frac, targets, node_tags, target_tags, min
                 for k in range(4):
                     digits[n - 1] = k
                     node = 4 * line + k
-                    dot = 0.0
-                    for t in range(q_dim):
-                        dot += node_tags[s + k, t] * target_tags[q, t]
+                    dot = _tag_dot(node_tags, s + k, target_tags, q)
                     r2 = 0.0
                     for d in range(n):
                         off[d] = digits[d] - 1 - frac[q, d]
