@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 
-from cortexflow.manifold import TAG_MIN_DOT
+from cortexflow.core import TAG_MIN_DOT
 
 
 def _fsaverage5_pial():

@@ -335,7 +335,7 @@ def main(argv=None):
     for key, value in out.items():
         print(f"  {key:24s} {value}")
     emit("fsaverage5_tangent_gradient", **out)
-    from cortexflow.figures import save, surface_maps_figure
+    from cortexflow.viz.figures import save, surface_maps_figure
 
     rms = np.sqrt(np.mean(np.sum(clean ** 2, axis=1)))
     maps = {"|noisy - clean| / rms": np.linalg.norm(noisy - clean, axis=1) / rms,

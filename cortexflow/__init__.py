@@ -10,16 +10,40 @@ The core entry points:
 - :class:`ImplicitManifold`: M = {psi_1 = ... = psi_k = 0} from callables or samples;
 - :class:`BandedManifold`: M on a band (closest points, normals), what flows run on;
 - :class:`GraphDomain`: a surface z = phi(x, y) computed on its parameter grid;
-- :class:`Heat`, :class:`Beltrami`, :class:`PHarmonic`, :func:`TotalVariation`: the flows;
-- :func:`regularize`: run a flow for a physical time.
+- :class:`Heat`, :class:`Beltrami`, :class:`PHarmonic`, :class:`TotalVariation`: the flows;
+- :func:`regularize`: run a flow for a physical time;
+- :func:`set_log_level`: messages and progress bars.
+
+Names are imported on first use (as scikit-image does), so ``import cortexflow.io``
+does not load the numerical kernels.
 """
-__version__ = "0.1.0"
+import importlib
 
-from .flows import Beltrami, FlowResult, Heat, Isotropic, PHarmonic, TotalVariation, flow_from_name, regularize
-from .graph import GraphDomain
-from .grid import Band, Grid, StencilError
-from .manifold import BandedManifold, ImplicitManifold
+from ._version import __version__
 
-__all__ = ["Band", "BandedManifold", "Beltrami", "FlowResult", "GraphDomain", "Grid", "Heat", "ImplicitManifold",
-           "Isotropic",
-           "PHarmonic", "StencilError", "TotalVariation", "flow_from_name", "regularize", "__version__"]
+_LAZY = {
+    "Band": "core", "BandedManifold": "core", "Domain": "core", "GraphDomain": "core", "Grid": "core",
+    "ImplicitManifold": "core", "StencilError": "core",
+    "Beltrami": "flows", "FlowResult": "flows", "Heat": "flows", "Isotropic": "flows", "PHarmonic": "flows",
+    "TotalVariation": "flows", "flow_from_name": "flows", "regularize": "flows",
+    "set_log_level": "utils", "use_log_level": "utils",
+}
+
+__all__ = sorted(_LAZY) + ["__version__"]
+
+
+_SUBPACKAGES = ("app", "core", "flows", "io", "kernels", "mesh", "pipeline", "sensors", "synthetic", "utils", "viz")
+
+
+def __getattr__(name):
+    if name in _SUBPACKAGES:
+        return importlib.import_module(f".{name}", __name__)
+    if name in _LAZY:
+        value = getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'cortexflow' has no attribute {name!r}")
+
+
+def __dir__():
+    return __all__

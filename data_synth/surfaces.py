@@ -16,6 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cortexflow.synthetic import sphere_points  # noqa: F401  (re-exported: the benchmarks' sampler)
+
 __all__ = ["icosphere", "real_spherical_harmonic", "FoldedSphere", "folded_sphere", "mesh_heat_reference",
            "sulcal_probe"]
 
@@ -53,15 +55,6 @@ def _midpoint_subdivide(v, f):
     f = np.concatenate([np.stack([a, m01, m20], 1), np.stack([b, m12, m01], 1),
                         np.stack([c, m20, m12], 1), np.stack([m01, m12, m20], 1)])
     return v, f
-
-
-def sphere_points(count: int, radius: float = 1.0) -> np.ndarray:
-    """``count`` nearly uniform points on the sphere of given radius (Fibonacci lattice), (count, 3)."""
-    i = np.arange(count) + 0.5
-    z = 1 - 2 * i / count
-    phi = np.pi * (1 + 5 ** 0.5) * i
-    r = np.sqrt(1 - z ** 2)
-    return radius * np.c_[r * np.cos(phi), r * np.sin(phi), z]
 
 
 def real_spherical_harmonic(l: int, m: int, points, center=(0.0, 0.0, 0.0)):

@@ -6,7 +6,7 @@ import h5py
 import numpy as np
 import pytest
 
-from cortexflow import cli
+from cortexflow.app import cli
 from cortexflow.mesh import write_mesh
 from data_synth.surfaces import icosphere, real_spherical_harmonic
 

@@ -5,7 +5,7 @@ import types
 import numpy as np
 import pytest
 
-from cortexflow import cli
+from cortexflow.app import cli
 from cortexflow.io import read
 from cortexflow.mesh import write_mesh
 from data_synth.surfaces import icosphere, real_spherical_harmonic
@@ -114,9 +114,9 @@ time = 20.0
 
 def test_bench_delegates(monkeypatch):
     seen = {}
-    fake = types.ModuleType("cortexflow.bench")
+    fake = types.ModuleType("cortexflow.app.bench")
     fake.main = lambda argv: seen.setdefault("argv", argv) and 7
-    monkeypatch.setitem(sys.modules, "cortexflow.bench", fake)
+    monkeypatch.setitem(sys.modules, "cortexflow.app.bench", fake)
     assert cli.main(["bench", "--quick", "--json"]) == 7
     assert seen["argv"] == ["--quick", "--json"]
 

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 import cortexflow as cf
-from cortexflow.grid import StencilError
+from cortexflow.core import StencilError
 
 
 @pytest.fixture(scope="module")
@@ -83,12 +83,12 @@ def test_banded_manifold_validates_arrays(bm):
 def test_default_power_iteration_is_close_to_the_converged_spectral_radius(manifold, hops):
     """The stable step rests on 20 power iterations and a 0.85 safety factor: the estimate must
     be within 8% of the converged one (it approaches it from below)."""
-    from cortexflow.flows.stepping import POWER_ITERATIONS, ClosestPointOperator, spectral_radius
+    from cortexflow.flows.operator import POWER_ITERATIONS, ClosestPointOperator
 
     bm = cf.BandedManifold.from_implicit(manifold, 0.1, [-1] * 3, [1] * 3, hops=hops)
     flow = cf.Heat() if hops == 1 else cf.Isotropic()
-    quick = spectral_radius(ClosestPointOperator(bm, flow, 1), iterations=POWER_ITERATIONS)
-    converged = spectral_radius(ClosestPointOperator(bm, flow, 1), iterations=300)
+    quick = ClosestPointOperator(bm, flow, 1).spectral_radius(iterations=POWER_ITERATIONS)
+    converged = ClosestPointOperator(bm, flow, 1).spectral_radius(iterations=300)
     assert 0.92 * converged <= quick <= converged * (1 + 1e-9)
 
 

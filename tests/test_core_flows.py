@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 import cortexflow as cf
-from cortexflow.flows.stepping import ClosestPointOperator
+from cortexflow.flows import ClosestPointOperator
 from data_synth.surfaces import sphere_points
 
 SPHERE = cf.ImplicitManifold.sphere()
@@ -141,7 +141,7 @@ def test_three_channel_beltrami_keeps_common_edges_aligned(sphere_band):
 @pytest.mark.parametrize("m", [1, 3])
 def test_codimension_one_fast_path_equals_the_general_kernel(sphere_band, kind_flow, m):
     from cortexflow.kernels import stencils
-    from cortexflow.flows.stepping import Workspace
+    from cortexflow.flows.operator import Workspace
 
     bm = sphere_band
     rng = np.random.default_rng(7)

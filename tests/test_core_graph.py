@@ -21,7 +21,7 @@ def test_heat_on_a_tilted_plane_matches_the_exact_decay():
     ns, errors = [32, 64], []
     for n in ns:
         dom = _tilted_plane(n)
-        u0 = np.cos(dom.band.points @ WAVE)
+        u0 = np.cos(dom.points[:, :2] @ WAVE)
         res = cf.regularize(dom, u0, cf.Isotropic(), t)
         errors.append(np.max(np.abs(res.u[:, 0] - np.exp(-lam * t) * u0)) / np.exp(-lam * t))
     order = np.log(errors[0] / errors[1]) / np.log(2)
@@ -32,7 +32,7 @@ def test_graph_beltrami_gram_schmidt_equals_closed_form_and_descends():
     grid = cf.Grid([0, 0], 1.0 / 40, [40, 40])
     dom = cf.GraphDomain(grid, lambda x: 0.15 * np.sin(2 * np.pi * x[:, 0]) * np.cos(2 * np.pi * x[:, 1]))
     rng = np.random.default_rng(0)
-    u0 = (dom.band.points[:, :1] > 0.5) + 0.1 * rng.standard_normal((len(dom), 3))
+    u0 = (dom.points[:, :1] > 0.5) + 0.1 * rng.standard_normal((len(dom), 3))
     closed = cf.regularize(dom, u0, cf.Beltrami(3.0), 2e-3, dt=2e-4)
     gs = cf.regularize(dom, u0, cf.Beltrami(3.0, form="gram-schmidt"), 2e-3, dt=2e-4)
     assert np.max(np.abs(closed.u - gs.u)) < 1e-10

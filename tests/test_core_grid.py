@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 import cortexflow as cf
-from cortexflow.grid import Band, Grid, StencilError
-from cortexflow.manifold import InterpolationPlan, required_half_width
+from cortexflow.core import Band, Grid, StencilError
+from cortexflow.core import InterpolationPlan, required_half_width
 
 
 def test_grid_indexing_round_trip_with_per_axis_spacing():
@@ -103,7 +103,7 @@ def test_unrolled_3d_interpolation_equals_the_generic_kernel(m):
 
     bm = cf.BandedManifold.from_implicit(cf.ImplicitManifold.sphere(), 0.1, [-1] * 3, [1] * 3, hops=1)
     values = np.random.default_rng(m).standard_normal((len(bm), m))
-    plan = bm._plan
+    plan = bm.plan
     a, b = np.empty_like(values), np.empty_like(values)
     cubic_interpolate(values, plan.line_start, plan.frac, a)
     cubic_interpolate_3d(values, plan.line_start, plan.frac, b)

@@ -121,7 +121,7 @@ def test_error_mid_run_leaves_nothing(tmp_path):
 
 def test_cortexflow_run_killed_and_resumed(tmp_path):
     """The real command on a real (small) pipeline: SIGKILL mid-run, then `cortexflow run` again."""
-    from cortexflow import cli
+    from cortexflow.app import cli
     from cortexflow.mesh import write_mesh
     from data_synth.surfaces import icosphere, real_spherical_harmonic
 
@@ -133,7 +133,7 @@ def test_cortexflow_run_killed_and_resumed(tmp_path):
     toml.write_text('[run]\noutput = "out.h5"\nreport = false\n[mesh]\npath = "sphere.obj"\n[levelset]\n'
                     'spacing = 5.0\n[values]\npath = "values.npy"\n[regularize]\nflow = "heat"\ntime = 40.0\n')
     out = tmp_path / "out.h5"
-    proc = subprocess.Popen([sys.executable, "-m", "cortexflow.cli", "run", str(toml), "--quiet"],
+    proc = subprocess.Popen([sys.executable, "-m", "cortexflow", "run", str(toml), "--quiet"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
     while time.time() < deadline and proc.poll() is None:
@@ -170,7 +170,7 @@ def test_interrupt_keeps_partial_and_cli_exit_code(tmp_path, monkeypatch):
                    func=Interrupted(), maps={}, result=("out", "", "step", {}), quiet=True)
     assert list(_done(partial_path(out))) == [True] * 3 + [False] * (N_FRAMES - 3)
 
-    from cortexflow import cli
+    from cortexflow.app import cli
     from cortexflow.pipeline import runner
 
     def interrupted(*args, **kwargs):

@@ -1,9 +1,12 @@
 """Flows on implicit manifolds: Beltrami, p-harmonic (TV, isotropic), heat; value constraints; time stepping."""
-from .constraints import (Combined, Constraint, ConstraintError, Explicit, Implicit, Sphere, Tangent, UnitNorm,
-                          constraint_from_names)
-from .models import Beltrami, Flow, Heat, Isotropic, PHarmonic, TotalVariation, flow_from_name
+from .constraints import (CONSTRAINTS, Combined, Constraint, ConstraintError, Explicit, Implicit, Sphere, Tangent,
+                          UnitNorm, constraint_from_names)
+from .integrators import INTEGRATORS, RKL2, Euler, Integrator
+from .models import FLOWS, Beltrami, Flow, Heat, Isotropic, PHarmonic, TotalVariation, flow_from_name
+from .operator import ClosestPointOperator
 from .stepping import FlowResult, regularize
 
-__all__ = ["Beltrami", "Flow", "Heat", "Isotropic", "PHarmonic", "TotalVariation", "flow_from_name",
-           "FlowResult", "regularize", "Combined", "Constraint", "ConstraintError", "Explicit", "Implicit",
-           "Sphere", "Tangent", "UnitNorm", "constraint_from_names"]
+__all__ = ["Beltrami", "Flow", "Heat", "Isotropic", "PHarmonic", "TotalVariation", "FLOWS", "flow_from_name",
+           "FlowResult", "regularize", "ClosestPointOperator", "Integrator", "Euler", "RKL2", "INTEGRATORS",
+           "Combined", "Constraint", "ConstraintError", "Explicit", "Implicit", "Sphere", "Tangent", "UnitNorm",
+           "CONSTRAINTS", "constraint_from_names"]

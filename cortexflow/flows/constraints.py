@@ -35,8 +35,10 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from ..utils import Registry
+
 __all__ = ["Constraint", "ConstraintError", "Tangent", "Sphere", "UnitNorm", "Explicit", "Implicit", "Combined",
-           "constraint_from_names", "orthonormal_rows"]
+           "CONSTRAINTS", "constraint_from_names", "orthonormal_rows"]
 
 #: Newton reprojection stops at this max |h| (absolute, in the constraint's units).
 TOLERANCE = 1e-12
@@ -483,13 +485,24 @@ class Combined(Constraint):
             c._prepare(normals)
 
 
+#: the value constraints by name (configuration files and the command line); targets make a fresh one
+CONSTRAINTS = Registry("constraint", [
+    ("none", lambda: None, "no constraint on the values"),
+    ("tangent", Tangent, "vectors tangent to the surface (3 channels)"),
+    ("unit", UnitNorm, "unit vectors (direction fields)"),
+    ("tangent+unit", lambda: Combined([Tangent(), UnitNorm()]),
+     "unit tangent directions (a closed surface forces zeros somewhere)"),
+])
+
+
 def constraint_from_names(names) -> Constraint | None:
     """A constraint from names, for configs and the command line.
 
     Parameters
     ----------
     names : str or sequence of str
-        "tangent", "unit", both (a list, or "tangent,unit"), or "none" / empty.
+        A key of :data:`CONSTRAINTS` ("none", "tangent", "unit", "tangent+unit"), or
+        several of "tangent" and "unit" (a list, or "tangent,unit").
 
     Returns
     -------
@@ -498,14 +511,11 @@ def constraint_from_names(names) -> Constraint | None:
     if names is None:
         return None
     if isinstance(names, str):
-        names = [s for s in names.replace("+", ",").split(",")]
-    keys = [str(s).strip().lower() for s in names if str(s).strip()]
-    keys = [k for k in keys if k != "none"]
-    known = {"tangent": Tangent, "unit": UnitNorm}
-    bad = [k for k in keys if k not in known]
+        names = names.replace("+", ",").split(",")
+    keys = list(dict.fromkeys(k for k in (str(s).strip().lower() for s in names) if k and k != "none"))
+    bad = [k for k in keys if k not in ("tangent", "unit")]
     if bad:
-        raise ConstraintError(f"unknown constraint {bad[0]!r}; expected 'tangent', 'unit', both, or 'none'")
-    parts = [known[k]() for k in dict.fromkeys(keys)]
-    if not parts:
+        raise ConstraintError(f"unknown constraint {bad[0]!r}; expected one of {', '.join(CONSTRAINTS.names)}")
+    if not keys:
         return None
-    return parts[0] if len(parts) == 1 else Combined(parts)
+    return CONSTRAINTS.get("+".join(sorted(keys, key=("tangent", "unit").index))).target()

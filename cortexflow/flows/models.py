@@ -12,8 +12,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..kernels import stencils
+from ..utils import Registry
 
-__all__ = ["Flow", "Heat", "Beltrami", "PHarmonic", "TotalVariation", "Isotropic", "flow_from_name"]
+__all__ = ["Flow", "Heat", "Beltrami", "PHarmonic", "TotalVariation", "Isotropic", "FLOWS", "flow_from_name"]
 
 
 class Flow:
@@ -48,19 +49,18 @@ class Flow:
 
 def _face_fluxes(bm, w, work, full, kind, beta, p, eps, out):
     """Face fluxes through the general kernel, or its codimension-1 closed-form fast path."""
-    spacing = bm.band.grid.spacing
+    spacing = bm.spacing
     kernel = stencils.face_fluxes
     if bm.codim == 1 and kind != stencils.BELTRAMI_GRAM_SCHMIDT:
         kernel = stencils.face_fluxes_codim1
-    kernel(w, work.grad, bm.band.neighbors, bm.normals, 1.0 / spacing, full, kind, beta, p, eps,
+    kernel(w, work.grad, bm.neighbors, bm.normals, 1.0 / spacing, full, kind, beta, p, eps,
            work.tags, work.min_dot, work.flux, work.sqrt_g, work.coef)
-    stencils.divergence(work.flux, work.sqrt_g, bm.band.neighbors, 1.0 / spacing, bm.active(2), out)
+    stencils.divergence(work.flux, work.sqrt_g, bm.neighbors, 1.0 / spacing, bm.active(2), out)
 
 
 def _central(bm, w, work):
-    spacing = bm.band.grid.spacing
     full = bm.active(1)
-    stencils.central_gradient(w, bm.band.neighbors, 0.5 / spacing, full, work.tags, work.min_dot, work.grad)
+    stencils.central_gradient(w, bm.neighbors, 0.5 / bm.spacing, full, work.tags, work.min_dot, work.grad)
     return full
 
 
@@ -77,7 +77,7 @@ class Heat(Flow):
     name = "heat"
 
     def penalized_velocity(self, bm, u, w, work, penalty, out):
-        stencils.laplacian(w, u, bm.band.neighbors, 1.0 / bm.band.grid.spacing ** 2, bm.active(1),
+        stencils.laplacian(w, u, bm.neighbors, 1.0 / bm.spacing ** 2, bm.active(1),
                            work.tags, work.min_dot, penalty, out)
 
     def energy_density(self, bm, w, work):
@@ -128,14 +128,18 @@ class PHarmonic(Flow):
         return work.density
 
 
-def Isotropic() -> PHarmonic:
+class Isotropic(PHarmonic):
     """Isotropic diffusion in the paper's projected form (p = 2)."""
-    return PHarmonic(p=2.0)
+
+    def __init__(self):
+        super().__init__(2.0)
 
 
-def TotalVariation(epsilon: float = 1e-2) -> PHarmonic:
+class TotalVariation(PHarmonic):
     """Total-variation flow (p = 1) with |Du| regularized by ``epsilon``."""
-    return PHarmonic(p=1.0, epsilon=epsilon)
+
+    def __init__(self, epsilon: float = 1e-2):
+        super().__init__(1.0, epsilon)
 
 
 @dataclass(repr=False)
@@ -184,21 +188,28 @@ class Beltrami(Flow):
         return work.density
 
 
+def _pharmonic(beta, p, epsilon):
+    if p is None:
+        raise ValueError("flow 'pharmonic' needs p in [1, 2]")
+    return PHarmonic(float(p), 1e-2 if epsilon is None else float(epsilon))
+
+
+#: the flows by name (configuration files and the command line); each target takes (beta, p, epsilon)
+FLOWS = Registry("flow", [
+    ("heat", lambda beta, p, epsilon: Heat(), "isotropic diffusion, the closest-point Laplacian (linear)"),
+    ("isotropic", lambda beta, p, epsilon: Isotropic(), "isotropic diffusion in the paper's projected form (p = 2)"),
+    ("beltrami", lambda beta, p, epsilon: Beltrami(1.0 if beta is None else float(beta)),
+     "the Beltrami flow (edge-preserving; parameter beta)"),
+    ("tv", lambda beta, p, epsilon: TotalVariation(1e-2 if epsilon is None else float(epsilon)),
+     "total variation (edge-preserving; parameter epsilon)"),
+    ("pharmonic", _pharmonic, "p-harmonic flow, 1 <= p <= 2 (parameters p, epsilon)"),
+])
+
+
 def flow_from_name(name: str, beta: float | None = None, p: float | None = None,
                    epsilon: float | None = None) -> Flow:
-    """A flow by name: 'heat', 'isotropic', 'beltrami', 'tv', 'pharmonic' (for configs and the CLI)."""
+    """A flow by name (a key of :data:`FLOWS`), for configs and the command line."""
     key = str(name).lower()
-    eps = 1e-2 if epsilon is None else float(epsilon)
-    if key == "heat":
-        return Heat()
-    if key == "isotropic":
-        return PHarmonic(2.0)
-    if key == "beltrami":
-        return Beltrami(1.0 if beta is None else float(beta))
-    if key == "tv":
-        return PHarmonic(1.0, eps)
-    if key == "pharmonic":
-        if p is None:
-            raise ValueError("flow 'pharmonic' needs p in [1, 2]")
-        return PHarmonic(float(p), eps)
-    raise ValueError(f"unknown flow {name!r}; expected one of heat, isotropic, beltrami, tv, pharmonic")
+    if key not in FLOWS:
+        raise ValueError(f"unknown flow {name!r}; expected one of {', '.join(FLOWS.names)}")
+    return FLOWS.get(key).target(beta, p, epsilon)

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import h5py
 
-from .. import __version__
+from .._version import __version__
 from ..io import OutputExistsError, partial_path
 from . import steps
 from .cache import Cache, hash_key
@@ -202,7 +202,7 @@ def _eeg_inputs(config, mesh, warnings):
                                  average_reference=g["average_reference"])
         montage, sig = align(montage, sig)
     else:
-        from data_synth.eeg import simulate_eeg
+        from ..synthetic import simulate_eeg
 
         y = config["synthetic"]
         eeg = simulate_eeg(montage, n_dipoles=y["dipoles"], sfreq=y["sfreq"], n_times=y["frames"],
@@ -227,8 +227,8 @@ def _cached_operator(cache, config, montage, mesh):
 
 def _cached_levelset(cache, mesh, spacing):
     """The mesh's level set, from the cache when the same mesh and spacing were banded before."""
-    from ..grid import Band, Grid
-    from ..manifold import BandedManifold
+    from ..core.grid import Band, Grid
+    from ..core import BandedManifold
     from ..mesh import FoldReport, MeshLevelSet
 
     key = hash_key("levelset", __version__, mesh.vertices, mesh.faces, mesh.unit, spacing)

@@ -351,8 +351,8 @@ def render(h5_path, *, report=True, figures=True, warnings=None, summary=None, t
     dict
         ``{"report": Path or None, "figures": [Path, ...]}``.
     """
-    from ..figures import save
-    from ..report import result_figures, write_report
+    from ..viz.figures import save
+    from ..viz.report import result_figures, write_report
 
     h5_path = Path(h5_path)
     made = {"report": None, "figures": []}

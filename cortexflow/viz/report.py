@@ -18,7 +18,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from . import figures
-from .io import frame_rms, read
+from ..io import frame_rms, read
 
 __all__ = ["write_report", "report_path", "display_frame", "result_figures"]
 

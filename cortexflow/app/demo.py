@@ -23,9 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import OutputExistsError, read
-from .pipeline import run_pipeline, validate_config
-from .pipeline.steps import render
+from ..io import OutputExistsError, read
+from ..pipeline import run_pipeline, validate_config
+from ..pipeline.steps import render
 
 __all__ = ["DEMO_CONFIG", "run_demo", "errors_against_truth"]
 

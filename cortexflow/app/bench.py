@@ -1,0 +1,249 @@
+"""``cortexflow bench``: speed of the core against a baseline measured in the same run.
+
+Cases
+-----
+sphere-heat
+    Unit sphere, h = 0.05, u0 = z, t = 0.5, exact exp(-2t) z. cortexflow's default
+    scheme (RKL2 on the stabilised closest-point operator, numba kernels) against
+    the explicit closest-point recipe of the literature on scipy.sparse: a tricubic
+    extension matrix E and a 7-point Laplacian L, u <- E (u + dt L u), dt = 0.1 h^2.
+    Both times are for the time stepping (matrix assembly, band construction and
+    JIT compilation excluded); the error is the relative L-infinity error on the
+    sphere.
+stages
+    The same sphere case with explicit Euler and with RKL2 at several stage
+    counts per step: error and operator evaluations (how the default was chosen);
+    then the degree-2 harmonic xy (t = 0.2) with 10, 40 and 160 steps (time error
+    of faster-decaying content).
+beltrami-step
+    Cost per band point of one evaluation of the Beltrami velocity (extension,
+    face fluxes, divergence, penalty) for m = 1 and m = 3 channels, next to the
+    floor set by the bytes such an evaluation must move (its inputs read once, its
+    output written once) at the copy bandwidth measured in the same run, and next
+    to the traffic of this implementation (its intermediate arrays included).
+
+Machines here are shared: every timing is the minimum over repeats, and the
+ratios (not the absolute times) are what to compare across runs.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+
+from ..synthetic import sphere_points
+
+__all__ = ["main", "sphere_heat", "beltrami_step", "stage_choice", "copy_bandwidth"]
+
+
+def _best_of(repeats, fn):
+    best, value = np.inf, None
+    for _ in range(repeats):
+        start = time.perf_counter()
+        value = fn()
+        best = min(best, time.perf_counter() - start)
+    return best, value
+
+
+def _extension_matrix(bm):
+    """The cubic closest-point extension as a scipy.sparse matrix (the baseline's E)."""
+    import scipy.sparse as sp
+
+    plan = bm.plan
+    n = bm.ndim
+    s = plan.frac
+    w1 = np.stack([-s * (s - 1) * (s - 2) / 6, (s + 1) * (s - 1) * (s - 2) / 2,
+                   -(s + 1) * s * (s - 2) / 2, (s + 1) * s * (s - 1) / 6], axis=-1)  # (N, n, 4)
+    weights = w1[:, 0, :]
+    for d in range(1, n):
+        weights = (weights[:, :, None] * w1[:, d, None, :]).reshape(len(s), -1)
+    cols = plan.nodes()
+    rows = np.repeat(np.arange(len(s)), cols.shape[1])
+    return sp.csr_matrix((weights.ravel(), (rows, cols.ravel())), shape=(len(s), len(bm)))
+
+
+def _laplacian_matrix(bm):
+    import scipy.sparse as sp
+
+    nb = bm.band.neighbors
+    active = bm.active(1)
+    h2 = bm.band.grid.spacing ** 2
+    rows, cols, vals = [], [], []
+    idx = np.flatnonzero(active)
+    for d in range(bm.ndim):
+        for side in (0, 1):
+            rows.append(idx)
+            cols.append(nb[idx, 2 * d + side])
+            vals.append(np.full(idx.size, 1.0 / h2[d]))
+        rows.append(idx)
+        cols.append(idx)
+        vals.append(np.full(idx.size, -2.0 / h2[d]))
+    return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                         shape=(len(bm), len(bm)))
+
+
+def sphere_heat(h=0.05, t=0.5, repeats=5, baseline_repeats=2):
+    """The sphere-heat case: returns a dict (see the module docstring)."""
+    import cortexflow as cf
+
+    sphere = cf.ImplicitManifold.sphere()
+    bm = cf.BandedManifold.from_implicit(sphere, h, [-1] * 3, [1] * 3, hops=1)
+    points = sphere_points(4000)
+    exact = np.exp(-2 * t) * points[:, 2]
+    u0 = bm.extend_function(lambda x: x[:, 2])
+
+    def error(u):
+        return float(np.max(np.abs(bm.sample(u, points).reshape(-1) - exact)) / np.max(np.abs(exact)))
+
+    cf.regularize(bm, u0, cf.Heat(), t / 50, record_energy=False)  # compile
+    runs = [cf.regularize(bm, u0, cf.Heat(), t, record_energy=False) for _ in range(repeats)]
+    ours = min(runs, key=lambda r: r.seconds)
+    # The power iteration for the stable step is part of solving; it is cached after the first run.
+    setup, _ = _best_of(1, lambda: cf.flows.ClosestPointOperator(bm, cf.Heat(), 1).spectral_radius(seed=1))
+
+    E = _extension_matrix(bm)
+    L = _laplacian_matrix(bm)
+    dt_base = 0.1 * h * h
+    steps = int(np.ceil(t / dt_base))
+    dt_base = t / steps
+
+    def baseline():
+        u = E @ u0
+        for _ in range(steps):
+            u = E @ (u + dt_base * (L @ u))
+        return u
+
+    base_seconds, u_base = _best_of(baseline_repeats, baseline)
+    return {
+        "case": "sphere-heat", "h": h, "t": t, "band_points": len(bm),
+        "error": error(ours.u), "seconds": ours.seconds, "stable_step_seconds": setup,
+        "steps": ours.steps, "stages": ours.stages, "scheme": ours.scheme,
+        "baseline_error": error(u_base), "baseline_seconds": base_seconds, "baseline_steps": steps,
+        "speedup": base_seconds / (ours.seconds + setup),
+    }
+
+
+def stage_choice(h=0.05, t=0.5, stage_counts=(6, 8, 12, 16, 20)):
+    """Error and evaluations of Euler and of RKL2 with several stage counts (sphere case)."""
+    import cortexflow as cf
+
+    bm = cf.BandedManifold.from_implicit(cf.ImplicitManifold.sphere(), h, [-1] * 3, [1] * 3, hops=1)
+    points = sphere_points(4000)
+    exact = np.exp(-2 * t) * points[:, 2]
+    u0 = bm.extend_function(lambda x: x[:, 2])
+    rows = []
+    settings = [("euler", 1)] + [("rkl2", s) for s in stage_counts]
+    for scheme, stages in settings:
+        res = cf.regularize(bm, u0, cf.Heat(), t, scheme=scheme, max_stages=max(2, stages), record_energy=False)
+        err = float(np.max(np.abs(bm.sample(res.u, points).reshape(-1) - exact)) / np.max(np.abs(exact)))
+        rows.append({"case": "stages", "h": h, "band_points": len(bm), "scheme": scheme, "max_stages": stages,
+                     "steps": res.steps, "stages": res.stages, "evaluations": res.steps * res.stages,
+                     "error": err, "seconds": res.seconds})
+    # Faster-decaying content: the degree-2 harmonic xy (exp(-6 t)), t = 0.2, by step count.
+    f = lambda x: x[:, 0] * x[:, 1]
+    exact2 = np.exp(-6 * 0.2) * f(points)
+    u2 = bm.extend_function(f)
+    for steps in (10, 40, 160):
+        res = cf.regularize(bm, u2, cf.Heat(), 0.2, min_steps=steps, record_energy=False)
+        err = float(np.max(np.abs(bm.sample(res.u, points).reshape(-1) - exact2)) / np.max(np.abs(exact2)))
+        rows.append({"case": "stages", "h": h, "band_points": len(bm), "scheme": "rkl2 xy", "max_stages": 12,
+                     "steps": res.steps, "stages": res.stages, "evaluations": res.steps * res.stages,
+                     "error": err, "seconds": res.seconds})
+    return rows
+
+
+def copy_bandwidth(megabytes=256, repeats=5):
+    """Copy bandwidth in bytes/s (read + write counted), numpy copy of a large array."""
+    a = np.ones(megabytes * 2 ** 20 // 8)
+    b = np.empty_like(a)
+    seconds, _ = _best_of(repeats, lambda: np.copyto(b, a))
+    return 2 * a.nbytes / seconds
+
+
+def beltrami_step(h=0.05, channels=(1, 3), repeats=20, bandwidth=None):
+    """Per-point cost of one Beltrami velocity evaluation versus the memory-traffic floor."""
+    import cortexflow as cf
+    from cortexflow.flows import ClosestPointOperator
+
+    bm = cf.BandedManifold.from_implicit(cf.ImplicitManifold.sphere(), h, [-1] * 3, [1] * 3)
+    bandwidth = copy_bandwidth() if bandwidth is None else bandwidth
+    n, k = bm.ndim, bm.codim
+    rows = []
+    rng = np.random.default_rng(0)
+    for m in channels:
+        u = bm.extend(rng.standard_normal((len(bm), m)))
+        op = ClosestPointOperator(bm, cf.Beltrami(2.0), m)
+        out = np.empty_like(u)
+        op(u, out)  # compile
+        seconds, _ = _best_of(repeats, lambda: op(u, out))
+        # Inputs read once: u, the extension plan (int32 line starts, float64 fractions),
+        # the int32 neighbour table and the level-set gradients; output: the velocity.
+        plan, nbr, normals = 4 * 4 ** (n - 1) + 8 * n, 4 * 2 * n, 8 * n * k
+        bytes_per_point = 8 * m + plan + nbr + normals + 8 * m
+        # What this implementation moves, its intermediates included (one pass per kernel):
+        # extension, central gradients, face fluxes, divergence, penalty.
+        traffic = ((plan + 16 * m) + (nbr + 8 * m + 8 * n * m) + (nbr + normals + 8 * m + 16 * n * m + 8 + 8 * m)
+                   + (nbr + 8 * n * m + 8 + 8 * m) + 40 * m)
+        floor = bytes_per_point / bandwidth
+        rows.append({"case": f"beltrami-step-m{m}", "h": h, "band_points": len(bm), "channels": m,
+                     "seconds": seconds, "ns_per_point": 1e9 * seconds / len(bm),
+                     "bytes_per_point": bytes_per_point, "bandwidth_GBps": bandwidth / 1e9,
+                     "floor_ns_per_point": 1e9 * floor, "ratio_to_floor": seconds / len(bm) / floor,
+                     "implementation_bytes_per_point": traffic,
+                     "ratio_to_implementation_traffic": seconds / len(bm) / (traffic / bandwidth)})
+    return rows
+
+
+def _table(rows):
+    lines = []
+    for r in rows:
+        if r["case"] == "stages":
+            lines.append(f"{r['case']:<18} h={r['h']:<5} {r['scheme']:>8} max_stages={r['max_stages']:<3} "
+                         f"{r['steps']:>5} steps x {r['stages']:>2} = {r['evaluations']:>5} evaluations   "
+                         f"error {r['error']:.2e}   {r['seconds']:7.3f} s")
+        elif r["case"] == "sphere-heat":
+            lines.append(f"{r['case']:<18} h={r['h']:<5} band={r['band_points']:>7}  "
+                         f"cortexflow {r['seconds'] + r['stable_step_seconds']:7.3f} s (err {r['error']:.2e}, "
+                         f"{r['steps']}x{r['stages']} {r['scheme']})   baseline {r['baseline_seconds']:7.3f} s "
+                         f"(err {r['baseline_error']:.2e}, {r['baseline_steps']} steps)   speedup {r['speedup']:5.1f}x")
+        else:
+            lines.append(f"{r['case']:<18} h={r['h']:<5} band={r['band_points']:>7}  "
+                         f"{r['ns_per_point']:7.1f} ns/point   floor {r['floor_ns_per_point']:5.1f} ns/point "
+                         f"({r['bytes_per_point']} B at {r['bandwidth_GBps']:.1f} GB/s)   "
+                         f"ratio {r['ratio_to_floor']:5.1f}x   (vs its own {r['implementation_bytes_per_point']} B "
+                         f"of traffic: {r['ratio_to_implementation_traffic']:4.1f}x)")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="cortexflow bench", description="Speed of the core against a baseline measured in the same run.",
+                                     formatter_class=argparse.RawDescriptionHelpFormatter,
+                                     epilog="Prints a table, or one JSON object per line with --json.")
+    parser.add_argument("--case", choices=["all", "sphere-heat", "beltrami-step", "stages"], default="all",
+                        help="which case to run (default: sphere-heat and beltrami-step)")
+    parser.add_argument("--h", type=float, default=0.05, help="grid spacing (default 0.05)")
+    parser.add_argument("--json", action="store_true", help="print JSON lines instead of a table")
+    args = parser.parse_args(argv)
+    if not (0 < args.h <= 0.2):
+        parser.error(f"--h must be in (0, 0.2], got {args.h}")
+    rows = []
+    if args.case in ("all", "sphere-heat"):
+        rows.append(sphere_heat(args.h))
+    if args.case in ("all", "beltrami-step"):
+        rows.extend(beltrami_step(args.h))
+    if args.case == "stages":
+        rows.extend(stage_choice(args.h))
+    if args.json:
+        for r in rows:
+            print(json.dumps(r))
+    else:
+        print(_table(rows))
+    sys.stdout.flush()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

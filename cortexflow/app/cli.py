@@ -1,0 +1,305 @@
+"""The ``cortexflow`` command.
+
+Exit codes (stable, for scripts):
+
+====  ==========================================================================
+0     success (also: the output is already up to date)
+1     internal error (a bug: please report it with the traceback, ``--debug``)
+2     bad input: usage, configuration, input files or parameters
+3     the output exists and ``--overwrite`` was not given
+130   interrupted (Ctrl-C); ``cortexflow run`` resumes from the partial file
+====  ==========================================================================
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import traceback
+from pathlib import Path
+
+__all__ = ["main", "EXIT_OK", "EXIT_INTERNAL", "EXIT_BAD_INPUT", "EXIT_EXISTS", "EXIT_INTERRUPTED"]
+
+EXIT_OK, EXIT_INTERNAL, EXIT_BAD_INPUT, EXIT_EXISTS, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+
+_FLOW_CHOICES = ("heat", "isotropic", "beltrami", "tv", "pharmonic")
+
+
+def _number(kind, minimum=None, exclusive=True, maximum=None):
+    def parse(text):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {'an integer' if kind is int else 'a number'}, "
+                                             f"got {text!r}") from None
+        if isinstance(value, float) and not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+        if minimum is not None and (value <= minimum if exclusive else value < minimum):
+            raise argparse.ArgumentTypeError(f"expected a number {'>' if exclusive else '>='} {minimum}, got {text}")
+        if maximum is not None and value > maximum:
+            raise argparse.ArgumentTypeError(f"expected a number <= {maximum}, got {text}")
+        return value
+    return parse
+
+
+def _add_execution(p):
+    g = p.add_argument_group("execution")
+    g.add_argument("--overwrite", action="store_true", help="replace an existing output file")
+    g.add_argument("--backend", choices=("serial", "processes", "dask"), help="where frames run (default: serial)")
+    g.add_argument("--workers", type=_number(int, 0), help="worker processes (default: one per core)")
+    g.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler, e.g. tcp://10.0.0.5:8786 "
+                                                          "(implies --backend dask)")
+    g.add_argument("--no-report", action="store_true", help="skip the HTML report and the PNG figures")
+    g.add_argument("--quiet", "-q", action="store_true", help="no progress bars, print only errors")
+
+
+def _add_flow(p):
+    g = p.add_argument_group("regularization")
+    g.add_argument("--flow", required=True, choices=_FLOW_CHOICES,
+                   help="heat (isotropic, linear), beltrami (edge-preserving), tv (total variation), "
+                        "pharmonic (1 <= p <= 2), isotropic (p = 2)")
+    when = g.add_mutually_exclusive_group(required=True)
+    when.add_argument("--time", type=_number(float, 0.0), help="diffusion time in (mesh unit)^2, e.g. 4 for "
+                                                                "4 mm^2 on a cortex in mm")
+    when.add_argument("--fwhm", type=_number(float, 0.0), help="heat flow only: width of the equivalent "
+                                                                "Gaussian kernel in mesh units")
+    g.add_argument("--beta", type=_number(float, 0.0), default=1.0, help="Beltrami beta (default 1)")
+    g.add_argument("--p", type=_number(float, 1.0, exclusive=False, maximum=2.0), default=1.5,
+                   help="p-harmonic exponent in [1, 2] (default 1.5)")
+    g.add_argument("--epsilon", type=_number(float, 0.0), help="TV / p-harmonic regularization of |grad u|")
+    g.add_argument("--constraint", choices=("none", "tangent", "unit", "tangent+unit"), default="none",
+                   help="values constraint: tangent (3-vectors tangent to the surface), unit (unit vectors), "
+                        "or both (unit tangent directions; a closed surface forces zeros somewhere)")
+    g.add_argument("--spacing", type=_number(float, 0.0), help="grid spacing in mesh units "
+                                                                "(default: chosen from the mesh)")
+    g.add_argument("--unit", default="mm", choices=("mm", "cm", "m"), help="length unit of the mesh (default mm)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of the ``cortexflow`` command."""
+    parser = argparse.ArgumentParser(
+        prog="cortexflow",
+        description="Intrinsic regularization of EEG and cortical maps on level-set surfaces "
+                    "(Beltrami, TV, p-harmonic and heat flows).",
+        epilog="Exit codes: 0 success, 1 internal error, 2 bad input, 3 output exists (use --overwrite), "
+               "130 interrupted (re-run to resume). See docs/cli.md.",
+    )
+    parser.add_argument("--debug", action="store_true", help="show tracebacks")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("run", help="run pipelines described by TOML files",
+                       description="Run pipeline TOML files (see docs/user-guide.md), one after another (e.g. one per "
+                                   "subject); all are checked before the first starts. A finished output with the "
+                                   "same configuration is left as it is; an interrupted run is resumed.")
+    p.add_argument("pipeline", metavar="PIPELINE.toml", nargs="+")
+    _add_execution(p)
+
+    p = sub.add_parser("smooth", help="regularize per-vertex data on a mesh",
+                       description="Regularize per-vertex data (a (V,), (V, m) or (T, V, m) array) on a closed "
+                                   "mesh and write HDF5 (/maps/input, /maps/regularized).",
+                       epilog="example: cortexflow smooth lh.pial --values lh.thickness --out thick.h5 "
+                              "--flow beltrami --beta 1 --time 4")
+    p.add_argument("mesh", metavar="MESH", help="mesh file (.gii, FreeSurfer, .ply, .obj, .off, .stl) or "
+                                                 "fsaverage5:pial_left")
+    p.add_argument("--values", required=True, metavar="FILE",
+                   help="per-vertex data (.npy, .csv, .gii, FreeSurfer morphometry) or fsaverage5:thickness_left")
+    p.add_argument("--values-unit", default="", metavar="UNIT", help="unit of the values, e.g. mm (recorded)")
+    p.add_argument("--out", required=True, metavar="OUT.h5")
+    _add_flow(p)
+    _add_execution(p)
+
+    p = sub.add_parser("map", help="EEG sensors -> cortex -> regularize -> HDF5, in one go",
+                       description="Interpolate EEG signals onto a surface and regularize every frame.",
+                       epilog="example: cortexflow map fsaverage5:pial_left --montage fsaverage_1005 "
+                              "--signals eeg.fif --out eeg.h5 --flow beltrami --beta 1 --time 4")
+    p.add_argument("mesh", metavar="MESH")
+    p.add_argument("--montage", required=True, help="MNE montage name (in the mesh's frame) or electrodes file")
+    p.add_argument("--montage-unit", choices=("m", "mm", "cm"), help="unit of a montage table")
+    p.add_argument("--signals", required=True, metavar="FILE", help="NPY/CSV/HDF5 or any file MNE reads")
+    p.add_argument("--layout", choices=("channels x time", "time x channels"), help="orientation of an array file")
+    p.add_argument("--sfreq", type=_number(float, 0.0), help="sampling rate of an array file, Hz")
+    p.add_argument("--signal-unit", choices=("V", "mV", "uV", "nV"), help="unit of an array file")
+    p.add_argument("--channels", help="comma-separated channel names of an array file")
+    p.add_argument("--tmin", type=_number(float), help="start of the time window, s")
+    p.add_argument("--tmax", type=_number(float), help="end of the time window, s")
+    p.add_argument("--average-reference", action="store_true")
+    p.add_argument("--method", default="spline",
+                   choices=("spline", "surface-harmonic", "surface-biharmonic", "nearest", "idw"),
+                   help="sensor interpolation (default: spherical splines)")
+    p.add_argument("--out", required=True, metavar="OUT.h5")
+    _add_flow(p)
+    _add_execution(p)
+
+    p = sub.add_parser("inspect", help="describe a cortexflow HDF5 file in words")
+    p.add_argument("file", metavar="FILE.h5")
+
+    sub.add_parser("bench", help="run the benchmarks (arguments are passed on; see cortexflow bench --help)",
+                   add_help=False)
+
+    p = sub.add_parser("demo", help="fsaverage5 cortex + MNE montage + synthetic EEG -> Beltrami -> HDF5, "
+                                    "figures, report")
+    p.add_argument("--out", default="cortexflow-demo", metavar="DIR", help="output directory (default "
+                                                                             "./cortexflow-demo)")
+    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--quiet", "-q", action="store_true")
+    return parser
+
+
+def _execution(args, run):
+    """Apply the execution options of the command line to a ``[run]`` table."""
+    if args.overwrite:
+        run["overwrite"] = True
+    if args.scheduler:
+        run["backend"], run["scheduler"] = "dask", args.scheduler
+    elif args.backend:
+        run["backend"] = args.backend
+    if args.workers:
+        run["workers"] = args.workers
+    if args.no_report:
+        run["report"] = run["figures"] = False
+    return run
+
+
+def _regularize_section(args):
+    reg = {"flow": args.flow, "beta": args.beta, "p": args.p, "constraint": args.constraint}
+    if args.time is not None:
+        reg["time"] = args.time
+    if args.fwhm is not None:
+        reg["fwhm"] = args.fwhm
+    if args.epsilon is not None:
+        reg["epsilon"] = args.epsilon
+    return reg
+
+
+def _common(args):
+    raw = {"run": _execution(args, {"output": str(Path(args.out).absolute())}),
+           "mesh": {"path": _abs(args.mesh), "unit": args.unit},
+           "regularize": _regularize_section(args)}
+    if args.spacing:
+        raw["levelset"] = {"spacing": args.spacing}
+    return raw
+
+
+def _abs(path):
+    return path if path.startswith("fsaverage5:") else str(Path(path).absolute())
+
+
+def _smooth_config(args):
+    raw = _common(args)
+    raw["values"] = {"path": _abs(args.values), "unit": args.values_unit}
+    return raw
+
+
+def _map_config(args):
+    raw = _common(args)
+    raw["sensors"] = {"montage": args.montage if not Path(args.montage).suffix else _abs(args.montage)}
+    if args.montage_unit:
+        raw["sensors"]["unit"] = args.montage_unit
+    sig = {"path": _abs(args.signals), "average_reference": args.average_reference}
+    for key, value in (("layout", args.layout), ("sfreq", args.sfreq), ("unit", args.signal_unit),
+                       ("tmin", args.tmin), ("tmax", args.tmax)):
+        if value is not None:
+            sig[key] = value
+    if args.channels:
+        sig["channels"] = [c.strip() for c in args.channels.split(",") if c.strip()]
+    raw["signals"] = sig
+    raw["interpolate"] = {"method": args.method}
+    return raw
+
+
+def _say(quiet, *lines):
+    if not quiet:
+        for line in lines:
+            print(line)
+
+
+def _run_config(raw_or_path, args, source):
+    """Run one configuration (a dict, or a TOML path) with the command-line overrides; print a summary."""
+    from ..pipeline import load_config, run_pipeline, validate_config
+
+    if isinstance(raw_or_path, dict):
+        cfg = validate_config(raw_or_path, source=source)
+    else:
+        cfg = load_config(raw_or_path)
+        _execution(args, cfg["run"])
+    result = run_pipeline(cfg, quiet=args.quiet, source=source)
+    if result.status == "up to date":
+        _say(args.quiet, f"{result.output}: up to date (same configuration and inputs); nothing to do")
+        return EXIT_OK
+    resumed = f", {result.frames - result.frames_computed} kept from the interrupted run" \
+        if result.status == "resumed" else ""
+    _say(args.quiet, f"wrote {result.output} ({result.frames} frames{resumed})",
+         *([f"report: {result.report}"] if result.report else []),
+         *[f"warning: {w}" for w in result.warnings])
+    return EXIT_OK
+
+
+def _bad_input_types():
+    from ..io import FormatError, PartialMismatchError
+    from ..pipeline import ConfigError
+
+    return (ConfigError, FormatError, PartialMismatchError, ValueError, FileNotFoundError, IsADirectoryError,
+            NotADirectoryError, PermissionError, KeyError)
+
+
+def main(argv=None) -> int:
+    """Run the ``cortexflow`` command; returns its exit code (see the module docstring)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "bench":
+        from .bench import main as bench_main
+
+        return int(bench_main(argv[1:]) or 0)
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # argparse: --help (0) or a usage error (2)
+        return int(exc.code or 0)
+    if args.command is None:
+        parser.print_help()
+        return EXIT_BAD_INPUT
+    from ..io import OutputExistsError
+
+    try:
+        if args.command == "run":
+            from ..pipeline import load_config
+
+            for path in args.pipeline:  # every file is checked before any work starts
+                load_config(path)
+            for path in args.pipeline:
+                _run_config(Path(path), args, path)
+            return EXIT_OK
+        if args.command == "smooth":
+            return _run_config(_smooth_config(args), args, "cortexflow smooth")
+        if args.command == "map":
+            return _run_config(_map_config(args), args, "cortexflow map")
+        if args.command == "inspect":
+            from ..io import describe
+
+            print(describe(args.file))
+            return EXIT_OK
+        if args.command == "demo":
+            from .demo import run_demo
+
+            run_demo(args.out, overwrite=args.overwrite, quiet=args.quiet)
+            return EXIT_OK
+    except OutputExistsError as exc:
+        print(f"cortexflow: error: {exc}", file=sys.stderr)
+        return EXIT_EXISTS
+    except KeyboardInterrupt:
+        print("cortexflow: interrupted; run the same command again to resume", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except _bad_input_types() as exc:
+        if args.debug:
+            traceback.print_exc()
+        message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
+        print(f"cortexflow: error: {message}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except Exception:  # a bug, not bad input
+        traceback.print_exc()
+        print("cortexflow: internal error (the traceback above); please report it", file=sys.stderr)
+        return EXIT_INTERNAL
+    return EXIT_BAD_INPUT
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,108 @@
+"""The stabilised closest-point operator of a flow on a domain, and its stable step.
+
+The semi-discrete system is the embedded closest-point method of von Glehn,
+Maerz and Macdonald (2014), written for any flow F:
+
+    du/dt = F(E u) - c(x) (sum_d 2 / h_d^2) (u - E u),
+
+where E is the domain's extension (cubic closest-point interpolation on a band,
+the identity on a graph) and c(x) the flow's local diffusion coefficient (1 for
+heat; it plays the role of the diagonal of the stabilised closest-point operator
+of Macdonald and Ruuth). On M it is the flow itself; the penalty keeps off-manifold
+values near their extension and makes the operator stable for large steps (the
+plain F(E u) is not, see docs/math.md). Scaling it by the local coefficient matters
+for edge-preserving flows: a uniform penalty at the stiffest coefficient would
+smear edges through the repeated interpolation.
+"""
+from __future__ import annotations
+
+import weakref
+
+import numpy as np
+
+from ..core.domain import Domain
+from ..utils import check_type
+from .models import Flow, PHarmonic
+
+__all__ = ["ClosestPointOperator", "Workspace", "POWER_ITERATIONS"]
+
+# The power iteration approaches rho from below: after 20 iterations it is within a few percent
+# of its converged value (tests/test_core_errors.py checks 8% on sphere and circle bands); the
+# integrators' safety factor on the Euler limit covers that as well as the usual margin.
+POWER_ITERATIONS = 20
+
+# Spectral-radius estimates per domain (they depend on its geometry and the stencil alone).
+_RADII: "weakref.WeakKeyDictionary[Domain, dict]" = weakref.WeakKeyDictionary()
+
+
+class Workspace:
+    """Scratch arrays for one (domain, flow, channel count): allocated once per run."""
+
+    def __init__(self, domain: Domain, m: int):
+        N, n = len(domain), domain.ndim
+        self.grad = np.zeros((N, n, m))
+        self.flux = np.zeros((N, n, m))
+        self.sqrt_g = np.ones(N)
+        self.density = np.zeros(N)
+        self.extended = np.zeros((N, m))
+        self.fw = np.zeros((N, m))
+        self.coef = np.ones((N, m))
+        self.tags = domain.tags if domain.tags is not None else np.zeros((N, 0))
+        self.min_dot = float(domain.tag_min_dot)
+
+
+class ClosestPointOperator:
+    """u -> F(E u) - penalty c(x) (u - E u) for one flow on one domain, m channels.
+
+    With a value constraint, the velocity is projected onto the tangent space
+    of the target manifold at u (gradient projection, paper eqs. 18, 20).
+    """
+
+    def __init__(self, domain: Domain, flow: Flow, m: int, constraint=None):
+        check_type("domain", domain, Domain, "a Domain (BandedManifold, GraphDomain, ...)", "regularize")
+        check_type("flow", flow, Flow, "a Flow (Heat(), Beltrami(beta), ...)", "regularize")
+        if flow.hops == 1 and not domain.closest_point_laplacian:
+            raise ValueError(f"{flow!r} is the closest-point Laplacian of implicit domains; on {domain.name} "
+                             "use Isotropic() (or PHarmonic(2)) for isotropic diffusion")
+        domain.active(flow.hops)  # stencil closure check, with a clear error
+        self.domain, self.flow, self.constraint = domain, flow, constraint
+        self.work = Workspace(domain, m)
+        self.penalty = float(np.sum(2.0 / np.asarray(domain.spacing, dtype=float) ** 2))
+
+    def __call__(self, u, out):
+        w = self.domain.extend(u, self.work.extended)
+        self.flow.penalized_velocity(self.domain, u, w, self.work, self.penalty, out)
+        if self.constraint is not None:
+            self.constraint.project_velocity(self.domain, u, out)
+        return out
+
+    def energy(self, u) -> float:
+        w = self.domain.extend(u, self.work.extended)
+        return self.domain.integrate(self.flow.energy_density(self.domain, w, self.work))
+
+    def spectral_radius(self, iterations: int = POWER_ITERATIONS, seed: int = 0) -> float:
+        """Estimate of the largest |eigenvalue| of the linear(ised) operator, by power iteration.
+
+        For nonlinear flows the iteration runs on the linear flow of the same stencil
+        (isotropic diffusion) and the flow's stiffness bound scales the result. The
+        estimate is remembered per domain and stencil (it depends on the geometry alone).
+        """
+        domain = self.domain
+        key = (self.flow.hops, float(domain.tag_min_dot), int(iterations), int(seed))
+        memo = _RADII.setdefault(domain, {})
+        if key not in memo:
+            # One channel, no value constraint: the linear flow of the same stencil.
+            linear = ClosestPointOperator(domain, self.flow if self.flow.hops == 1 else PHarmonic(2.0), 1)
+            rng = np.random.default_rng(seed)
+            x = rng.standard_normal((len(domain), 1))
+            y = np.empty_like(x)
+            estimate = 0.0
+            for _ in range(iterations):
+                # Norms without BLAS: BLAS threads spinning next to the kernels' OpenMP threads
+                # slow both down by an order of magnitude on a small machine.
+                x /= np.sqrt(np.sum(x * x))
+                linear(x, y)
+                estimate = float(np.sqrt(np.sum(y * y)))
+                x, y = y, x
+            memo[key] = estimate
+        return memo[key] * self.flow.stiffness()
