@@ -143,7 +143,9 @@ def stage_choice(h=0.05, t=0.5, stage_counts=(6, 8, 12, 16, 20)):
                      "steps": res.steps, "stages": res.stages, "evaluations": res.steps * res.stages,
                      "error": err, "seconds": res.seconds})
     # Faster-decaying content: the degree-2 harmonic xy (exp(-6 t)), t = 0.2, by step count.
-    f = lambda x: x[:, 0] * x[:, 1]
+    def f(x):
+        return x[:, 0] * x[:, 1]
+
     exact2 = np.exp(-6 * 0.2) * f(points)
     u2 = bm.extend_function(f)
     for steps in (10, 40, 160):
@@ -178,7 +180,7 @@ def beltrami_step(h=0.05, channels=(1, 3), repeats=20, bandwidth=None):
         op = ClosestPointOperator(bm, cf.Beltrami(2.0), m)
         out = np.empty_like(u)
         op(u, out)  # compile
-        seconds, _ = _best_of(repeats, lambda: op(u, out))
+        seconds, _ = _best_of(repeats, lambda op=op, u=u, out=out: op(u, out))
         # Inputs read once: u, the extension plan (int32 line starts, float64 fractions),
         # the int32 neighbour table and the level-set gradients; output: the velocity.
         plan, nbr, normals = 4 * 4 ** (n - 1) + 8 * n, 4 * 2 * n, 8 * n * k
@@ -219,7 +221,8 @@ def _table(rows):
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="cortexflow bench", description="Speed of the core against a baseline measured in the same run.",
+    parser = argparse.ArgumentParser(prog="cortexflow bench",
+                                     description="Speed of the core against a baseline measured in the same run.",
                                      formatter_class=argparse.RawDescriptionHelpFormatter,
                                      epilog="Prints a table, or one JSON object per line with --json.")
     parser.add_argument("--case", choices=["all", "sphere-heat", "beltrami-step", "stages"], default="all",

@@ -68,7 +68,8 @@ class BandedManifold(Domain):
         if self.closest.shape != (N, n):
             raise ValueError(f"BandedManifold: closest must be ({N}, {n}), got {self.closest.shape}")
         if self.normals.shape[:2] != (N, n) or not (1 <= self.normals.shape[2] < n):
-            raise ValueError(f"BandedManifold: normals must be ({N}, {n}, k) with 1 <= k < {n}, got {self.normals.shape}")
+            raise ValueError(f"BandedManifold: normals must be ({N}, {n}, k) with 1 <= k < {n}, "
+                             f"got {self.normals.shape}")
         for label, arr in (("closest", self.closest), ("normals", self.normals)):
             if not np.all(np.isfinite(arr)):
                 raise ValueError(f"BandedManifold: {label} contains NaN or infinite values")

@@ -54,7 +54,8 @@ class Grid:
         spacing = np.broadcast_to(np.asarray(spacing, dtype=float), (n,)).copy()
         shape = np.asarray(shape, dtype=np.int64).reshape(-1)
         if n < 1 or shape.size != n:
-            raise ValueError(f"Grid: origin has {n} coordinates but shape has {shape.size}; expected equal lengths >= 1")
+            raise ValueError(f"Grid: origin has {n} coordinates but shape has {shape.size}; "
+                             "expected equal lengths >= 1")
         if not np.all(np.isfinite(origin)):
             raise ValueError(f"Grid: origin must be finite, got {origin}")
         if not np.all(np.isfinite(spacing)) or np.any(spacing <= 0):

@@ -12,8 +12,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..kernels.interpolation import (apply_rows, cubic_interpolate, cubic_interpolate_3d, quadratic_fit_weights,
-                                     stencil_tags_agree)
+from ..kernels.interpolation import (
+    apply_rows,
+    cubic_interpolate,
+    cubic_interpolate_3d,
+    quadratic_fit_weights,
+    stencil_tags_agree,
+)
 from .grid import Band, StencilError, as_points
 
 __all__ = ["InterpolationPlan", "TagFallback", "TAG_MIN_DOT", "required_half_width"]

@@ -1,6 +1,16 @@
 """Flows on implicit manifolds: Beltrami, p-harmonic (TV, isotropic), heat; value constraints; time stepping."""
-from .constraints import (CONSTRAINTS, Combined, Constraint, ConstraintError, Explicit, Implicit, Sphere, Tangent,
-                          UnitNorm, constraint_from_names)
+from .constraints import (
+                          CONSTRAINTS,
+                          Combined,
+                          Constraint,
+                          ConstraintError,
+                          Explicit,
+                          Implicit,
+                          Sphere,
+                          Tangent,
+                          UnitNorm,
+                          constraint_from_names,
+)
 from .integrators import INTEGRATORS, RKL2, Euler, Integrator
 from .models import FLOWS, Beltrami, Flow, Heat, Isotropic, PHarmonic, TotalVariation, flow_from_name
 from .operator import ClosestPointOperator

@@ -19,8 +19,14 @@ import numba as nb
 import numpy as np
 
 from ._parallel import chunk_bounds
-from .pointwise import (beltrami_cholesky, beltrami_flux_closed, beltrami_flux_gram_schmidt,
-                        orthonormalize, pharmonic_flux, project)
+from .pointwise import (
+    beltrami_cholesky,
+    beltrami_flux_closed,
+    beltrami_flux_gram_schmidt,
+    orthonormalize,
+    pharmonic_flux,
+    project,
+)
 
 PHARMONIC = 0
 BELTRAMI = 1

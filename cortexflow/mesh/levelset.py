@@ -19,8 +19,8 @@ from dataclasses import dataclass
 import igl
 import numpy as np
 
-from ..core.grid import Band, Grid
 from ..core import TAG_MIN_DOT, BandedManifold, required_half_width
+from ..core.grid import Band, Grid
 from .checks import check_mesh, repair_mesh
 
 __all__ = ["MeshLevelSet", "FoldReport", "mesh_level_set", "default_spacing", "fold_report", "vertex_normals"]

@@ -227,8 +227,8 @@ def _cached_operator(cache, config, montage, mesh):
 
 def _cached_levelset(cache, mesh, spacing):
     """The mesh's level set, from the cache when the same mesh and spacing were banded before."""
-    from ..core.grid import Band, Grid
     from ..core import BandedManifold
+    from ..core.grid import Band, Grid
     from ..mesh import FoldReport, MeshLevelSet
 
     key = hash_key("levelset", __version__, mesh.vertices, mesh.faces, mesh.unit, spacing)

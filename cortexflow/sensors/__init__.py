@@ -3,8 +3,14 @@
 Units: positions in metres, potentials in volts, data as channels x time.
 """
 from .coregistration import CoregistrationReport, CoregistrationWarning, check_coregistration, validate_transform
-from .interpolation import (METHODS, SensorOperator, apply_operator, interpolation_operator, leave_one_out,
-                            project_to_surface)
+from .interpolation import (
+                            METHODS,
+                            SensorOperator,
+                            apply_operator,
+                            interpolation_operator,
+                            leave_one_out,
+                            project_to_surface,
+)
 from .montage import Montage, length_factor, read_montage
 from .signals import Signals, align, read_signals
 from .splines import fit_sphere, spline_g, spline_h, spline_operator

@@ -154,7 +154,8 @@ def _surface_operator(B, V, F, order):
     try:
         sol = spla.splu(K).solve(rhs)
     except RuntimeError as err:
-        raise ValueError(f"surface interpolation system is singular ({err}): sensors projected onto one point?") from None
+        raise ValueError(f"surface interpolation system is singular ({err}): "
+                         "sensors projected onto one point?") from None
     return sol[: len(V)], sol[len(V):]
 
 

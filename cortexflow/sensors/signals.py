@@ -125,7 +125,8 @@ def _read_hdf5(path, dataset):
     with h5py.File(path, "r") as fh:
         if dataset is None:
             found = []
-            fh.visititems(lambda name, obj: found.append(name) if isinstance(obj, h5py.Dataset) and obj.ndim == 2 else None)
+            fh.visititems(lambda name, obj: found.append(name)
+                          if isinstance(obj, h5py.Dataset) and obj.ndim == 2 else None)
             if len(found) != 1:
                 raise ValueError(f"{path}: pass dataset=...; 2-D datasets in the file: {found}")
             dataset = found[0]

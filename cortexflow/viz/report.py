@@ -17,8 +17,8 @@ import h5py
 import matplotlib.pyplot as plt
 import numpy as np
 
-from . import figures
 from ..io import frame_rms, read
+from . import figures
 
 __all__ = ["write_report", "report_path", "display_frame", "result_figures"]
 
