@@ -34,7 +34,7 @@ def test_table_without_unit_is_refused(tmp_path):
     f = _write(tmp_path / "pos.tsv", "Cz\t0\t0\t95\n")
     with pytest.raises(ValueError, match="unit"):
         read_montage(f)
-    with pytest.raises(ValueError, match="expected one of"):
+    with pytest.raises(ValueError, match=r"pos.tsv: unit must be one of 'm', 'cm', 'mm', 'um', got 'inch'"):
         read_montage(f, unit="inch")
 
 

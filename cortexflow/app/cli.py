@@ -18,11 +18,17 @@ import sys
 import traceback
 from pathlib import Path
 
+from ..flows.constraints import CONSTRAINTS
+from ..flows.models import FLOWS
+from ..pipeline.backends import BACKENDS
+from ..sensors.interpolation import METHODS
+from ..sensors.signals import LAYOUTS
+from ..utils import LENGTH_UNITS, VOLTAGE_UNITS
+
 __all__ = ["main", "EXIT_OK", "EXIT_INTERNAL", "EXIT_BAD_INPUT", "EXIT_EXISTS", "EXIT_INTERRUPTED"]
 
 EXIT_OK, EXIT_INTERNAL, EXIT_BAD_INPUT, EXIT_EXISTS, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 
-_FLOW_CHOICES = ("heat", "isotropic", "beltrami", "tv", "pharmonic")
 
 
 def _number(kind, minimum=None, exclusive=True, maximum=None):
@@ -45,7 +51,7 @@ def _number(kind, minimum=None, exclusive=True, maximum=None):
 def _add_execution(p):
     g = p.add_argument_group("execution")
     g.add_argument("--overwrite", action="store_true", help="replace an existing output file")
-    g.add_argument("--backend", choices=("serial", "processes", "dask"), help="where frames run (default: serial)")
+    g.add_argument("--backend", choices=BACKENDS.names, help="where frames run (default: serial): " + BACKENDS.help())
     g.add_argument("--workers", type=_number(int, 0), help="worker processes (default: one per core)")
     g.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler, e.g. tcp://10.0.0.5:8786 "
                                                           "(implies --backend dask)")
@@ -55,9 +61,7 @@ def _add_execution(p):
 
 def _add_flow(p):
     g = p.add_argument_group("regularization")
-    g.add_argument("--flow", required=True, choices=_FLOW_CHOICES,
-                   help="heat (isotropic, linear), beltrami (edge-preserving), tv (total variation), "
-                        "pharmonic (1 <= p <= 2), isotropic (p = 2)")
+    g.add_argument("--flow", required=True, choices=FLOWS.names, help=FLOWS.help())
     when = g.add_mutually_exclusive_group(required=True)
     when.add_argument("--time", type=_number(float, 0.0), help="diffusion time in (mesh unit)^2, e.g. 4 for "
                                                                 "4 mm^2 on a cortex in mm")
@@ -67,16 +71,15 @@ def _add_flow(p):
     g.add_argument("--p", type=_number(float, 1.0, exclusive=False, maximum=2.0), default=1.5,
                    help="p-harmonic exponent in [1, 2] (default 1.5)")
     g.add_argument("--epsilon", type=_number(float, 0.0), help="TV / p-harmonic regularization of |grad u|")
-    g.add_argument("--constraint", choices=("none", "tangent", "unit", "tangent+unit"), default="none",
-                   help="values constraint: tangent (3-vectors tangent to the surface), unit (unit vectors), "
-                        "or both (unit tangent directions; a closed surface forces zeros somewhere)")
+    g.add_argument("--constraint", choices=CONSTRAINTS.names, default="none",
+                   help="constraint on the values (default none): " + CONSTRAINTS.help())
     g.add_argument("--spacing", type=_number(float, 0.0), help="grid spacing in mesh units "
                                                                 "(default: chosen from the mesh)")
-    g.add_argument("--unit", default="mm", choices=("mm", "cm", "m"), help="length unit of the mesh (default mm)")
+    g.add_argument("--unit", default="mm", choices=LENGTH_UNITS.names, help="length unit of the mesh (default mm)")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of the ``cortexflow`` command."""
+    """The argument parser of the ``cortexflow`` command (its choices come from the registries)."""
     parser = argparse.ArgumentParser(
         prog="cortexflow",
         description="Intrinsic regularization of EEG and cortical maps on level-set surfaces "
@@ -114,18 +117,17 @@ def build_parser() -> argparse.ArgumentParser:
                               "--signals eeg.fif --out eeg.h5 --flow beltrami --beta 1 --time 4")
     p.add_argument("mesh", metavar="MESH")
     p.add_argument("--montage", required=True, help="MNE montage name (in the mesh's frame) or electrodes file")
-    p.add_argument("--montage-unit", choices=("m", "mm", "cm"), help="unit of a montage table")
+    p.add_argument("--montage-unit", choices=LENGTH_UNITS.names, help="unit of a montage table")
     p.add_argument("--signals", required=True, metavar="FILE", help="NPY/CSV/HDF5 or any file MNE reads")
-    p.add_argument("--layout", choices=("channels x time", "time x channels"), help="orientation of an array file")
+    p.add_argument("--layout", choices=LAYOUTS.names, help="orientation of an array file")
     p.add_argument("--sfreq", type=_number(float, 0.0), help="sampling rate of an array file, Hz")
-    p.add_argument("--signal-unit", choices=("V", "mV", "uV", "nV"), help="unit of an array file")
+    p.add_argument("--signal-unit", choices=VOLTAGE_UNITS.names, help="unit of an array file")
     p.add_argument("--channels", help="comma-separated channel names of an array file")
     p.add_argument("--tmin", type=_number(float), help="start of the time window, s")
     p.add_argument("--tmax", type=_number(float), help="end of the time window, s")
     p.add_argument("--average-reference", action="store_true")
-    p.add_argument("--method", default="spline",
-                   choices=("spline", "surface-harmonic", "surface-biharmonic", "nearest", "idw"),
-                   help="sensor interpolation (default: spherical splines)")
+    p.add_argument("--method", default="spline", choices=METHODS.names,
+                   help="sensor interpolation (default spline): " + METHODS.help())
     p.add_argument("--out", required=True, metavar="OUT.h5")
     _add_flow(p)
     _add_execution(p)

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..utils.units import LENGTH_UNITS, length_factor
+
 __all__ = ["MeshError", "MeshReport", "unique_rows", "validate_arrays", "inspect_mesh", "check_mesh", "repair_mesh",
            "check_units"]
 
@@ -106,15 +108,15 @@ def check_units(vertices, unit: str, name: str = "mesh", extent=(0.01, 1.0)) -> 
     The default range (1 cm to 1 m) holds every brain or head surface; a cortex in
     metres read as millimetres (diagonal ~0.2 mm) or the reverse fails it.
     """
-    from .io import LENGTH_UNITS
-
-    if unit not in LENGTH_UNITS:
-        raise MeshError(f"{name}: unit must be one of {sorted(LENGTH_UNITS)}, got {unit!r}")
+    try:
+        factor = length_factor(unit, f"{name}: unit")
+    except ValueError as err:
+        raise MeshError(str(err)) from None
     v = np.asarray(vertices, dtype=float)
     diag = float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))
-    metres = diag * LENGTH_UNITS[unit]
+    metres = diag * factor
     if not extent[0] <= metres <= extent[1]:
-        guesses = [u for u, s in LENGTH_UNITS.items() if extent[0] <= diag * s <= extent[1]]
+        guesses = [e.name for e in LENGTH_UNITS.entries() if extent[0] <= diag * e.target <= extent[1]]
         hint = f"; if the coordinates are in {guesses[0]}, pass unit={guesses[0]!r}" if guesses else ""
         raise MeshError(f"{name}: the bounding box is {diag:.4g} {unit} across ({metres:.3g} m), outside the "
                         f"{extent[0]:g}-{extent[1]:g} m expected of an anatomical surface: the unit looks "

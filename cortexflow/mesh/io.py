@@ -26,12 +26,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ..utils.units import LENGTH_UNITS, convert_length, length_factor
 from .checks import MeshError, check_units, unique_rows
 
 __all__ = ["Mesh", "read_mesh", "write_mesh", "read_vertex_values", "convert_length", "LENGTH_UNITS"]
-
-#: metres per unit
-LENGTH_UNITS = {"m": 1.0, "cm": 1e-2, "mm": 1e-3, "um": 1e-6}
 
 _PYMESHLAB_SUFFIXES = (".ply", ".obj", ".off", ".stl")
 _FS_TRIANGLE_MAGIC = b"\xff\xff\xfe"
@@ -56,18 +54,6 @@ class Mesh:
     faces: np.ndarray
     unit: str = "mm"
     source: str = ""
-
-
-def convert_length(values, from_unit: str, to_unit: str) -> np.ndarray:
-    """``values`` expressed in ``from_unit``, converted to ``to_unit``."""
-    for u in (from_unit, to_unit):
-        _check_unit(u)
-    return np.asarray(values, dtype=float) * (LENGTH_UNITS[from_unit] / LENGTH_UNITS[to_unit])
-
-
-def _check_unit(unit):
-    if unit not in LENGTH_UNITS:
-        raise ValueError(f"unit must be one of {sorted(LENGTH_UNITS)}, got {unit!r}")
 
 
 def _kind(path: Path) -> str:
@@ -113,7 +99,7 @@ def read_mesh(path, unit: str = "mm", check_size: bool | None = None) -> Mesh:
     MeshError
         Unknown format, unreadable file, no triangles, or implausible size.
     """
-    _check_unit(unit)
+    length_factor(unit, f"{path}: unit")
     path = Path(path)
     if not path.is_file():
         raise MeshError(f"{path}: no such mesh file")

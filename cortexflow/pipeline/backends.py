@@ -14,9 +14,16 @@ import os
 import sys
 from collections import deque
 
+from ..utils import Registry, check_option
+
 __all__ = ["BACKENDS", "run_frames", "default_workers"]
 
-BACKENDS = ("serial", "processes", "dask")
+#: where frames run; results are identical on every backend
+BACKENDS = Registry("backend", [
+    ("serial", None, "one frame after another in this process"),
+    ("processes", None, "a pool of local worker processes"),
+    ("dask", None, "a Dask cluster (a local one, or the scheduler the operator names)"),
+])
 
 
 def default_workers() -> int:
@@ -65,8 +72,7 @@ def run_frames(func, get_frame, todo, on_result, *, backend="serial", workers=No
         Total frame count for the progress bar (default ``len(todo)``).
     """
     todo = [int(i) for i in todo]
-    if backend not in BACKENDS:
-        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    check_option("backend", backend, BACKENDS.names)
     total = len(todo) if total is None else int(total)
     bar = _progress(total, total - len(todo), quiet, desc)
     try:

@@ -7,19 +7,21 @@ Relative paths are resolved against the TOML file's directory.
 """
 from __future__ import annotations
 
-import difflib
 import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
-from .steps import CONSTRAINTS
+from ..flows.constraints import CONSTRAINTS
+from ..flows.models import FLOWS
+from ..sensors.interpolation import METHODS
+from ..sensors.signals import LAYOUTS
+from ..synthetic.eeg import HEAD_MODELS
+from ..utils import LENGTH_UNITS, VOLTAGE_UNITS
+from ..utils.check import suggest
+from .backends import BACKENDS
 
-__all__ = ["ConfigError", "SCHEMA", "load_config", "validate_config", "FLOWS"]
-
-FLOWS = ("heat", "isotropic", "beltrami", "tv", "pharmonic")
-INTERPOLATION = ("spline", "surface-harmonic", "surface-biharmonic", "nearest", "idw")
-LAYOUTS = ("channels x time", "time x channels")
+__all__ = ["ConfigError", "SCHEMA", "load_config", "validate_config"]
 
 
 class ConfigError(ValueError):
@@ -61,7 +63,7 @@ SCHEMA = {
     "run": {
         "output": Key(str, required=True, path=True, help="the HDF5 file to write"),
         "overwrite": Key(bool, False, help="replace an existing output"),
-        "backend": Key(str, "serial", choices=("serial", "processes", "dask")),
+        "backend": Key(str, "serial", choices=BACKENDS.names),
         "workers": Key(int, 0, minimum=0, help="0: one per core"),
         "scheduler": Key(str, "", help="Dask scheduler address; empty: a LocalCluster"),
         "cache": Key(bool, True, help="reuse finished steps from <output>.cache/"),
@@ -71,7 +73,7 @@ SCHEMA = {
     "mesh": {
         "path": Key(str, required=True, path=True,
                     help="mesh file, or fsaverage5:<surface>_<hemi> (e.g. fsaverage5:pial_left)"),
-        "unit": Key(str, "mm", choices=("mm", "m", "cm")),
+        "unit": Key(str, "mm", choices=LENGTH_UNITS.names),
     },
     "levelset": {
         "spacing": Key(_NUM, 0.0, minimum=0.0, help="grid spacing in mesh units; 0: chosen from the mesh"),
@@ -84,16 +86,16 @@ SCHEMA = {
     },
     "sensors": {
         "montage": Key(str, required=True, help="an MNE montage name (e.g. fsaverage_1005) or an electrodes file"),
-        "unit": Key(str, None, choices=("m", "mm", "cm"), help="unit of the positions in a montage table"),
+        "unit": Key(str, None, choices=LENGTH_UNITS.names, help="unit of the positions in a montage table"),
         "bads": Key(list, [], help="channels to exclude"),
         "channels": Key((list, str), [], help="channels to keep: a list of names, or an MNE montage name "
                                               "whose channel names to keep (e.g. biosemi64)"),
     },
     "signals": {
         "path": Key(str, required=True, path=True, help="signals file (NPY, CSV, HDF5 or any MNE-readable file)"),
-        "layout": Key(str, None, choices=LAYOUTS, help="orientation of an array file"),
+        "layout": Key(str, None, choices=LAYOUTS.names, help="orientation of an array file"),
         "sfreq": Key(_NUM, None, minimum=0.0, exclusive_minimum=True, help="sampling rate of an array file, Hz"),
-        "unit": Key(str, None, choices=("V", "mV", "uV", "nV"), help="unit of an array file"),
+        "unit": Key(str, None, choices=VOLTAGE_UNITS.names, help="unit of an array file"),
         "channels": Key(list, [], help="channel names of the rows/columns of an array file"),
         "tmin": Key(_NUM, None, help="start of the time window, s"),
         "tmax": Key(_NUM, None, help="end of the time window, s"),
@@ -105,29 +107,24 @@ SCHEMA = {
         "sfreq": Key(_NUM, 250.0, minimum=0.0, exclusive_minimum=True),
         "noise": Key(_NUM, 0.5, minimum=0.0, help="sensor noise standard deviation, microvolts"),
         "seed": Key(int, 0),
-        "model": Key(str, "mne-sphere", choices=("homogeneous", "mne-sphere"),
+        "model": Key(str, "mne-sphere", choices=HEAD_MODELS.names,
                      help="forward model: MNE's four-shell sphere (skull smoothing) or a homogeneous sphere"),
     },
     "interpolate": {
-        "method": Key(str, "spline", choices=INTERPOLATION),
+        "method": Key(str, "spline", choices=METHODS.names),
     },
     "regularize": {
-        "flow": Key(str, required=True, choices=FLOWS),
+        "flow": Key(str, required=True, choices=FLOWS.names),
         "time": Key(_NUM, None, minimum=0.0, exclusive_minimum=True, help="diffusion time in (mesh unit)^2"),
         "fwhm": Key(_NUM, None, minimum=0.0, exclusive_minimum=True, help="heat flow only: FWHM in mesh units"),
         "beta": Key(_NUM, 1.0, minimum=0.0, exclusive_minimum=True),
         "p": Key(_NUM, 1.5, minimum=1.0, maximum=2.0, help="exponent of the p-harmonic flow"),
         "epsilon": Key(_NUM, None, minimum=0.0, exclusive_minimum=True),
-        "constraint": Key(str, "none", choices=CONSTRAINTS, help="tangent: vectors tangent to the surface "
+        "constraint": Key(str, "none", choices=CONSTRAINTS.names, help="tangent: vectors tangent to the surface "
                                                                   "(3 channels); unit: unit vectors"),
         "name": Key(str, "regularized"),
     },
 }
-
-
-def _suggest(word, options):
-    close = difflib.get_close_matches(word, list(options), n=1)
-    return f" (did you mean {close[0]!r}?)" if close else ""
 
 
 def _check_value(where, key, spec, value):
@@ -138,7 +135,7 @@ def _check_value(where, key, spec, value):
     if isinstance(value, float) and not math.isfinite(value):
         raise ConfigError(f"{where}.{key}: expected a finite number, got {value!r}")
     if spec.choices and value not in spec.choices:
-        raise ConfigError(f"{where}.{key}: expected {spec.expected()}, got {value!r}{_suggest(value, spec.choices)}")
+        raise ConfigError(f"{where}.{key}: expected {spec.expected()}, got {value!r}{suggest(value, spec.choices)}")
     if spec.minimum is not None and isinstance(value, _NUM):
         bad = value <= spec.minimum if spec.exclusive_minimum else value < spec.minimum
         if bad or (spec.maximum is not None and value > spec.maximum):
@@ -166,13 +163,13 @@ def validate_config(raw: dict, *, source="configuration", base=None) -> dict:
     out = {}
     for section, table in raw.items():
         if section not in SCHEMA:
-            raise ConfigError(f"{source}: unknown section [{section}]{_suggest(section, SCHEMA)}; "
+            raise ConfigError(f"{source}: unknown section [{section}]{suggest(section, SCHEMA)}; "
                               f"known sections: {', '.join(SCHEMA)}")
         if not isinstance(table, dict):
             raise ConfigError(f"{source}: [{section}] must be a table, got {table!r}")
         for key in table:
             if key not in SCHEMA[section]:
-                raise ConfigError(f"{source}: [{section}] has unknown key {key!r}{_suggest(key, SCHEMA[section])}; "
+                raise ConfigError(f"{source}: [{section}] has unknown key {key!r}{suggest(key, SCHEMA[section])}; "
                                   f"known keys: {', '.join(SCHEMA[section])}")
     for section in ("run", "mesh", "regularize"):
         if section not in raw:

@@ -25,6 +25,7 @@ import numpy as np
 
 from ..flows import constraints as _constraints
 from ..io import Writer
+from ..utils import check_option
 from .backends import run_frames
 
 __all__ = [
@@ -43,8 +44,6 @@ __all__ = [
 ]
 
 BUILTIN_PREFIX = "fsaverage5:"
-#: value constraints by name (classes of cortexflow.flows.constraints, made per frame)
-CONSTRAINTS = ("none", "tangent", "unit", "tangent+unit")
 _FS_SURFACES = {"pial": "pial", "white": "white_matter", "inflated": "inflated", "sphere": "sphere"}
 _FS_MAPS = {"thickness": "thickness", "sulc": "sulcal", "curv": "curvature", "area": "area"}
 _HEMIS = {"left": "left", "right": "right", "lh": "left", "rh": "right"}
@@ -228,8 +227,7 @@ class Regularizer:
         self.time = fwhm_to_time(fwhm) if fwhm is not None else float(time)
         if not np.isfinite(self.time) or self.time <= 0:
             raise ValueError(f"Regularizer: time must be a finite number > 0, got {self.time}")
-        if constraint not in CONSTRAINTS:
-            raise ValueError(f"Regularizer: constraint must be one of {tuple(CONSTRAINTS)}, got {constraint!r}")
+        check_option("constraint", constraint, _constraints.CONSTRAINTS.names, "Regularizer")
         self.flow = flow_from_name(flow, beta=beta, p=p, epsilon=epsilon)
         self.constraint = constraint
         self.levelset = levelset

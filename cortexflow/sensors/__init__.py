@@ -12,7 +12,7 @@ from .interpolation import (
                             project_to_surface,
 )
 from .montage import Montage, length_factor, read_montage
-from .signals import Signals, align, read_signals
+from .signals import LAYOUTS, Signals, align, read_signals
 from .splines import fit_sphere, spline_g, spline_h, spline_operator
 
 __all__ = [
@@ -20,6 +20,6 @@ __all__ = [
     "METHODS", "SensorOperator", "apply_operator", "interpolation_operator", "leave_one_out",
     "project_to_surface",
     "Montage", "length_factor", "read_montage",
-    "Signals", "align", "read_signals",
+    "LAYOUTS", "Signals", "align", "read_signals",
     "fit_sphere", "spline_g", "spline_h", "spline_operator",
 ]

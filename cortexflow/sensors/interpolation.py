@@ -13,14 +13,22 @@ import scipy.sparse.linalg as spla
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from .montage import Montage, length_factor
+from ..utils import Registry, check_option, length_factor
+from .montage import Montage
 from .signals import Signals
 from .splines import fit_sphere, spline_operator
 
 __all__ = ["SensorOperator", "interpolation_operator", "project_to_surface", "apply_operator", "leave_one_out",
            "METHODS"]
 
-METHODS = ("spline", "surface-harmonic", "surface-biharmonic", "nearest", "idw")
+#: the sensor interpolation methods (``interpolation_operator(method=...)``)
+METHODS = Registry("method", [
+    ("spline", None, "spherical splines of Perrin et al. (the EEG standard; MNE's)"),
+    ("surface-harmonic", None, "harmonic interpolation along the surface (cotangent Laplacian)"),
+    ("surface-biharmonic", None, "biharmonic interpolation along the surface"),
+    ("nearest", None, "value of the nearest sensor (after projection onto the surface)"),
+    ("idw", None, "inverse-distance weighting of the k nearest sensors"),
+])
 
 
 @dataclass(frozen=True)
@@ -219,8 +227,7 @@ def interpolation_operator(montage, vertices, faces=None, method="spline", *, su
     """
     if not isinstance(montage, Montage):
         raise TypeError(f"montage must be a Montage, got {type(montage).__name__}")
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    check_option("method", method, METHODS.names)
     if scd and method != "spline":
         raise ValueError(f"scd=True (scalp current density) needs method='spline', got {method!r}")
     V, F = _check_mesh(vertices, faces)

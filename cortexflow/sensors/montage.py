@@ -13,29 +13,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..utils.units import length_factor
+
 __all__ = ["Montage", "read_montage", "length_factor"]
-
-_LENGTH_UNITS = {"m": 1.0, "cm": 1e-2, "mm": 1e-3}
-
-
-def length_factor(unit, what="unit"):
-    """Factor converting lengths in ``unit`` ('m', 'cm', 'mm') to metres.
-
-    Parameters
-    ----------
-    unit : str
-        Length unit.
-    what : str
-        Name of the field, used in the error message.
-
-    Returns
-    -------
-    factor : float
-    """
-    if not isinstance(unit, str) or unit.strip().lower() not in _LENGTH_UNITS:
-        raise ValueError(f"{what}: expected one of {sorted(_LENGTH_UNITS)}, got {unit!r}")
-    return _LENGTH_UNITS[unit.strip().lower()]
-
 
 def _duplicates(names):
     seen, dup = set(), []
@@ -253,7 +233,7 @@ def read_montage(source, unit=None, *, bads=None):
                     f"{path}: coordinate unit unknown; pass unit='m', 'cm' or 'mm' "
                     "(or put EEGCoordinateUnits in the BIDS coordsystem.json)"
                 )
-            montage = _read_table(path, length_factor(chosen))
+            montage = _read_table(path, length_factor(chosen, f"{os.path.basename(path)}: unit"))
         else:
             try:
                 import mne

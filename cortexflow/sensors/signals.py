@@ -11,18 +11,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Signals", "read_signals", "align"]
+from ..utils import Registry, voltage_factor
 
-_VOLTAGE_UNITS = {"v": 1.0, "mv": 1e-3, "uv": 1e-6, "µv": 1e-6, "μv": 1e-6, "nv": 1e-9}
-_LAYOUTS = ("channels x time", "time x channels")
+__all__ = ["Signals", "read_signals", "align", "LAYOUTS"]
+
+#: orientations of a signals array in a file
+LAYOUTS = Registry("layout", [
+    ("channels x time", None, "one row per channel (MNE's orientation)"),
+    ("time x channels", None, "one row per sample"),
+])
 # Robust EEG amplitudes in volts outside this range mean a mislabelled unit.
 _PLAUSIBLE_VOLTS = (1e-10, 0.5)
-
-
-def _voltage_factor(unit, where):
-    if not isinstance(unit, str) or unit.strip().lower() not in _VOLTAGE_UNITS:
-        raise ValueError(f"{where}: unit must be one of 'V', 'mV', 'uV' (or 'µV'), 'nV'; got {unit!r}")
-    return _VOLTAGE_UNITS[unit.strip().lower()]
 
 
 @dataclass(frozen=True)
@@ -303,11 +302,11 @@ def read_signals(
             sfreq = sfreq if sfreq is not None else attrs.get("sfreq")
             unit = unit if unit is not None else attrs.get("unit")
             where = os.path.basename(path)
-            if layout not in _LAYOUTS:
+            if layout not in LAYOUTS:
                 raise ValueError(f"{where}: layout must be 'channels x time' or 'time x channels', got {layout!r}")
             if sfreq is None:
                 raise ValueError(f"{where}: sampling frequency unknown; pass sfreq (Hz)")
-            factor = _voltage_factor(unit, f"{where}")
+            factor = voltage_factor(unit, f"{where}: unit")
             if lower.endswith(".npy"):
                 data = np.load(path, allow_pickle=False).astype(np.float64)
             elif lower.endswith((".csv", ".tsv")):

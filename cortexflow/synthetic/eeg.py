@@ -31,9 +31,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..sensors import Montage, Signals, fit_sphere, length_factor, read_montage
+from ..sensors import Montage, Signals, fit_sphere, read_montage
+from ..utils import Registry, length_factor
 
-__all__ = ["SphereHead", "SyntheticEEG", "fsaverage_montage", "fsaverage5_cortex", "sphere_leadfield",
+__all__ = ["HEAD_MODELS", "SphereHead", "SyntheticEEG", "fsaverage_montage", "fsaverage5_cortex", "sphere_leadfield",
            "simulate_eeg"]
 
 SIGMA_BRAIN = 0.33  # S/m
@@ -146,6 +147,13 @@ def _mne_sphere(electrodes, dipoles, head):
     return gain.reshape(len(electrodes), len(dipoles), 3)
 
 
+#: forward models of a sphere head
+HEAD_MODELS = Registry("model", [
+    ("homogeneous", _homogeneous, "a homogeneous sphere (closed form)"),
+    ("mne-sphere", _mne_sphere, "MNE's four-shell sphere (brain, CSF, skull, scalp: the skull smooths the potentials)"),
+])
+
+
 def sphere_leadfield(points, dipoles, head):
     """Potential per unit dipole moment at the radial projections of ``points``.
 
@@ -167,11 +175,9 @@ def sphere_leadfield(points, dipoles, head):
     if np.any(depth >= head.radius):
         raise ValueError(f"{int((depth >= head.radius).sum())} dipoles lie outside the head sphere")
     electrodes = head.project(points)
-    if head.model == "homogeneous":
-        return _homogeneous(electrodes, dipoles, head)
-    if head.model == "mne-sphere":
-        return _mne_sphere(electrodes, dipoles, head)
-    raise ValueError(f"model must be 'homogeneous' or 'mne-sphere', got {head.model!r}")
+    if head.model not in HEAD_MODELS:
+        raise ValueError(f"model must be 'homogeneous' or 'mne-sphere', got {head.model!r}")
+    return HEAD_MODELS.get(head.model).target(electrodes, dipoles, head)
 
 
 @dataclass(frozen=True)

@@ -49,7 +49,12 @@ class Registry:
         return name in self._entries
 
     def __iter__(self):
-        return iter(self._entries.values())
+        """The names, in order (a registry reads like the tuple of its names)."""
+        return iter(self._entries)
+
+    def entries(self):
+        """The :class:`Entry` objects, in order."""
+        return list(self._entries.values())
 
     def __len__(self) -> int:
         return len(self._entries)
@@ -61,10 +66,10 @@ class Registry:
 
     def help(self) -> str:
         """One line for the command line's ``--help``: ``name (summary), ...``."""
-        return "; ".join(f"{e.name}: {e.summary}" for e in self)
+        return "; ".join(f"{e.name}: {e.summary}" for e in self.entries())
 
     def markdown(self) -> str:
         """The documentation's table of the options (checked against docs/ by the tests)."""
         rows = [f"| {self.concept} | what it is |", "|---|---|"]
-        rows += [f"| `{e.name}` | {e.summary} |" for e in self]
+        rows += [f"| `{e.name}` | {e.summary} |" for e in self.entries()]
         return "\n".join(rows)

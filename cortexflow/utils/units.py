@@ -48,7 +48,8 @@ def voltage_factor(unit, what: str = "unit") -> float:
 
 def _lookup(registry, key, given, what):
     if not isinstance(key, str) or key not in registry:
-        raise ValueError(f"{what}: expected one of {list(registry.names)}, got {given!r}")
+        options = ", ".join(repr(n) for n in registry.names)
+        raise ValueError(f"{what} must be one of {options}, got {given!r}")
     return registry.get(key).target
 
 
