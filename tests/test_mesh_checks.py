@@ -55,7 +55,7 @@ def test_bad_meshes_are_refused(sphere, case, match, tmp_path):
 
 
 def test_write_mesh_leaves_nothing_on_bad_arrays(tmp_path):
-    with pytest.raises(MeshError, match="expected vertices"):
+    with pytest.raises(MeshError, match=r"x.gii: vertices: expected a non-empty \(V, 3\) array"):
         write_mesh(tmp_path / "x.gii", np.zeros((3, 2)), np.zeros((1, 3), int))
     assert list(tmp_path.iterdir()) == []
 

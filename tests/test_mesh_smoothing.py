@@ -37,7 +37,7 @@ def test_frames_and_fwhm():
     np.testing.assert_allclose(single[0], out[0], atol=1e-12)
     # degree-1 harmonic on the unit sphere: e^{-2t}, up to the coarse mesh's error
     np.testing.assert_allclose(single[0, :, 0], np.exp(-2 * t) * y, atol=2e-2 * np.abs(y).max())
-    with pytest.raises(ValueError, match="either time or fwhm"):
+    with pytest.raises(ValueError, match="exactly one of time"):
         smooth_vertex_values(v, f, y, "heat", time=1.0, fwhm=0.3, unit="m")
     with pytest.raises(ValueError, match="fwhm is defined for the heat flow only"):
         smooth_vertex_values(v, f, y, "tv", fwhm=0.3, unit="m")

@@ -31,7 +31,7 @@ def test_regularizer_arguments(sphere_levelset):
         Regularizer(sphere_levelset, "heat")
     with pytest.raises(ValueError, match="exactly one of time"):
         Regularizer(sphere_levelset, "heat", time=1.0, fwhm=1.0)
-    with pytest.raises(ValueError, match="only meaningful for the heat flow"):
+    with pytest.raises(ValueError, match="fwhm is defined for the heat flow only"):
         Regularizer(sphere_levelset, "tv", fwhm=1.0)
     with pytest.raises(ValueError, match="constraint must be one of"):
         Regularizer(sphere_levelset, "heat", time=1.0, constraint="positive")

@@ -95,5 +95,5 @@ def test_bad_surface_arrays_are_refused(cortex, montage):
     V, F = cortex
     with pytest.raises(ValueError, match="faces index vertices"):
         check_coregistration(montage, V, F + len(V))
-    with pytest.raises(ValueError, match="vertices must have shape"):
+    with pytest.raises(ValueError, match=r"surface: vertices: expected a non-empty \(V, 3\) array"):
         check_coregistration(montage, V[:, :2], None)

@@ -154,7 +154,7 @@ def test_operator_argument_errors(montage, scalp):
         interpolation_operator(montage, V, None, "surface-biharmonic")
     with pytest.raises(ValueError, match="surface_unit"):
         interpolation_operator(montage, V, F, surface_unit="inch")
-    with pytest.raises(ValueError, match=r"vertices must have shape"):
+    with pytest.raises(ValueError, match=r"surface: vertices: expected a non-empty \(V, 3\) array"):
         interpolation_operator(montage, V[:, :2])
     with pytest.raises(TypeError, match="Montage"):
         interpolation_operator(montage.positions, V)

@@ -82,6 +82,24 @@ class BandedManifold(Domain):
         self._plan = InterpolationPlan.build(self.band, self.closest, "closest points of the band")
         self._cache = {}
 
+    # --- saving ---------------------------------------------------------------------
+    def to_arrays(self) -> dict:
+        """Everything that defines the banded manifold, as plain arrays (see :meth:`from_arrays`)."""
+        grid = self.band.grid
+        out = {"origin": grid.origin, "spacing": grid.spacing, "shape": grid.shape, "flat": self.band.flat,
+               "closest": self.closest, "normals": self.normals, "name": np.str_(self.name),
+               "tag_min_dot": np.float64(self.tag_min_dot)}
+        if self.tags is not None:
+            out["tags"] = self.tags
+        return out
+
+    @classmethod
+    def from_arrays(cls, arrays) -> "BandedManifold":
+        """The banded manifold :meth:`to_arrays` saved (arrays from a dict or an ``.npz``)."""
+        band = Band(Grid(arrays["origin"], arrays["spacing"], arrays["shape"]), arrays["flat"])
+        return cls(band, arrays["closest"], arrays["normals"], arrays["tags"] if "tags" in arrays else None,
+                   str(arrays["name"]), float(arrays["tag_min_dot"]))
+
     # --- construction -------------------------------------------------------------
     @classmethod
     def from_implicit(cls, manifold: ImplicitManifold, spacing, lower, upper, half_width: float | None = None,

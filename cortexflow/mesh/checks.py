@@ -76,13 +76,14 @@ class MeshReport:
 
 
 def validate_arrays(vertices, faces, name: str = "mesh"):
-    """Float (V, 3) vertices and int64 (F, 3) faces, or a :class:`MeshError` naming the field."""
+    """Float (V, 3) vertices and int64 (F, 3) faces, or a :class:`MeshError` naming the field.
+
+    The one check of mesh arrays for every stage (meshes, sensors, level sets);
+    ``faces=None`` checks vertices alone (a point cloud) and returns None for them.
+    """
     v = np.asarray(vertices)
-    f = np.asarray(faces)
     if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
         raise MeshError(f"{name}: vertices: expected a non-empty (V, 3) array, got shape {v.shape}")
-    if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
-        raise MeshError(f"{name}: faces: expected a non-empty (F, 3) array of triangles, got shape {f.shape}")
     if not np.issubdtype(v.dtype, np.number):
         raise MeshError(f"{name}: vertices: expected numbers, got dtype {v.dtype}")
     v = np.ascontiguousarray(v, dtype=float)
@@ -90,6 +91,11 @@ def validate_arrays(vertices, faces, name: str = "mesh"):
     if bad.any():
         raise MeshError(f"{name}: vertices: {int(bad.sum())} vertices have NaN or infinite coordinates "
                         f"(first: vertex {int(np.flatnonzero(bad)[0])})")
+    if faces is None:
+        return v, None
+    f = np.asarray(faces)
+    if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
+        raise MeshError(f"{name}: faces: expected a non-empty (F, 3) array of triangles, got shape {f.shape}")
     if not np.issubdtype(f.dtype, np.integer):
         if not (np.issubdtype(f.dtype, np.floating) and np.all(f == np.round(f))):
             raise MeshError(f"{name}: faces: expected integer vertex indices, got dtype {f.dtype}")
@@ -138,6 +144,20 @@ def unique_rows(a):
     return srt[starts], order[starts], inverse, np.diff(np.r_[starts, len(a)])
 
 
+def _degenerate_faces(v, f) -> np.ndarray:
+    """Mask of faces with a repeated vertex or (relative to the mesh's size) zero area."""
+    area2 = np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    repeated = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 2] == f[:, 0])
+    scale = max(float(np.linalg.norm(v.max(0) - v.min(0))), np.finfo(float).tiny)
+    return repeated | (area2 <= 1e-14 * scale**2)
+
+
+def _face_volumes(v, f) -> np.ndarray:
+    """Six times the signed volume of the tetrahedron of each face with the centroid (sum: 6 x enclosed)."""
+    a, b, c = (v[f[:, i]] - v.mean(0) for i in range(3))
+    return np.einsum("ij,ij->i", a, np.cross(b, c))
+
+
 def _edges(faces):
     """Undirected edges (E, 2) with the number of faces on each, and the directed half-edges."""
     half = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
@@ -153,10 +173,7 @@ def inspect_mesh(vertices, faces, self_intersections: bool = True, name: str = "
     v, f = validate_arrays(vertices, faces, name)
     dup_v = len(v) - len(unique_rows(v)[0])
     unref = len(v) - len(np.unique(f))
-    area2 = np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
-    repeated = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 2] == f[:, 0])
-    scale = max(float(np.linalg.norm(v.max(0) - v.min(0))), np.finfo(float).tiny)
-    degenerate = int(np.sum(repeated | (area2 <= 1e-14 * scale**2)))
+    degenerate = int(np.sum(_degenerate_faces(v, f)))
     dup_f = len(f) - len(unique_rows(np.sort(f, axis=1))[0])
     edges, counts, half = _edges(f)
     # consistent orientation: every interior manifold edge is traversed once in each direction
@@ -168,8 +185,7 @@ def inspect_mesh(vertices, faces, self_intersections: bool = True, name: str = "
     used[f.ravel()] = True
     n_comp, labels = connected_components(adj, directed=False)
     n_comp = len(np.unique(labels[used]))
-    a, b, c = (v[f[:, i]] for i in range(3))
-    volume = float(np.einsum("ij,ij->i", a - v.mean(0), np.cross(b - v.mean(0), c - v.mean(0))).sum() / 6.0)
+    volume = float(_face_volumes(v, f).sum() / 6.0)
     n_self = None
     if self_intersections:
         n_self = _self_intersecting_faces(v, f)
@@ -221,9 +237,7 @@ def repair_mesh(vertices, faces, name: str = "mesh"):
     if len(unique) < len(v):
         repairs.append(f"welded {len(v) - len(unique)} duplicate vertices")
         v, f = unique, inverse[f]
-    area2 = np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
-    scale = float(np.linalg.norm(v.max(0) - v.min(0)))
-    bad = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 2] == f[:, 0]) | (area2 <= 1e-14 * scale**2)
+    bad = _degenerate_faces(v, f)
     if bad.any():
         repairs.append(f"removed {int(bad.sum())} degenerate faces")
         f = f[~bad]
@@ -249,8 +263,7 @@ def repair_mesh(vertices, faces, name: str = "mesh"):
             repairs.append("re-oriented faces coherently")
         # outward: positive enclosed volume per component (a cavity nested inside another component
         # would be flipped too; cortical surfaces have none)
-        a, b, c = (v[f[:, i]] for i in range(3))
-        vol = np.bincount(comp, np.einsum("ij,ij->i", a - v.mean(0), np.cross(b - v.mean(0), c - v.mean(0))))
+        vol = np.bincount(comp, _face_volumes(v, f))
         inward = vol[comp] < 0
         if inward.any():
             f = np.where(inward[:, None], f[:, ::-1], f)

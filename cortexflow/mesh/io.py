@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from ..utils.units import LENGTH_UNITS, convert_length, length_factor
-from .checks import MeshError, check_units, unique_rows
+from .checks import MeshError, check_units, unique_rows, validate_arrays
 
 __all__ = ["Mesh", "read_mesh", "write_mesh", "read_vertex_values", "convert_length", "LENGTH_UNITS"]
 
@@ -120,12 +120,7 @@ def read_mesh(path, unit: str = "mm", check_size: bool | None = None) -> Mesh:
         raise
     except Exception as exc:  # parsers raise anything from struct.error to RuntimeError
         raise MeshError(f"{path}: could not be read as a {kind} mesh ({exc})") from exc
-    vertices = np.ascontiguousarray(vertices, dtype=float)
-    faces = np.ascontiguousarray(faces, dtype=np.int64)
-    if vertices.ndim != 2 or vertices.shape[1] != 3 or len(vertices) == 0:
-        raise MeshError(f"{path}: vertices: expected a non-empty (V, 3) array, got shape {vertices.shape}")
-    if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
-        raise MeshError(f"{path}: faces: expected a non-empty (F, 3) array of triangles, got shape {faces.shape}")
+    vertices, faces = validate_arrays(vertices, faces, str(path))
     if kind == "pymeshlab" and path.name.lower().endswith(".stl"):
         vertices, faces = _weld(vertices, faces)
     if check_size is None:
@@ -179,10 +174,7 @@ def write_mesh(path, vertices, faces) -> None:
     written to a temporary name and renamed, so a failure leaves nothing behind.
     """
     path = Path(path)
-    vertices = np.asarray(vertices, dtype=float)
-    faces = np.asarray(faces, dtype=np.int64)
-    if vertices.ndim != 2 or vertices.shape[1] != 3 or faces.ndim != 2 or faces.shape[1] != 3:
-        raise MeshError(f"{path}: expected vertices (V, 3) and faces (F, 3), got {vertices.shape} and {faces.shape}")
+    vertices, faces = validate_arrays(vertices, faces, str(path))
     name = path.name.lower()
     suffix = "".join(path.suffixes[-2:]) if name.endswith(".gii.gz") else path.suffix
     fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=suffix, dir=path.parent if str(path.parent) else ".")

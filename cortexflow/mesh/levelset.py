@@ -20,10 +20,11 @@ import igl
 import numpy as np
 
 from ..core import TAG_MIN_DOT, BandedManifold, required_half_width
-from ..core.grid import Band, Grid
+from ..core.grid import Band, Grid, nodes_near
 from .checks import check_mesh, repair_mesh
 
-__all__ = ["MeshLevelSet", "FoldReport", "mesh_level_set", "default_spacing", "fold_report", "vertex_normals"]
+__all__ = ["MeshLevelSet", "FoldReport", "mesh_level_set", "default_spacing", "fold_report", "surface_gaps",
+           "vertex_normals"]
 
 _CHUNK = 250_000  # band nodes per batch of the smooth projection
 
@@ -64,6 +65,16 @@ class FoldReport:
     contact_nodes: np.ndarray
     contact_points: np.ndarray
     n_band: int = 0
+
+    def to_arrays(self) -> dict:
+        """The report as plain arrays (see :meth:`from_arrays`)."""
+        return {name: np.asarray(getattr(self, name)) for name in self.__dataclass_fields__}
+
+    @classmethod
+    def from_arrays(cls, arrays) -> "FoldReport":
+        scalars = {"spacing": float, "reach": float, "n_band": int}
+        return cls(**{name: scalars[name](arrays[name]) if name in scalars else np.asarray(arrays[name])
+                      for name in cls.__dataclass_fields__})
 
     def summary(self) -> dict:
         """Fractions as plain numbers (for logs, HDF5 attributes and JSON)."""
@@ -115,6 +126,27 @@ class MeshLevelSet:
     def band(self) -> Band:
         return self.manifold.band
 
+    _ARRAYS = ("distance", "closest_face", "barycentric", "vertices", "faces")
+
+    def to_arrays(self) -> dict:
+        """Everything that defines the level set, as a flat dict of arrays (for a cache or an ``.npz``);
+        :meth:`from_arrays` rebuilds it without recomputing anything."""
+        out = {f"manifold.{k}": v for k, v in self.manifold.to_arrays().items()}
+        out.update({f"folds.{k}": v for k, v in self.folds.to_arrays().items()})
+        out.update({k: getattr(self, k) for k in self._ARRAYS})
+        out.update(spacing=np.float64(self.spacing), half_width=np.float64(self.half_width),
+                   unit=np.str_(self.unit), n_polyhedral=np.int64(self.n_polyhedral))
+        return out
+
+    @classmethod
+    def from_arrays(cls, arrays) -> "MeshLevelSet":
+        def part(prefix):
+            return {k[len(prefix):]: arrays[k] for k in arrays if k.startswith(prefix)}
+
+        return cls(BandedManifold.from_arrays(part("manifold.")), *(np.asarray(arrays[k]) for k in cls._ARRAYS),
+                   float(arrays["spacing"]), float(arrays["half_width"]), str(arrays["unit"]),
+                   FoldReport.from_arrays(part("folds.")), int(arrays["n_polyhedral"]))
+
 
 def vertex_normals(vertices, faces) -> np.ndarray:
     """Unit area-weighted vertex normals (outward for outward-oriented faces)."""
@@ -135,17 +167,25 @@ def _surface_gaps(vertices, faces, normals):
     return out
 
 
-def default_spacing(vertices, faces) -> float:
+def surface_gaps(vertices, faces):
+    """(gap_outside, gap_inside): per vertex, the distance along the outward and the inward
+    vertex normal to the next crossing of the surface (``inf`` where the ray leaves it)."""
+    v = np.asarray(vertices, dtype=float)
+    f = np.asarray(faces, dtype=np.int64)
+    return tuple(_surface_gaps(v, f, vertex_normals(v, f)))
+
+
+def default_spacing(vertices, faces, gaps=None) -> float:
     """A grid spacing that resolves the mesh: half the median edge length, made finer (down to
     an eighth of it) where 5% of the vertices see the opposite bank closer than four spacings.
 
     On fsaverage5's left pial surface (median edge 3.0 mm, 5% of the gaps below 3.0 mm)
-    this gives 0.75 mm.
+    this gives 0.75 mm. ``gaps``: :func:`surface_gaps` if already computed.
     """
     v = np.asarray(vertices, dtype=float)
     f = np.asarray(faces, dtype=np.int64)
     edge = float(np.median(igl.edge_lengths(v, f)))
-    gaps = np.minimum(*_surface_gaps(v, f, vertex_normals(v, f)))
+    gaps = np.minimum(*(surface_gaps(v, f) if gaps is None else gaps))
     gaps = gaps[np.isfinite(gaps)]
     h = edge / 2
     if len(gaps):
@@ -156,28 +196,12 @@ def default_spacing(vertices, faces) -> float:
 def _band_nodes(vertices, faces, grid: Grid, reach: float):
     """Nodes within ``reach`` of the mesh, their signed distances, closest faces and points.
 
-    Cells of 2^L nodes are pruned coarse to fine by the unsigned distance of their
-    centre (kept if within reach plus the cell's half-diagonal); the finest level
-    gets the signed distance.
+    Candidates come from the coarse-to-fine pruning of :func:`cortexflow.core.grid.nodes_near`
+    (unsigned distances from libigl's AABB tree); the candidates get the signed distance.
     """
-    import igl
-
     tree = igl.AABB()
     tree.init(vertices, faces)
-    n = grid.ndim
-    size = 1 << int(np.ceil(np.log2(max(2, grid.shape.max()))))
-    cells = np.zeros((1, n), dtype=np.int64)
-    corners = np.stack(np.meshgrid(*[np.arange(2)] * n, indexing="ij"), axis=-1).reshape(-1, n)
-    while size > 1:
-        lo = cells * size
-        cells = cells[np.all(lo < grid.shape, axis=1)]
-        centre = grid.origin + (cells * size + (size - 1) / 2.0) * grid.spacing
-        d2, _, _ = tree.squared_distance(vertices, faces, centre)
-        half_diag = 0.5 * (size - 1) * np.linalg.norm(grid.spacing)
-        cells = cells[np.sqrt(d2) <= reach + half_diag]
-        size //= 2
-        cells = (cells[:, None, :] * 2 + corners[None]).reshape(-1, n)
-    cells = cells[np.all(cells < grid.shape, axis=1)]
+    cells = nodes_near(grid, lambda c: np.sqrt(tree.squared_distance(vertices, faces, c)[0]), reach)
     points = grid.coordinates(cells)
     sd, face, closest, _ = igl.signed_distance(points, vertices, faces, igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL)
     keep = np.abs(sd) <= reach
@@ -339,7 +363,8 @@ def mesh_level_set(vertices, faces, spacing: float | None = None, *, half_width:
     check_mesh(vertices, faces, require_closed=True, allow_self_intersections=allow_self_intersections, name=name)
     v = np.ascontiguousarray(vertices, dtype=float)
     f = np.ascontiguousarray(faces, dtype=np.int64)
-    h = default_spacing(v, f) if spacing is None else float(spacing)
+    gaps = surface_gaps(v, f)  # the ray casts serve the spacing and the fold report
+    h = default_spacing(v, f, gaps) if spacing is None else float(spacing)
     if not np.isfinite(h) or h <= 0:
         raise ValueError(f"{name}: spacing must be a positive number, got {spacing!r}")
     width = required_half_width(3, 2) if half_width is None else float(half_width)
@@ -370,21 +395,22 @@ def mesh_level_set(vertices, faces, spacing: float | None = None, *, half_width:
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
     tags = normals if tag_by == "normal" else face_normals
     manifold = BandedManifold(band, closest, normals[:, :, None], tags=tags, name=name, tag_min_dot=tag_min_dot)
-    folds = fold_report(v, f, h, reach, band=band, tags=tags, min_dot=manifold.tag_min_dot)
+    folds = fold_report(v, f, h, reach, band=band, tags=tags, min_dot=manifold.tag_min_dot, gaps=gaps)
     return MeshLevelSet(manifold, sd, face, bary, v, f, h, width, unit, folds, int(lost.sum()))
 
 
 def fold_report(vertices, faces, spacing: float, reach: float, band: Band | None = None,
-                tags=None, min_dot: float = TAG_MIN_DOT) -> FoldReport:
+                tags=None, min_dot: float = TAG_MIN_DOT, gaps=None) -> FoldReport:
     """Where the banks of a surface come closer than a band of ``reach`` on a grid of ``spacing``.
 
     Per vertex, rays along the outward and inward vertex normal measure the gap to
     the next bank; with a band and its tags, nodes whose axis neighbours carry a tag
     with a dot product below ``min_dot`` mark where the two banks' bands meet.
+    ``gaps``: :func:`surface_gaps` if already computed.
     """
     v = np.asarray(vertices, dtype=float)
     f = np.asarray(faces, dtype=np.int64)
-    out_gap, in_gap = _surface_gaps(v, f, vertex_normals(v, f))
+    out_gap, in_gap = surface_gaps(v, f) if gaps is None else gaps
     gap = np.minimum(out_gap, in_gap)
     contact = np.zeros(0, dtype=np.int64)
     if band is not None and tags is not None:

@@ -1,9 +1,10 @@
 """Regularize per-vertex data of a cortex mesh: mesh -> band -> flow -> vertices.
 
-:func:`smooth_vertex_values` is the whole path behind ``cortexflow smooth``: it
-builds the mesh's narrow-band level set, carries the vertex values onto the band
-(constant along normals), runs :func:`cortexflow.regularize` and interpolates the
-result back to the vertices.
+:func:`regularize_vertices` is the one path from vertex values to regularized vertex
+values on a mesh's level set: it carries the values onto the band (constant along
+normals), runs :func:`cortexflow.regularize` and interpolates the result back to the
+vertices. :func:`smooth_vertex_values` (``cortexflow smooth``) builds the level set and
+calls it; so does the pipelines' :class:`cortexflow.pipeline.Regularizer`, frame by frame.
 """
 from __future__ import annotations
 
@@ -11,11 +12,12 @@ import time as _time
 
 import numpy as np
 
-from ..flows import Flow, Heat, flow_from_name, regularize
+from ..flows import Flow, Heat, PHarmonic, flow_from_name, regularize
+from ..utils import check_number
 from .levelset import mesh_level_set
 from .transfer import band_to_vertices, vertex_to_band
 
-__all__ = ["smooth_vertex_values", "fwhm_to_time", "as_frames"]
+__all__ = ["smooth_vertex_values", "regularize_vertices", "flow_and_time", "fwhm_to_time", "as_frames"]
 
 
 def fwhm_to_time(fwhm: float) -> float:
@@ -56,10 +58,75 @@ def as_frames(values, n_vertices: int, name: str = "values") -> np.ndarray:
     return np.ascontiguousarray(arr)
 
 
+def flow_and_time(flow, time=None, fwhm=None, *, beta=None, p=None, epsilon=None, where="regularize"):
+    """The flow object and its diffusion time from what a caller gave: one rule for every entry point.
+
+    ``flow`` is a name (:data:`cortexflow.flows.FLOWS`) or a :class:`~cortexflow.flows.Flow`;
+    exactly one of ``time`` (finite, > 0, in length unit^2) and ``fwhm`` (heat flow only,
+    converted by :func:`fwhm_to_time`) must be given.
+    """
+    flow_obj = flow if isinstance(flow, Flow) else flow_from_name(flow, beta=beta, p=p, epsilon=epsilon)
+    if (time is None) == (fwhm is None):
+        raise ValueError(f"{where}: give exactly one of time (diffusion time, length unit^2) or fwhm (heat flow, "
+                         f"length unit), got {'both' if time is not None else 'neither'}")
+    if fwhm is not None:
+        if not isinstance(flow_obj, Heat):
+            raise ValueError(f"{where}: fwhm is defined for the heat flow only, got flow {flow_obj.name!r}")
+        time = fwhm_to_time(fwhm)
+    return flow_obj, check_number("time", time, minimum=0.0, exclusive_minimum=True, where=where)
+
+
+def _separable(flow, constraint):
+    """Whether channels evolve independently (so frames can share one run as channels)."""
+    return constraint is None and isinstance(flow, (Heat, PHarmonic))
+
+
+def regularize_vertices(levelset, frames, flow, time: float, *, constraint=None, progress=None):
+    """Regularize frames of vertex values on a mesh's level set.
+
+    Parameters
+    ----------
+    levelset : MeshLevelSet
+    frames : (T, V, m) array
+        Vertex values (see :func:`as_frames`).
+    flow : Flow
+    time : float
+        Diffusion time in (mesh unit)^2.
+    constraint : Constraint, optional
+        Value constraint (:mod:`cortexflow.flows.constraints`), evaluated per frame.
+    progress : bool, optional
+        Progress bars (default: the package logger's level).
+
+    Returns
+    -------
+    regularized : (T, V, m) float64
+    results : list of FlowResult
+        One per run: frames whose channels evolve independently (heat, p-harmonic,
+        without a constraint) share one run; otherwise one run per frame.
+    """
+    T, V, m = frames.shape
+    if V != len(levelset.vertices):
+        raise ValueError(f"regularize_vertices: frames have {V} vertices, the level set's mesh "
+                         f"{len(levelset.vertices)}")
+    if _separable(flow, constraint):  # every frame's channels in one run
+        result = regularize(levelset.manifold, vertex_to_band(levelset, frames.transpose(1, 0, 2).reshape(V, T * m)),
+                            flow, time, progress=progress)
+        regularized = band_to_vertices(levelset, result.u).reshape(V, T, m).transpose(1, 0, 2)
+        return np.ascontiguousarray(regularized), [result]
+    out, results = [], []
+    for frame in frames:
+        result = regularize(levelset.manifold, vertex_to_band(levelset, frame), flow, time, constraint=constraint,
+                            progress=progress)
+        out.append(band_to_vertices(levelset, result.u))
+        results.append(result)
+    regularized = np.stack(out)
+    return np.ascontiguousarray(regularized), results
+
+
 def smooth_vertex_values(vertices, faces, values, flow, time: float | None = None, spacing: float | None = None,
                          unit: str = "mm", fwhm: float | None = None, *, beta: float | None = None,
                          p: float | None = None, epsilon: float | None = None, half_width: float | None = None,
-                         allow_self_intersections: bool = False, progress: bool = False, name: str = "mesh"):
+                         allow_self_intersections: bool = False, progress: bool | None = None, name: str = "mesh"):
     """Regularize per-vertex values intrinsically on the surface of a closed mesh.
 
     Parameters
@@ -91,8 +158,8 @@ def smooth_vertex_values(vertices, faces, values, flow, time: float | None = Non
         Band half-width in spacings (default: what every flow's stencil needs).
     allow_self_intersections : bool
         Build the level set even if faces intersect.
-    progress : bool
-        Progress bars for the flow.
+    progress : bool, optional
+        Progress bars for the flow (default: the package logger's level).
     name : str
         Used in messages.
 
@@ -123,46 +190,21 @@ def smooth_vertex_values(vertices, faces, values, flow, time: float | None = Non
     >>> out.shape
     (1, 2562, 1)
     """
-    flow_obj = flow if isinstance(flow, Flow) else flow_from_name(flow, beta=beta, p=p, epsilon=epsilon)
-    if fwhm is not None:
-        if time is not None:
-            raise ValueError("smooth_vertex_values: give either time or fwhm, not both")
-        if not isinstance(flow_obj, Heat):
-            raise ValueError(f"smooth_vertex_values: fwhm is defined for the heat flow only, got {flow_obj.name}")
-        time = fwhm_to_time(fwhm)
-    if time is None:
-        raise ValueError("smooth_vertex_values: time (in unit^2) or fwhm (in unit) is required")
-    time = float(time)
-    if not np.isfinite(time) or time < 0:
-        raise ValueError(f"smooth_vertex_values: time must be a finite number >= 0, got {time}")
+    flow_obj, time = flow_and_time(flow, time, fwhm, beta=beta, p=p, epsilon=epsilon, where="smooth_vertex_values")
     frames = as_frames(values, len(np.asarray(vertices)), "smooth_vertex_values: values")
-    T, V, m = frames.shape
-
     start = _time.perf_counter()
     ls = mesh_level_set(vertices, faces, spacing, half_width=half_width, unit=unit,
                         allow_self_intersections=allow_self_intersections, name=name)
-    if len(ls.vertices) != V:
-        raise ValueError(f"{name}: repairing the mesh changed its vertex count ({V} -> {len(ls.vertices)}: "
-                         f"duplicate or unreferenced vertices); repair it first (cortexflow.mesh.repair_mesh) "
-                         f"and map the values to the repaired vertices")
+    if len(ls.vertices) != frames.shape[1]:
+        raise ValueError(f"{name}: repairing the mesh changed its vertex count ({frames.shape[1]} -> "
+                         f"{len(ls.vertices)}: duplicate or unreferenced vertices); repair it first "
+                         f"(cortexflow.mesh.repair_mesh) and map the values to the repaired vertices")
     seconds_ls = _time.perf_counter() - start
-
-    # the heat flow acts on each channel alone: all frames go through one run
-    batches = [frames.transpose(1, 0, 2).reshape(V, T * m)] if isinstance(flow_obj, Heat) else list(frames)
-    out, steps, reasons, seconds_flow = [], [], [], 0.0
-    for batch in batches:
-        result = regularize(ls.manifold, vertex_to_band(ls, batch), flow_obj, time, progress=progress)
-        out.append(band_to_vertices(ls, result.u))
-        steps.append(result.steps)
-        reasons.append(result.stop_reason)
-        seconds_flow += result.seconds
-    if isinstance(flow_obj, Heat):
-        regularized = out[0].reshape(V, T, m).transpose(1, 0, 2)
-    else:
-        regularized = np.stack(out)
+    regularized, results = regularize_vertices(ls, frames, flow_obj, time, progress=progress)
     info = {"spacing": ls.spacing, "half_width": ls.half_width, "band_size": len(ls.band), "unit": unit,
             "time": time, "fwhm": None if fwhm is None else float(fwhm), "flow": flow_obj.name,
             "flow_parameters": flow_obj.parameters(), "folds": ls.folds.summary(),
-            "n_polyhedral": ls.n_polyhedral, "seconds_level_set": seconds_ls, "seconds_flow": seconds_flow,
-            "steps": steps, "stop_reasons": reasons}
-    return np.ascontiguousarray(regularized), info
+            "n_polyhedral": ls.n_polyhedral, "seconds_level_set": seconds_ls,
+            "seconds_flow": sum(r.seconds for r in results), "steps": [r.steps for r in results],
+            "stop_reasons": [r.stop_reason for r in results]}
+    return regularized, info

@@ -227,32 +227,16 @@ def _cached_operator(cache, config, montage, mesh):
 
 def _cached_levelset(cache, mesh, spacing):
     """The mesh's level set, from the cache when the same mesh and spacing were banded before."""
-    from ..core import BandedManifold
-    from ..core.grid import Band, Grid
-    from ..mesh import FoldReport, MeshLevelSet
+    from ..mesh import MeshLevelSet
 
     key = hash_key("levelset", __version__, mesh.vertices, mesh.faces, mesh.unit, spacing)
     found = cache.load("levelset", key)
-    if found is None:
-        ls = steps.build_levelset(mesh, spacing=spacing)
-        if len(ls.vertices) != len(mesh.vertices):
-            raise ValueError(f"{mesh.source or 'mesh'}: repairing the mesh changed its vertex count "
-                             f"({len(mesh.vertices)} -> {len(ls.vertices)}); per-vertex data would no longer "
-                             f"match: repair the mesh first (cortexflow.mesh.repair_mesh) and save it")
-        m, f = ls.manifold, ls.folds
-        cache.store("levelset", key, {
-            "origin": ls.band.grid.origin, "spacing": ls.band.grid.spacing, "shape": ls.band.grid.shape,
-            "flat": ls.band.flat, "closest": m.closest, "normals": m.normals, "tags": m.tags,
-            "distance": ls.distance, "closest_face": ls.closest_face, "barycentric": ls.barycentric,
-            "vertices": ls.vertices, "faces": ls.faces, "h": ls.spacing, "half_width": ls.half_width,
-            "reach": f.reach, "gap_outside": f.gap_outside, "gap_inside": f.gap_inside,
-            "bands_touch": f.bands_touch, "unresolved": f.unresolved, "contact_nodes": f.contact_nodes,
-            "contact_points": f.contact_points, "n_band": f.n_band})
-        return ls
-    a = found
-    band = Band(Grid(a["origin"], a["spacing"], a["shape"]), a["flat"])
-    manifold = BandedManifold(band, a["closest"], a["normals"], tags=a["tags"], name=mesh.source or "mesh")
-    folds = FoldReport(float(a["h"]), float(a["reach"]), a["gap_outside"], a["gap_inside"], a["bands_touch"],
-                       a["unresolved"], a["contact_nodes"], a["contact_points"], int(a["n_band"]))
-    return MeshLevelSet(manifold, a["distance"], a["closest_face"], a["barycentric"], a["vertices"], a["faces"],
-                        float(a["h"]), float(a["half_width"]), mesh.unit, folds)
+    if found is not None:
+        return MeshLevelSet.from_arrays(found)
+    ls = steps.build_levelset(mesh, spacing=spacing)
+    if len(ls.vertices) != len(mesh.vertices):
+        raise ValueError(f"{mesh.source or 'mesh'}: repairing the mesh changed its vertex count "
+                         f"({len(mesh.vertices)} -> {len(ls.vertices)}); per-vertex data would no longer "
+                         f"match: repair the mesh first (cortexflow.mesh.repair_mesh) and save it")
+    cache.store("levelset", key, ls.to_arrays())
+    return ls

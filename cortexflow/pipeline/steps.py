@@ -217,18 +217,10 @@ class Regularizer:
     """
 
     def __init__(self, levelset, flow, *, time=None, fwhm=None, beta=None, p=None, epsilon=None, constraint="none"):
-        from ..flows import flow_from_name
-        from ..mesh.smoothing import fwhm_to_time
+        from ..mesh.smoothing import flow_and_time
 
-        if (time is None) == (fwhm is None):
-            raise ValueError("Regularizer: give exactly one of time (mesh unit^2) or fwhm (mesh units)")
-        if fwhm is not None and flow != "heat":
-            raise ValueError(f"Regularizer: fwhm is only meaningful for the heat flow, got flow={flow!r}")
-        self.time = fwhm_to_time(fwhm) if fwhm is not None else float(time)
-        if not np.isfinite(self.time) or self.time <= 0:
-            raise ValueError(f"Regularizer: time must be a finite number > 0, got {self.time}")
+        self.flow, self.time = flow_and_time(flow, time, fwhm, beta=beta, p=p, epsilon=epsilon, where="Regularizer")
         check_option("constraint", constraint, _constraints.CONSTRAINTS.names, "Regularizer")
-        self.flow = flow_from_name(flow, beta=beta, p=p, epsilon=epsilon)
         self.constraint = constraint
         self.levelset = levelset
         self.parameters = {"flow": flow, "time": self.time, "fwhm": fwhm, "constraint": constraint,
@@ -237,12 +229,10 @@ class Regularizer:
 
     def __call__(self, frame):
         """Regularize one (V, m) frame; returns (values (V, m), diagnostics dict)."""
-        from ..flows import regularize
-        from ..mesh.transfer import band_to_vertices, vertex_to_band
+        from ..mesh.smoothing import regularize_vertices
 
-        res = regularize(self.levelset.manifold, vertex_to_band(self.levelset, frame), self.flow, self.time,
-                         constraint=_constraints.constraint_from_names(self.constraint))
-        out = band_to_vertices(self.levelset, res.u)
+        values, (res,) = regularize_vertices(self.levelset, np.asarray(frame, dtype=float)[None], self.flow,
+                                             self.time, constraint=_constraints.constraint_from_names(self.constraint))
         energies = np.asarray(res.energies, dtype=float)
         residuals = np.asarray(res.residuals, dtype=float)
         diag = {"energy_initial": energies[0] if energies.size else np.nan,
@@ -250,7 +240,7 @@ class Regularizer:
                 "seconds": res.seconds, "steps": res.steps,
                 "residual": residuals.max() if residuals.size else np.nan,
                 "energy": energies, "energy_time": np.asarray(res.times, dtype=float)}
-        return out, diag
+        return values[0], diag
 
 
 def write_maps(output, *, key, config, mesh, n_frames, frame, func, maps, result, times=None, inputs=None,

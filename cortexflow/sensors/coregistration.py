@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .interpolation import _check_mesh
+from ..mesh.checks import validate_arrays
 from .montage import Montage, length_factor
 from .splines import fit_sphere
 
@@ -146,7 +146,7 @@ def check_coregistration(montage, vertices, faces=None, *, surface_unit="mm", tr
 
     if not isinstance(montage, Montage):
         raise TypeError(f"montage must be a Montage, got {type(montage).__name__}")
-    V, F = _check_mesh(vertices, faces)
+    V, F = validate_arrays(vertices, faces, "surface")
     V = V * length_factor(surface_unit, "surface_unit")
     kind = "identity"
     pos = montage.positions

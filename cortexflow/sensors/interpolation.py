@@ -14,6 +14,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from ..utils import Registry, check_option, length_factor
+from ..mesh.checks import validate_arrays
 from .montage import Montage
 from .signals import Signals
 from .splines import fit_sphere, spline_operator
@@ -55,22 +56,6 @@ class SensorOperator:
         return self.matrix.shape
 
 
-def _check_mesh(vertices, faces):
-    V = np.asarray(vertices, dtype=np.float64)
-    if V.ndim != 2 or V.shape[1] != 3 or len(V) == 0:
-        raise ValueError(f"vertices must have shape (V, 3), got {V.shape}")
-    if not np.isfinite(V).all():
-        raise ValueError("vertices contain NaN or infinite coordinates")
-    if faces is None:
-        return V, None
-    F = np.asarray(faces)
-    if F.ndim != 2 or F.shape[1] != 3 or not np.issubdtype(F.dtype, np.integer):
-        raise ValueError(f"faces must be an integer array of shape (F, 3), got {F.dtype} {F.shape}")
-    if F.size and (F.min() < 0 or F.max() >= len(V)):
-        raise ValueError(f"faces index vertices outside [0, {len(V)})")
-    return V, np.ascontiguousarray(F, dtype=np.int64)
-
-
 def _barycentric_rows(points, faces_hit, V, F):
     import igl
 
@@ -106,7 +91,7 @@ def project_to_surface(points, vertices, faces, mode="nearest", origin=None, nam
     import igl
 
     P = np.ascontiguousarray(points, dtype=np.float64)
-    V, F = _check_mesh(vertices, faces)
+    V, F = validate_arrays(vertices, faces, "surface")
     if F is None or len(F) == 0:
         raise ValueError("projection onto a surface needs its faces")
     if mode == "nearest":
@@ -230,7 +215,7 @@ def interpolation_operator(montage, vertices, faces=None, method="spline", *, su
     check_option("method", method, METHODS.names)
     if scd and method != "spline":
         raise ValueError(f"scd=True (scalp current density) needs method='spline', got {method!r}")
-    V, F = _check_mesh(vertices, faces)
+    V, F = validate_arrays(vertices, faces, "surface")
     V = V * length_factor(surface_unit, "surface_unit")
     S = montage.positions
     params = {"surface_unit": surface_unit}
@@ -354,7 +339,7 @@ def leave_one_out(montage, values, method="spline", *, vertices=None, faces=None
     if method.startswith("surface-"):
         if vertices is None or faces is None:
             raise ValueError(f"method {method!r} needs vertices and faces")
-        V, F = _check_mesh(vertices, faces)
+        V, F = validate_arrays(vertices, faces, "surface")
         V = V * length_factor(surface_unit, "surface_unit")
         sphere = params.get("sphere", "auto")
         origin = None if isinstance(sphere, str) else np.asarray(sphere, dtype=np.float64)[:3]
