@@ -37,7 +37,7 @@ class Recording:
             self.inner.project_velocity(bm, u, v)
 
     def reproject(self, bm, u, initial=False):
-        self.before.append(self.inner._residual(bm.closest, bm.normals, u)[1])
+        self.before.append(float(np.max(np.abs(self.inner.values(bm.closest, bm.normals, u)))))
         return self.inner.reproject(bm, u, initial=initial)
 
 

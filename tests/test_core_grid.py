@@ -42,15 +42,20 @@ def test_neighbor_table_matches_brute_force(n):
                 assert band.neighbors[p, 2 * d + side] == expected
 
 
-def test_full_stencil_masks_on_a_box():
-    grid = Grid([0, 0, 0], 1.0, [5, 5, 5])
-    band = Band(grid, np.arange(125))
+def test_full_stencil_masks_on_a_box_with_a_hole():
+    grid = Grid([0, 0, 0], 1.0, [7, 7, 7])
+    index = grid.multi_index(np.arange(343))
+    hole = np.array([3, 3, 3])
+    band = Band(grid, np.flatnonzero(np.any(index != hole, axis=1)))  # every node but the centre
     one = band.has_full_stencil(1)
     two = band.has_full_stencil(2)
-    interior = np.all((band.index >= 1) & (band.index <= 3), axis=1)
-    assert np.array_equal(one, interior)
-    # Two hops need x + e_d +- e_d' too: on a full box the same interior.
-    assert np.array_equal(two, interior)
+    interior = np.all((band.index >= 1) & (band.index <= 5), axis=1)
+    offset = band.index - hole
+    axis_neighbour = np.sum(np.abs(offset), axis=1) == 1  # the hole is one of their axis neighbours
+    diagonal = (np.sum(np.abs(offset), axis=1) == 2) & (np.max(np.abs(offset), axis=1) == 1)  # x + e_d +- e_d'
+    assert np.array_equal(one, interior & ~axis_neighbour)
+    assert np.array_equal(two, interior & ~axis_neighbour & ~diagonal)
+    assert axis_neighbour.sum() == 6 and diagonal.sum() == 12
 
 
 def test_interpolation_plan_reproduces_cubics_exactly():

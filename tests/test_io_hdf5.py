@@ -161,12 +161,14 @@ def test_sigkill_keeps_every_finished_frame(tmp_path):
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     assert not path.exists()
-    w = cio.Writer(path, key="k", config={})
-    done = w.done("m")
-    assert w.resumed and done[: reported + 1].all() and done.sum() < 400
-    data = w._file["maps/m/data"]
+    partial = cio.read(cio.partial_path(path), maps=["m"])
+    assert not partial.complete
+    done = partial.maps["m"].done
+    assert done[: reported + 1].all() and done.sum() < 400
     for i in np.flatnonzero(done):  # every frame marked done holds exactly what was written
-        assert np.all(data[i] == i)
+        assert np.all(partial.maps["m"].data[i] == i)
+    w = cio.Writer(path, key="k", config={})
+    assert w.resumed and np.array_equal(w.done("m"), done)
     for i in np.flatnonzero(~done):
         w.write_frame("m", i, np.full((5000, 3), float(i)))
     w.finish()
@@ -180,9 +182,8 @@ def test_describe_complete_and_partial(tmp_path):
     assert "map 'regularized': 4 x 6 x 2" in text and "2 channels (Fz, Cz)" in text and "warning: a warning" in text
     w = _write(tmp_path / "part.h5", finish=False)
     w.close()
-    w = cio.Writer(tmp_path / "part.h5", key="k1", config={})
-    w._file["maps/regularized/done"][2] = 0  # as if killed before frame 2 finished
-    w.close()
+    with h5py.File(cio.partial_path(tmp_path / "part.h5"), "r+") as f:
+        f["maps/regularized/done"][2] = 0  # as if killed before frame 2 finished
     text = cio.describe(cio.partial_path(tmp_path / "part.h5"))
     assert "PARTIAL" in text and "3 of 4 frames done" in text
 

@@ -52,11 +52,20 @@ def test_tangent_constraint_keeps_vectors_tangent(sphere_levelset):
     assert normal_part(tangent) < normal_part(free)
 
 
-def test_tangent_and_unit_constraints_together_by_name():
+def test_tangent_and_unit_constraints_together_by_name(sphere_levelset):
+    """By name, "tangent+unit" gives unit tangent fields (and "unit, tangent" the same constraint)."""
     from cortexflow.flows.constraints import Combined, Tangent, UnitNorm, constraint_from_names
-    from cortexflow.pipeline.config import CONSTRAINTS
 
-    assert "tangent+unit" in CONSTRAINTS
-    both = constraint_from_names("tangent+unit")
-    assert isinstance(both, Combined)
-    assert [type(c) for c in both.parts] == [Tangent, UnitNorm]
+    assert [type(c) for c in constraint_from_names("unit, tangent").parts] == [Tangent, UnitNorm]
+    assert isinstance(constraint_from_names("tangent+unit"), Combined)
+    v, f = sphere_levelset.vertices, sphere_levelset.faces
+    n = vertex_normals(v, f)
+    rng = np.random.default_rng(3)
+    field = np.cross(n, rng.normal(size=3)) + 0.2 * rng.normal(size=v.shape)  # neither tangent nor unit
+    with pytest.warns(UserWarning, match="violate the constraint"):
+        out, diag = Regularizer(sphere_levelset, "beltrami", time=0.01, beta=1.0, constraint="tangent+unit")(field)
+    assert diag["residual"] < 1e-10
+    # at the vertices (sampled from the band) both hold to the interpolation error, except next to the
+    # zeros a unit tangent field on a sphere must have (the hairy-ball theorem)
+    assert np.quantile(np.abs(np.linalg.norm(out, axis=1) - 1), 0.95) < 0.05
+    assert np.quantile(np.abs(np.sum(out * n, axis=1)), 0.95) < 0.05

@@ -38,12 +38,35 @@ def harmonic_errors(montage, scalp):
     return out
 
 
-@pytest.mark.parametrize("method", METHODS)
-def test_every_method_reproduces_constants(montage, scalp, method):
+@pytest.mark.parametrize("method", ["spline", "surface-harmonic", "surface-biharmonic"])
+def test_solved_methods_reproduce_constants(montage, scalp, method):
+    """Splines and surface interpolants solve a system: their rows sum to 1 only if the solve is right."""
     _, V, F = scalp
     op = interpolation_operator(montage, V, F, method, surface_unit="m")
     assert op.shape == (len(V), len(montage)) and op.ch_names == montage.names
     np.testing.assert_allclose(np.asarray(op.matrix.sum(axis=1)).ravel(), 1.0, atol=1e-8)
+
+
+@pytest.mark.parametrize("method, k, power", [("nearest", None, 2.0), ("idw", None, 2.0), ("idw", 4, 3.0)])
+def test_weighted_methods_match_a_brute_force_evaluation(montage, scalp, method, k, power):
+    """Nearest and inverse-distance weights against their definition, sensor by sensor."""
+    center, V, F = scalp
+    op = interpolation_operator(montage, V, F, method, surface_unit="m", k=k, power=power)
+    assert sorted(METHODS) == sorted(["spline", "surface-harmonic", "surface-biharmonic", "nearest", "idw"])
+    e_s = montage.positions - center
+    e_s /= np.linalg.norm(e_s, axis=1, keepdims=True)
+    e_v = V - center
+    e_v /= np.linalg.norm(e_v, axis=1, keepdims=True)
+    chord = np.linalg.norm(e_v[:, None, :] - e_s[None, :, :], axis=2)  # (V, C)
+    expected = np.zeros_like(chord)
+    for i, row in enumerate(chord):
+        if method == "nearest":
+            expected[i, np.argmin(row)] = 1.0
+            continue
+        near = np.argsort(row)[: (len(row) if k is None else k)]
+        w = 1.0 / row[near] ** power
+        expected[i, near] = w / w.sum()
+    np.testing.assert_allclose(op.matrix.toarray(), expected, rtol=1e-10, atol=1e-12)
 
 
 @pytest.mark.parametrize("method", ["surface-harmonic", "surface-biharmonic"])

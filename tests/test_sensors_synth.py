@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 from numpy.polynomial import legendre
 
+from cortexflow.sensors import fit_sphere
 from data_synth.eeg import SphereHead, fsaverage_montage, simulate_eeg, sphere_leadfield
 
 R, SIGMA = 0.09, 0.33
@@ -73,5 +74,15 @@ def test_simulation_input_errors():
 
 
 def test_fsaverage_montage_is_a_real_64_channel_cap():
+    import mne
+
     m = fsaverage_montage()
     assert len(m) == 64 and m.names[0] == "Fp1"
+    assert set(m.names) == set(mne.channels.make_standard_montage("biosemi64").ch_names)
+    # the positions are fsaverage_1005's own, in metres, on a head-sized sphere around the fsaverage5 brain
+    ref = mne.channels.make_standard_montage("fsaverage_1005").get_positions()["ch_pos"]
+    np.testing.assert_array_equal(m.positions, np.array([ref[n] for n in m.names]))
+    centre, radius, residual = fit_sphere(m.positions)
+    assert 0.07 < radius < 0.11 and residual < 0.1 * radius
+    cz, oz, t7, t8 = (m.positions[m.names.index(n)] for n in ("Cz", "Oz", "T7", "T8"))
+    assert cz[2] > oz[2] and cz[2] > t7[2] and t7[0] < 0 < t8[0]  # Cz on top, T7 left, T8 right

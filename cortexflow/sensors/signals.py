@@ -279,54 +279,15 @@ def read_signals(
     signals : Signals
         ``data`` of shape (n_channels, n_times) in volts.
     """
-    array_source = isinstance(source, np.ndarray)
-    if not array_source and hasattr(source, "info") and hasattr(source, "get_data"):
-        signals = _from_mne(source, type(source).__name__, epochs)
-        from_mne = True
-    else:
-        path = "array" if array_source else os.fspath(source)
-        lower = path.lower()
-        names, attrs = None, {}
-        if array_source:
-            data = np.asarray(source, dtype=np.float64)
-        elif not os.path.exists(path):
+    if not isinstance(source, np.ndarray) and hasattr(source, "info") and hasattr(source, "get_data"):
+        signals, from_mne = _from_mne(source, type(source).__name__, epochs), True
+    elif not isinstance(source, np.ndarray) and not os.fspath(source).lower().endswith(_ARRAY_SUFFIXES):
+        path = os.fspath(source)
+        if not os.path.exists(path):
             raise FileNotFoundError(f"signal file not found: {path}")
-        if not array_source and not lower.endswith((".npy", ".csv", ".tsv", ".h5", ".hdf5")):
-            signals = _read_mne_file(path, epochs, condition)
-            from_mne = True
-        else:
-            from_mne = False
-            if lower.endswith((".h5", ".hdf5")):
-                data, names, attrs = _read_hdf5(path, dataset)
-            layout = layout if layout is not None else attrs.get("layout")
-            sfreq = sfreq if sfreq is not None else attrs.get("sfreq")
-            unit = unit if unit is not None else attrs.get("unit")
-            where = os.path.basename(path)
-            if layout not in LAYOUTS:
-                raise ValueError(f"{where}: layout must be 'channels x time' or 'time x channels', got {layout!r}")
-            if sfreq is None:
-                raise ValueError(f"{where}: sampling frequency unknown; pass sfreq (Hz)")
-            factor = voltage_factor(unit, f"{where}: unit")
-            if lower.endswith(".npy"):
-                data = np.load(path, allow_pickle=False).astype(np.float64)
-            elif lower.endswith((".csv", ".tsv")):
-                data, names = _read_csv(path, layout)
-            if data.ndim != 2:
-                raise ValueError(f"{where}: data must be 2-D, got shape {data.shape}")
-            if layout == "time x channels":
-                data = data.T
-            if ch_names is not None:
-                if names is not None and [n.lower() for n in names] != [str(n).lower() for n in ch_names]:
-                    raise ValueError(f"{where}: ch_names differ from the names stored in the file: {names}")
-                names = list(ch_names)
-            if names is None:
-                raise ValueError(f"{where}: no channel names in the file; pass ch_names ({data.shape[0]} channels)")
-            if len(names) != data.shape[0]:
-                raise ValueError(
-                    f"{where}: {len(names)} channel names but the data have {data.shape[0]} channels "
-                    f"(shape {data.shape} read as {layout!r}); check layout or ch_names"
-                )
-            signals = Signals(data * factor, sfreq, names, 0.0, (), where)
+        signals, from_mne = _read_mne_file(path, epochs, condition), True
+    else:
+        signals, from_mne = _read_array(source, sfreq, unit, layout, ch_names, dataset), False
     if from_mne and unit not in (None, "V"):
         raise ValueError(f"{signals.source}: MNE data are in volts; got unit={unit!r}")
     if bads:
@@ -340,6 +301,54 @@ def read_signals(
         data = signals.data - signals.data[good].mean(axis=0, keepdims=True)
         signals = Signals(data, signals.sfreq, signals.ch_names, signals.tmin, signals.bads, signals.source)
     return signals
+
+
+_ARRAY_SUFFIXES = (".npy", ".csv", ".tsv", ".h5", ".hdf5")
+
+
+def _read_array(source, sfreq, unit, layout, ch_names, dataset):
+    """Signals from an array or an array file (NPY, CSV/TSV, HDF5), with what the caller says of it.
+
+    HDF5 attributes ``layout``, ``sfreq``, ``unit``, ``ch_names`` stand in for arguments not given.
+    """
+    path = "array" if isinstance(source, np.ndarray) else os.fspath(source)
+    lower = path.lower()
+    names, attrs = None, {}
+    if isinstance(source, np.ndarray):
+        data = np.asarray(source, dtype=np.float64)
+    elif not os.path.exists(path):
+        raise FileNotFoundError(f"signal file not found: {path}")
+    if lower.endswith((".h5", ".hdf5")):
+        data, names, attrs = _read_hdf5(path, dataset)
+    layout = layout if layout is not None else attrs.get("layout")
+    sfreq = sfreq if sfreq is not None else attrs.get("sfreq")
+    unit = unit if unit is not None else attrs.get("unit")
+    where = os.path.basename(path)
+    if layout not in LAYOUTS:
+        raise ValueError(f"{where}: layout must be 'channels x time' or 'time x channels', got {layout!r}")
+    if sfreq is None:
+        raise ValueError(f"{where}: sampling frequency unknown; pass sfreq (Hz)")
+    factor = voltage_factor(unit, f"{where}: unit")
+    if lower.endswith(".npy"):
+        data = np.load(path, allow_pickle=False).astype(np.float64)
+    elif lower.endswith((".csv", ".tsv")):
+        data, names = _read_csv(path, layout)
+    if data.ndim != 2:
+        raise ValueError(f"{where}: data must be 2-D, got shape {data.shape}")
+    if layout == "time x channels":
+        data = data.T
+    if ch_names is not None:
+        if names is not None and [n.lower() for n in names] != [str(n).lower() for n in ch_names]:
+            raise ValueError(f"{where}: ch_names differ from the names stored in the file: {names}")
+        names = list(ch_names)
+    if names is None:
+        raise ValueError(f"{where}: no channel names in the file; pass ch_names ({data.shape[0]} channels)")
+    if len(names) != data.shape[0]:
+        raise ValueError(
+            f"{where}: {len(names)} channel names but the data have {data.shape[0]} channels "
+            f"(shape {data.shape} read as {layout!r}); check layout or ch_names"
+        )
+    return Signals(data * factor, sfreq, names, 0.0, (), where)
 
 
 def align(montage, signals, *, bads=None, extra="ignore"):
