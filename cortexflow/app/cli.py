@@ -23,7 +23,7 @@ from ..flows.models import FLOWS
 from ..pipeline.backends import BACKENDS
 from ..sensors.interpolation import METHODS
 from ..sensors.signals import LAYOUTS
-from ..utils import LENGTH_UNITS, VOLTAGE_UNITS
+from ..utils import LENGTH_UNITS, VOLTAGE_UNITS, use_log_level, warnings_to_log
 
 __all__ = ["main", "EXIT_OK", "EXIT_INTERNAL", "EXIT_BAD_INPUT", "EXIT_EXISTS", "EXIT_INTERRUPTED"]
 
@@ -244,6 +244,32 @@ def _bad_input_types():
             NotADirectoryError, PermissionError, KeyError)
 
 
+def _dispatch(args) -> int:
+    if args.command == "run":
+        from ..pipeline import load_config
+
+        for path in args.pipeline:  # every file is checked before any work starts
+            load_config(path)
+        for path in args.pipeline:
+            _run_config(Path(path), args, path)
+        return EXIT_OK
+    if args.command == "smooth":
+        return _run_config(_smooth_config(args), args, "cortexflow smooth")
+    if args.command == "map":
+        return _run_config(_map_config(args), args, "cortexflow map")
+    if args.command == "inspect":
+        from ..io import describe
+
+        print(describe(args.file))
+        return EXIT_OK
+    if args.command == "demo":
+        from .demo import run_demo
+
+        run_demo(args.out, overwrite=args.overwrite, quiet=args.quiet)
+        return EXIT_OK
+    return EXIT_BAD_INPUT
+
+
 def main(argv=None) -> int:
     """Run the ``cortexflow`` command; returns its exit code (see the module docstring)."""
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -261,29 +287,10 @@ def main(argv=None) -> int:
         return EXIT_BAD_INPUT
     from ..io import OutputExistsError
 
+    # messages and progress at INFO; --quiet: errors only (warnings too go through the logger)
     try:
-        if args.command == "run":
-            from ..pipeline import load_config
-
-            for path in args.pipeline:  # every file is checked before any work starts
-                load_config(path)
-            for path in args.pipeline:
-                _run_config(Path(path), args, path)
-            return EXIT_OK
-        if args.command == "smooth":
-            return _run_config(_smooth_config(args), args, "cortexflow smooth")
-        if args.command == "map":
-            return _run_config(_map_config(args), args, "cortexflow map")
-        if args.command == "inspect":
-            from ..io import describe
-
-            print(describe(args.file))
-            return EXIT_OK
-        if args.command == "demo":
-            from .demo import run_demo
-
-            run_demo(args.out, overwrite=args.overwrite, quiet=args.quiet)
-            return EXIT_OK
+        with use_log_level("ERROR" if getattr(args, "quiet", False) else "INFO"), warnings_to_log():
+            return _dispatch(args)
     except OutputExistsError as exc:
         print(f"cortexflow: error: {exc}", file=sys.stderr)
         return EXIT_EXISTS
@@ -300,8 +307,3 @@ def main(argv=None) -> int:
         traceback.print_exc()
         print("cortexflow: internal error (the traceback above); please report it", file=sys.stderr)
         return EXIT_INTERNAL
-    return EXIT_BAD_INPUT
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -11,10 +11,9 @@ from __future__ import annotations
 import concurrent.futures as cf
 import multiprocessing
 import os
-import sys
 from collections import deque
 
-from ..utils import Registry, check_option
+from ..utils import Registry, check_option, progress_bar
 
 __all__ = ["BACKENDS", "run_frames", "default_workers"]
 
@@ -32,13 +31,6 @@ def default_workers() -> int:
         return len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux
         return os.cpu_count() or 1
-
-
-def _progress(total, initial, quiet, desc):
-    from tqdm.auto import tqdm
-
-    disable = quiet or not sys.stderr.isatty()
-    return tqdm(total=total, initial=initial, desc=desc, unit="frame", disable=disable, leave=False)
 
 
 def run_frames(func, get_frame, todo, on_result, *, backend="serial", workers=None, scheduler=None,
@@ -67,14 +59,15 @@ def run_frames(func, get_frame, todo, on_result, *, backend="serial", workers=No
     window : int, optional
         Frames in flight at once (default ``2 * workers``).
     quiet : bool
-        No progress bar (there is none anyway when stderr is not a terminal).
+        No progress bar (by default one is shown when the package logger is at INFO
+        and stderr is a terminal; see :func:`cortexflow.set_log_level`).
     total : int, optional
         Total frame count for the progress bar (default ``len(todo)``).
     """
     todo = [int(i) for i in todo]
     check_option("backend", backend, BACKENDS.names)
     total = len(todo) if total is None else int(total)
-    bar = _progress(total, total - len(todo), quiet, desc)
+    bar = progress_bar(total, desc, "frame", initial=total - len(todo), show=False if quiet else None)
     try:
         if not todo:
             return

@@ -18,6 +18,7 @@ import h5py
 from .._version import __version__
 from ..io import OutputExistsError, partial_path
 from . import steps
+from ..utils import logger, use_log_level
 from .cache import Cache, hash_key
 from .config import validate_config
 
@@ -82,7 +83,7 @@ def _existing_key(path):
 
 
 def run_pipeline(config, *, overwrite=None, backend=None, workers=None, scheduler=None, quiet=False,
-                 source="configuration") -> RunResult:
+                 source="configuration", verbose=None) -> RunResult:
     """Run a pipeline.
 
     Parameters
@@ -93,9 +94,12 @@ def run_pipeline(config, *, overwrite=None, backend=None, workers=None, schedule
     overwrite, backend, workers, scheduler : optional
         Override the ``[run]`` values.
     quiet : bool
-        No progress bars.
+        No progress bars and no messages but errors (the same as ``verbose="ERROR"``).
     source : str
         Name of the configuration in messages.
+    verbose : bool or str, optional
+        Log level of this run (see :func:`cortexflow.set_log_level`): at INFO the stages
+        say what they do and progress bars are shown; default: the package's level.
 
     Returns
     -------
@@ -126,7 +130,8 @@ def run_pipeline(config, *, overwrite=None, backend=None, workers=None, schedule
     cache_dir = output.with_name(output.name + ".cache") if run["cache"] else None
     fresh_cache = cache_dir is not None and not cache_dir.exists()
     try:
-        return _run(config, key, output, Cache(cache_dir), quiet)
+        with use_log_level("ERROR" if quiet else verbose):
+            return _run(config, key, output, Cache(cache_dir), quiet)
     except Exception:
         # bad input or a failed step: leave nothing behind (an interrupt keeps the cache, for resuming)
         if fresh_cache and cache_dir.exists():
@@ -139,6 +144,7 @@ def _run(config, key, output, cache, quiet):
     resumed = partial_path(output).exists()
 
     mesh = steps.load_mesh(config["mesh"]["path"], unit=config["mesh"]["unit"])
+    logger.info("mesh %s: %d vertices, %d faces (%s)", mesh.source, len(mesh.vertices), len(mesh.faces), mesh.unit)
     inputs = {s: Path(config[s][k]) for s, k in _FILE_KEYS
               if s in config and _is_file(config[s][k]) and Path(config[s][k]).is_file()}
     warnings = []
@@ -169,6 +175,7 @@ def _run(config, key, output, cache, quiet):
                              {"model": "homogeneous sphere", **config["synthetic"]})
         unit = "V"
     levelset = _cached_levelset(cache, mesh, config["levelset"]["spacing"] or None)
+    logger.info("level set: %d band nodes at spacing %g %s", len(levelset.band), levelset.spacing, levelset.unit)
     warnings.extend(steps.fold_warnings(levelset))
     reg = config["regularize"]
     regularizer = steps.Regularizer(levelset, reg["flow"], time=reg["time"], fwhm=reg["fwhm"], beta=reg["beta"],
@@ -232,7 +239,9 @@ def _cached_levelset(cache, mesh, spacing):
     key = hash_key("levelset", __version__, mesh.vertices, mesh.faces, mesh.unit, spacing)
     found = cache.load("levelset", key)
     if found is not None:
+        logger.info("level set: from the cache")
         return MeshLevelSet.from_arrays(found)
+    logger.info("building the level set of %s", mesh.source or "the mesh")
     ls = steps.build_levelset(mesh, spacing=spacing)
     if len(ls.vertices) != len(mesh.vertices):
         raise ValueError(f"{mesh.source or 'mesh'}: repairing the mesh changed its vertex count "

@@ -3,10 +3,10 @@
 Nothing here imports numba or the numerical core, so every layer may use it.
 """
 from .check import check_number, check_option, check_type, suggest
-from .logs import logger, progress_bar, set_log_level, use_log_level
+from .logs import logger, progress_bar, set_log_level, use_log_level, warnings_to_log
 from .registry import Registry
 from .units import LENGTH_UNITS, VOLTAGE_UNITS, convert_length, length_factor, voltage_factor
 
 __all__ = ["check_number", "check_option", "check_type", "suggest", "logger", "progress_bar", "set_log_level",
-           "use_log_level", "Registry", "LENGTH_UNITS", "VOLTAGE_UNITS", "convert_length", "length_factor",
-           "voltage_factor"]
+           "use_log_level", "warnings_to_log", "Registry", "LENGTH_UNITS", "VOLTAGE_UNITS", "convert_length",
+           "length_factor", "voltage_factor"]

@@ -12,7 +12,7 @@ import contextlib
 import logging
 import sys
 
-__all__ = ["logger", "set_log_level", "use_log_level", "progress_bar"]
+__all__ = ["logger", "set_log_level", "use_log_level", "progress_bar", "warnings_to_log"]
 
 logger = logging.getLogger("cortexflow")
 if not logger.handlers:
@@ -73,3 +73,23 @@ def progress_bar(total, desc: str, unit: str = "it", initial: int = 0, show: boo
     if show is None:
         show = logger.getEffectiveLevel() <= logging.INFO and sys.stderr.isatty()
     return tqdm(total=total, initial=initial, desc=desc, unit=unit, disable=not show, leave=False)
+
+
+@contextlib.contextmanager
+def warnings_to_log():
+    """Within the block, Python warnings become one-line ``cortexflow`` log records at WARNING.
+
+    The command line runs in it, so that ``--quiet`` (level ERROR) silences them and
+    otherwise they read ``cortexflow: warning: ...`` rather than a source line.
+    """
+    import warnings
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        logger.warning("warning: %s", message)
+
+    previous = warnings.showwarning
+    warnings.showwarning = show
+    try:
+        yield
+    finally:
+        warnings.showwarning = previous
