@@ -15,7 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from cortexflow.mesh import vertex_normals
-from cortexflow.pipeline import Regularizer, build_levelset, load_mesh, render, write_maps
+from cortexflow.pipeline import (ComputedMap, OutputFile, Regularizer, StoredMap, build_levelset, load_mesh, render,
+                                 write_maps)
 
 
 def tangential(v, normals):
@@ -37,12 +38,11 @@ def main(out_dir="."):
     noisy = tangential(truth + rng.normal(scale=0.3, size=truth.shape), normals)
     levelset = build_levelset(mesh, spacing=2.0)
     step = Regularizer(levelset, "beltrami", time=8.0, beta=1.0, constraint="tangent")
-    write_maps(out, key="vector-field-example", config={"example": "pipelines/vector_field.py"}, mesh=mesh,
-               n_frames=1, frame=lambda i: noisy, func=step,
-               maps={"truth": (lambda i: truth, "", "synthetic", {}),
-                     "noisy": (lambda i: noisy, "", "synthetic", {"noise": 0.3})},
-               result=("regularized", "", "regularize", step.parameters),
-               overwrite=True, quiet=True)
+    file = OutputFile(out, "vector-field-example", {"example": "pipelines/vector_field.py"}, mesh, 1, overwrite=True)
+    stored = [StoredMap("truth", "", "synthetic", {}, 3, block=lambda a, b: truth[None]),
+              StoredMap("noisy", "", "synthetic", {"noise": 0.3}, 3, block=lambda a, b: noisy[None])]
+    write_maps(file, stored, ComputedMap("regularized", "", "regularize", step.parameters, step, lambda i: noisy),
+               quiet=True)
     from cortexflow.io import read
 
     regularized = read(out).maps["regularized"].data[0]

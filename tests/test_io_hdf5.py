@@ -48,7 +48,7 @@ def test_layout_readable_by_plain_h5py(tmp_path):
         assert json.loads(f.attrs["config"])["regularize"]["flow"] == "heat"
         assert json.loads(f.attrs["inputs"])["values"]["sha256"] == cio.sha256(src)
         d = f["maps/regularized/data"]
-        assert d.shape == (4, 6, 2) and d.chunks == (1, 6, 2) and d.compression == "gzip"
+        assert d.shape == (4, 6, 2) and d.chunks == (4, 6, 2) and d.compression is None and d.dtype == np.float64
         assert d.attrs["unit"] == "V" and f["maps/regularized"].attrs["unit"] == "V"
         assert f["maps/regularized"].attrs["step"] == "regularize"
         assert f["surface/vertices"].shape == (6, 3) and f["surface"].attrs["unit"] == "mm"
@@ -196,3 +196,55 @@ def test_read_selected_frames_and_rms(tmp_path):
     assert part.sensors["data"].shape == (2, 2) and len(part.times) == 4 and len(part.maps["regularized"].done) == 4
     assert cio.read(path, frames=[]).maps["regularized"].data.shape == (0, 6, 2)
     np.testing.assert_allclose(cio.frame_rms(path, "regularized", block=3), [0, 1, 2, 3])
+
+
+def test_chunks_serve_frames_and_time_courses():
+    """About 1 MiB per chunk; a frame spans few chunks, a vertex's time course T / 128 of them."""
+    T, V = 15000, 20484
+    kt, kv, m = cio.map_chunks(T, V, 1, 4)
+    assert (kt, m) == (128, 1) and kt * kv * 4 <= 1.1 * 2**20
+    assert -(-V // kv) <= 12 and -(-T // kt) == 118
+    assert cio.map_chunks(3, V, 3, 8)[0] == 3  # short maps: all their frames in a chunk
+
+
+@pytest.mark.parametrize("dtype, compress", [("float32", False), ("float64", True)])
+def test_blocks_factors_parts_dtype_and_time_courses(tmp_path, dtype, compress):
+    rng = np.random.default_rng(0)
+    V, T, r = 300, 50, 4
+    spatial, temporal = rng.standard_normal((V, r)), rng.standard_normal((r, T))
+    frames = (spatial @ temporal).T[:, :, None]
+    path = tmp_path / "rec.h5"
+    w = cio.Writer(path, key="k", config={}, dtype=dtype, compress=compress)
+    part_of = np.repeat([0, 1], V // 2)
+    w.write_surface(rng.standard_normal((V, 3)), [[0, 1, 2], [150, 151, 152]], parts=(["left", "right"], part_of))
+    for name in ("left", "right"):
+        w.write_levelset([0, 0, 0], [1.0] * 3, [4, 4, 4], [1, 2], [0.0, 0.5], part=name,
+                         vertices=np.flatnonzero(part_of == ["left", "right"].index(name)))
+    w.create_map("regularized", T, V, 1, unit="V", step="regularize", attrs={"coupling": "joint", "rank": r})
+    w.write_factors("regularized", spatial, temporal, np.arange(r, 0, -1.0))
+    w.mark_ready()
+    for start in range(0, T, 16):  # blocks of frames as they are formed
+        w.write_frames("regularized", start, frames[start:start + 16])
+    w.finish()
+    assert not cio.partial_path(path).exists() and not (tmp_path / "rec.h5.tmp").exists()
+    res = cio.read(path)
+    m = res.maps["regularized"]
+    assert m.data.dtype == np.dtype(dtype) and m.attrs == {"coupling": "joint", "rank": r}
+    np.testing.assert_allclose(m.data, frames, rtol=1e-6 if dtype == "float32" else 0, atol=1e-6)
+    np.testing.assert_array_equal(m.factors["spatial"], spatial)
+    np.testing.assert_array_equal(m.factors["singular_values"], [4, 3, 2, 1])
+    assert res.part_names == ["left", "right"] and np.array_equal(res.part_of, part_of)
+    assert set(res.levelsets) == {"left", "right"} and res.levelset is None
+    one = cio.read(path, maps=["regularized"], vertices=[7]).maps["regularized"].data
+    np.testing.assert_allclose(one[:, 0, 0], frames[:, 7, 0], rtol=1e-6, atol=1e-6)
+    both = cio.read(path, frames=[2, 5], vertices=[7, 9]).maps["regularized"].data
+    assert both.shape == (2, 2, 1)
+    with h5py.File(path) as f:
+        assert (f["maps/regularized/data"].compression == "gzip") == compress
+    text = cio.describe(path)
+    assert "parts left, right" in text and "(coupling joint, rank 4)" in text and "level set left" in text
+
+
+def test_unknown_dtype_refused(tmp_path):
+    with pytest.raises(ValueError, match="dtype must be one of 'float64', 'float32'"):
+        cio.Writer(tmp_path / "x.h5", key="k", config={}, dtype="float16")

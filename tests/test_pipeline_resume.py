@@ -13,7 +13,7 @@ import pytest
 
 from cortexflow.io import partial_path, read
 from cortexflow.mesh import Mesh
-from cortexflow.pipeline import write_maps
+from cortexflow.pipeline import ComputedMap, OutputFile, StoredMap, write_maps
 
 N_FRAMES, V = 40, 50
 
@@ -45,10 +45,9 @@ class Slow:
 def run(output, delay=0.0, calls=None):
     mesh = Mesh(np.arange(V * 3, dtype=float).reshape(V, 3), np.array([[0, 1, 2]]), "mm", "stand-in")
     data = np.arange(N_FRAMES, dtype=float)[:, None, None] * np.ones((1, V, 1))
-    return write_maps(output, key="same-configuration", config={"test": True}, mesh=mesh, n_frames=N_FRAMES,
-                      frame=lambda i: data[i], func=Slow(delay, calls),
-                      maps={"input": (lambda i: data[i], "", "input", {})}, result=("out", "", "step", {}),
-                      times=np.arange(N_FRAMES) / 10.0, quiet=True)
+    out = OutputFile(output, "same-configuration", {"test": True}, mesh, N_FRAMES, times=np.arange(N_FRAMES) / 10.0)
+    return write_maps(out, [StoredMap("input", "", "input", {}, block=lambda a, b: data[a:b])],
+                      ComputedMap("out", "", "step", {}, Slow(delay, calls), lambda i: data[i]), quiet=True)
 
 
 def _snapshot(path, name="out"):
@@ -114,8 +113,8 @@ def test_error_mid_run_leaves_nothing(tmp_path):
     mesh = Mesh(np.zeros((V, 3)), np.array([[0, 1, 2]]), "mm", "")
     data = np.arange(N_FRAMES, dtype=float)[:, None, None] * np.ones((1, V, 1))
     with pytest.raises(RuntimeError, match="frame 3 failed"):
-        write_maps(out, key="k", config={}, mesh=mesh, n_frames=N_FRAMES, frame=lambda i: data[i], func=Failing(),
-                   maps={}, result=("out", "", "step", {}), quiet=True)
+        write_maps(OutputFile(out, "k", {}, mesh, N_FRAMES), [],
+                   ComputedMap("out", "", "step", {}, Failing(), lambda i: data[i]), quiet=True)
     assert list(tmp_path.iterdir()) == []
 
 
@@ -166,8 +165,8 @@ def test_interrupt_keeps_partial_and_cli_exit_code(tmp_path, monkeypatch):
     mesh = Mesh(np.zeros((V, 3)), np.array([[0, 1, 2]]), "mm", "")
     data = np.arange(N_FRAMES, dtype=float)[:, None, None] * np.ones((1, V, 1))
     with pytest.raises(KeyboardInterrupt):
-        write_maps(out, key="k", config={}, mesh=mesh, n_frames=N_FRAMES, frame=lambda i: data[i],
-                   func=Interrupted(), maps={}, result=("out", "", "step", {}), quiet=True)
+        write_maps(OutputFile(out, "k", {}, mesh, N_FRAMES), [],
+                   ComputedMap("out", "", "step", {}, Interrupted(), lambda i: data[i]), quiet=True)
     assert list(_done(partial_path(out))) == [True] * 3 + [False] * (N_FRAMES - 3)
 
     from cortexflow.app import cli

@@ -20,6 +20,8 @@ from pathlib import Path
 
 from ..flows.constraints import CONSTRAINTS
 from ..flows.models import FLOWS
+from ..io.hdf5 import DTYPES
+from ..mesh.recording import COUPLINGS
 from ..pipeline.backends import BACKENDS
 from ..sensors.interpolation import METHODS
 from ..sensors.signals import LAYOUTS
@@ -56,6 +58,8 @@ def _add_execution(p):
     g.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler, e.g. tcp://10.0.0.5:8786 "
                                                           "(implies --backend dask)")
     g.add_argument("--no-report", action="store_true", help="skip the HTML report and the PNG figures")
+    g.add_argument("--dtype", choices=DTYPES, help="storage type of the maps (default float64; float32 halves "
+                                                   "the file)")
     g.add_argument("--quiet", "-q", action="store_true", help="no progress bars, print only errors")
 
 
@@ -102,8 +106,9 @@ def build_parser() -> argparse.ArgumentParser:
                                    "mesh and write HDF5 (/maps/input, /maps/regularized).",
                        epilog="example: cortexflow smooth lh.pial --values lh.thickness --out thick.h5 "
                               "--flow beltrami --beta 1 --time 4")
-    p.add_argument("mesh", metavar="MESH", help="mesh file (.gii, FreeSurfer, .ply, .obj, .off, .stl) or "
-                                                 "fsaverage5:pial_left")
+    p.add_argument("mesh", metavar="MESH", nargs="+",
+                   help="mesh file (.gii, FreeSurfer, .ply, .obj, .off, .stl), two hemisphere files, or "
+                        "fsaverage5:pial (both hemispheres), fsaverage5:pial_left")
     p.add_argument("--values", required=True, metavar="FILE",
                    help="per-vertex data (.npy, .csv, .gii, FreeSurfer morphometry) or fsaverage5:thickness_left")
     p.add_argument("--values-unit", default="", metavar="UNIT", help="unit of the values, e.g. mm (recorded)")
@@ -115,7 +120,8 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Interpolate EEG signals onto a surface and regularize every frame.",
                        epilog="example: cortexflow map fsaverage5:pial_left --montage fsaverage_1005 "
                               "--signals eeg.fif --out eeg.h5 --flow beltrami --beta 1 --time 4")
-    p.add_argument("mesh", metavar="MESH")
+    p.add_argument("mesh", metavar="MESH", nargs="+",
+                   help="mesh file, two hemisphere files (lh.pial rh.pial), or fsaverage5:pial (both hemispheres)")
     p.add_argument("--montage", required=True, help="MNE montage name (in the mesh's frame) or electrodes file")
     p.add_argument("--montage-unit", choices=LENGTH_UNITS.names, help="unit of a montage table")
     p.add_argument("--signals", required=True, metavar="FILE", help="NPY/CSV/HDF5 or any file MNE reads")
@@ -128,6 +134,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--average-reference", action="store_true")
     p.add_argument("--method", default="spline", choices=METHODS.names,
                    help="sensor interpolation (default spline): " + METHODS.help())
+    p.add_argument("--coupling", choices=COUPLINGS.names, default="joint",
+                   help="how frames are regularized (default joint): " + COUPLINGS.help())
+    p.add_argument("--rank-tolerance", type=_number(float, 0.0, exclusive=False, maximum=1.0), default=0.0,
+                   help="joint coupling: drop the signals' singular values below this fraction of the largest "
+                        "(default 0: keep the numerical rank)")
     p.add_argument("--out", required=True, metavar="OUT.h5")
     _add_flow(p)
     _add_execution(p)
@@ -159,6 +170,8 @@ def _execution(args, run):
         run["workers"] = args.workers
     if args.no_report:
         run["report"] = run["figures"] = False
+    if args.dtype:
+        run["dtype"] = args.dtype
     return run
 
 
@@ -175,7 +188,8 @@ def _regularize_section(args):
 
 def _common(args):
     raw = {"run": _execution(args, {"output": str(Path(args.out).absolute())}),
-           "mesh": {"path": _abs(args.mesh), "unit": args.unit},
+           "mesh": {"path": [_abs(m) for m in args.mesh] if len(args.mesh) > 1 else _abs(args.mesh[0]),
+                    "unit": args.unit},
            "regularize": _regularize_section(args)}
     if args.spacing:
         raw["levelset"] = {"spacing": args.spacing}
@@ -206,6 +220,7 @@ def _map_config(args):
         sig["channels"] = [c.strip() for c in args.channels.split(",") if c.strip()]
     raw["signals"] = sig
     raw["interpolate"] = {"method": args.method}
+    raw["regularize"].update(coupling=args.coupling, rank_tolerance=args.rank_tolerance)
     return raw
 
 

@@ -1,13 +1,15 @@
 """The cortexflow HDF5 format: a versioned, crash-safe writer and a small reader.
 
-A run writes frames into a *partial* file ``OUT.h5.partial`` whose datasets are
-allocated in full before the first frame (contiguous, uncompressed), so that
-writing a frame never changes HDF5 metadata: a process killed at any instant
-leaves every finished frame intact, and the per-map ``done`` mask, written and
-flushed after each frame's data, says which ones they are. When all frames are
-done the partial file is repacked into a compressed file chunked per frame,
-written to ``OUT.h5.tmp`` and renamed into place; only then does ``OUT.h5``
-exist. The layout is documented in ``docs/hdf5-format.md``.
+A run writes into a *partial* file ``OUT.h5.partial``. Its map datasets are allocated
+in full before the first frame (chunked, uncompressed, storage allocated at creation),
+so that writing frames never changes HDF5 metadata: a process killed at any instant
+leaves every finished frame intact, and the per-map ``done`` mask, written and flushed
+after the frames' data, says which ones they are. Maps are chunked in blocks of frames
+and vertices (about 1 MiB each), so that reading one frame or one vertex's time course
+each touch a small part of the file. When all frames are done the partial file is
+renamed into place (or, if compression was asked for, repacked into ``OUT.h5.tmp``
+first); only then does ``OUT.h5`` exist. The layout is documented in
+``docs/hdf5-format.md``.
 """
 from __future__ import annotations
 
@@ -37,11 +39,15 @@ __all__ = [
     "describe",
     "sha256",
     "partial_path",
+    "map_chunks",
 ]
 
 FORMAT = "cortexflow"
-FORMAT_VERSION = "1.0"
+FORMAT_VERSION = "1.1"
 _COMPRESSION = {"compression": "gzip", "compression_opts": 4, "shuffle": True}
+#: storage types of map data (``Writer(dtype=...)``, ``--dtype``)
+DTYPES = ("float64", "float32")
+_CHUNK_BYTES = 1 << 20
 
 
 class FormatError(ValueError):
@@ -95,22 +101,42 @@ def _group(parent, name):
     return parent[name] if name in parent else parent.create_group(name, track_order=True)
 
 
-def _preallocated(group, name, shape, dtype):
-    """A contiguous dataset with all its storage allocated now (writes then touch raw data only).
-    Its content is undefined until written."""
+def map_chunks(n_frames: int, n_vertices: int, n_components: int, itemsize: int) -> tuple:
+    """Chunk shape of a (T, V, m) map: up to 128 frames by as many vertices as make about 1 MiB.
+
+    A frame then spans about V / k_V chunks and a vertex's time course T / k_T, so
+    neither access pattern reads the whole map.
+    """
+    frames = max(1, min(int(n_frames), 128))
+    per_chunk = max(256, _CHUNK_BYTES // (frames * n_components * itemsize))
+    blocks = -(-int(n_vertices) // per_chunk)
+    return frames, max(1, -(-int(n_vertices) // blocks)), int(n_components)
+
+
+def _preallocated(group, name, shape, dtype, chunks=None):
+    """A dataset with all its storage allocated now (writes then touch raw data only), chunked
+    if ``chunks`` is given, never compressed. Its content is undefined until written."""
     dcpl = h5py.h5p.create(h5py.h5p.DATASET_CREATE)
     dcpl.set_alloc_time(h5py.h5d.ALLOC_TIME_EARLY)
     # no fill: creating a long recording's file costs nothing (sparse); the done mask says what is valid
     dcpl.set_fill_time(h5py.h5d.FILL_TIME_NEVER)
     dcpl.set_obj_track_times(False)
+    if chunks is not None:
+        dcpl.set_chunk(tuple(int(c) for c in chunks))
     dtype = np.dtype(dtype)
     space = h5py.h5s.create_simple(tuple(int(s) for s in shape))
     dsid = h5py.h5d.create(group.id, name.encode(), h5py.h5t.py_create(dtype), space, dcpl=dcpl)
     return h5py.Dataset(dsid)
 
 
+def _static(group, name, data):
+    """A dataset written once before the first frame (compressed if large: it never changes afterwards)."""
+    data = np.asarray(data)
+    return group.create_dataset(name, data=data, **(_COMPRESSION if data.size >= 1024 else {}))
+
+
 class Writer:
-    """Write one cortexflow file, frame by frame, resumably.
+    """Write one cortexflow file, frame by frame (or block by block), resumably.
 
     Parameters
     ----------
@@ -125,6 +151,11 @@ class Writer:
         ``{role: file path}`` of the input files; names and SHA-256 are stored.
     overwrite : bool
         Replace an existing output, or a partial file with another key.
+    dtype : {'float64', 'float32'}
+        Storage type of map data.
+    compress : bool
+        gzip the map data when publishing (a repack of the whole file; EEG maps shrink
+        little, see docs/hdf5-format.md). Default: stored as computed, published by a rename.
 
     Raises
     ------
@@ -141,10 +172,14 @@ class Writer:
     file; :meth:`discard` removes everything written.
     """
 
-    def __init__(self, path, *, key, config, inputs=None, overwrite=False):
+    def __init__(self, path, *, key, config, inputs=None, overwrite=False, dtype="float64", compress=False):
         self.path = Path(path)
         self.partial = partial_path(self.path)
         self.key = str(key)
+        if dtype not in DTYPES:
+            raise ValueError(f"{self.path}: dtype must be one of {', '.join(map(repr, DTYPES))}, got {dtype!r}")
+        self.dtype = np.dtype(dtype)
+        self.compress = bool(compress)
         if not self.path.parent.is_dir():
             raise FileNotFoundError(f"{self.path}: output directory {self.path.parent} does not exist")
         if self.path.exists() and not overwrite:
@@ -181,12 +216,21 @@ class Writer:
         attrs["run_key"] = self.key
         attrs["ready"] = False
 
-    def write_surface(self, vertices, faces, unit="mm"):
-        """``/surface/vertices`` (V, 3) float64 and ``/surface/faces`` (F, 3) int64, with ``unit``."""
+    def write_surface(self, vertices, faces, unit="mm", parts=None):
+        """``/surface/vertices`` (V, 3) float64 and ``/surface/faces`` (F, 3) int64, with ``unit``.
+
+        ``parts``: ``(names, part_of)`` for a surface of several parts (e.g. two
+        hemispheres): ``/surface/part`` (V,) gives each vertex's part, the group
+        attribute ``part_names`` (JSON) their names.
+        """
         g = _group(self._file, "surface")
         g.attrs["unit"] = unit
-        g.create_dataset("vertices", data=np.asarray(vertices, dtype=np.float64))
-        g.create_dataset("faces", data=np.asarray(faces, dtype=np.int64))
+        _static(g, "vertices", np.asarray(vertices, dtype=np.float64))
+        _static(g, "faces", np.asarray(faces, dtype=np.int64))
+        if parts is not None:
+            names, part_of = parts
+            g.attrs["part_names"] = _json_attr([str(n) for n in names])
+            _static(g, "part", np.asarray(part_of, dtype=np.int32))
 
     def write_sensors(self, names, positions, data=None, *, unit="V", position_unit="m", sfreq=None):
         """``/sensors/names``, ``/sensors/positions`` (C, 3) and ``/sensors/data`` (T, C)."""
@@ -195,41 +239,47 @@ class Writer:
         pos = g.create_dataset("positions", data=np.asarray(positions, dtype=np.float64))
         pos.attrs["unit"] = position_unit
         if data is not None:
-            d = g.create_dataset("data", data=np.asarray(data, dtype=np.float64))
+            d = _static(g, "data", np.asarray(data, dtype=np.float64))
             d.attrs["unit"] = unit
             d.attrs["sampling_rate"] = float(sfreq) if sfreq is not None else np.nan
 
     def write_times(self, times):
         """``/times`` (T,) in seconds."""
-        d = self._file.create_dataset("times", data=np.asarray(times, dtype=np.float64))
+        d = _static(self._file, "times", np.asarray(times, dtype=np.float64))
         d.attrs["unit"] = "s"
 
-    def write_levelset(self, origin, spacing, shape, band_indices, values, *, unit="mm", **extra):
-        """``/levelset/``: the grid, the band's flat indices and the level-set values at them.
+    def write_levelset(self, origin, spacing, shape, band_indices, values, *, unit="mm", part=None, **extra):
+        """The grid, the band's flat indices and the level-set values at them.
 
-        ``extra`` arrays (e.g. ``closest`` points, ``normals``) are stored beside them.
+        One level set (one part): ``/levelset/``. With ``part`` (a surface of several
+        parts, each on its own band): ``/levelsets/<part>/``. ``extra`` arrays (e.g.
+        ``closest_face``, ``half_width``, the part's ``vertices``) are stored beside them.
         """
-        g = _group(self._file, "levelset")
+        g = _group(self._file, "levelset") if part is None else _group(_group(self._file, "levelsets"), str(part))
         g.attrs["unit"] = unit
         g.create_dataset("origin", data=np.asarray(origin, dtype=np.float64))
         g.create_dataset("spacing", data=np.asarray(spacing, dtype=np.float64))
         g.create_dataset("shape", data=np.asarray(shape, dtype=np.int64))
-        g.create_dataset("band_indices", data=np.asarray(band_indices, dtype=np.int64))
-        g.create_dataset("values", data=np.asarray(values, dtype=np.float64))
+        _static(g, "band_indices", np.asarray(band_indices, dtype=np.int64))
+        _static(g, "values", np.asarray(values, dtype=np.float64))
         for name, value in extra.items():
-            g.create_dataset(name, data=np.asarray(value))
+            _static(g, name, np.asarray(value))
 
     def create_map(self, name, n_frames, n_vertices, n_components=1, *, unit="", step="", parameters=None,
-                   diagnostics=False, energy_samples=0):
+                   diagnostics=False, energy_samples=0, attrs=None):
         """Declare ``/maps/<name>/data`` (T, V, m), its ``done`` mask and, if asked, its diagnostics
-        (``/diagnostics/<name>/``: per-frame scalars, and energy curves of ``energy_samples`` samples)."""
+        (``/diagnostics/<name>/``: per-frame scalars, and energy curves of ``energy_samples`` samples).
+        ``attrs``: more attributes of the map's group (e.g. ``coupling``, ``rank``)."""
         g = _group(_group(self._file, "maps"), name)
-        data = _preallocated(g, "data", (n_frames, n_vertices, n_components), np.float64)
+        shape = (n_frames, n_vertices, n_components)
+        data = _preallocated(g, "data", shape, self.dtype, map_chunks(*shape, self.dtype.itemsize))
         data.attrs["unit"] = unit
         _preallocated(g, "done", (n_frames,), np.uint8)
         g.attrs["unit"] = unit
         g.attrs["step"] = step
         g.attrs["parameters"] = _json_attr(parameters or {})
+        for key, value in (attrs or {}).items():
+            g.attrs[key] = value
         if not diagnostics:
             return
         d = _group(_group(self._file, "diagnostics"), name)
@@ -238,6 +288,23 @@ class Writer:
         if energy_samples:
             _preallocated(d, "energy", (n_frames, energy_samples), np.float64)
             _preallocated(d, "energy_time", (n_frames, energy_samples), np.float64)
+
+    def write_factors(self, name, spatial, temporal, singular_values=None):
+        """``/maps/<name>/factors/``: the map as ``spatial (V, r) @ temporal (r, T)`` (one channel).
+
+        Written before the frames (static content): a resumed run expands them again.
+        ``singular_values`` (r,): the recording's, when ``temporal`` holds its right
+        singular vectors (joint regularization in the sensor subspace).
+        """
+        g = _group(self._file["maps"][name], "factors")
+        _static(g, "spatial", np.asarray(spatial, dtype=np.float64))
+        _static(g, "temporal", np.asarray(temporal, dtype=np.float64))
+        if singular_values is not None:
+            _static(g, "singular_values", np.asarray(singular_values, dtype=np.float64))
+
+    def write_diagnostics_array(self, name, key, values):
+        """``/diagnostics/<name>/<key>``: an array written once (e.g. a joint run's energy curve)."""
+        _static(_group(_group(self._file, "diagnostics"), name), key, np.asarray(values))
 
     def set_warnings(self, warnings):
         """Store the run's warnings (list of str) in the root attribute ``warnings``."""
@@ -253,6 +320,19 @@ class Writer:
         """Boolean mask (T,) of finished frames of map ``name``."""
         return self._file["maps"][name]["done"][...].astype(bool)
 
+    def map_shape(self, name) -> tuple:
+        """(T, V, m) of map ``name``."""
+        return tuple(self._file["maps"][name]["data"].shape)
+
+    def write_frames(self, name, start, values):
+        """Write frames ``start, start + 1, ...`` of map ``name`` ((k, V, m) values), then mark them done."""
+        g = self._file["maps"][name]
+        data = g["data"]
+        values = np.asarray(values).reshape((-1,) + data.shape[1:])
+        data[start:start + len(values)] = values.astype(self.dtype, copy=False)
+        g["done"][start:start + len(values)] = 1
+        self._file.flush()
+
     def write_frame(self, name, index, values, diagnostics=None):
         """Write frame ``index`` of map ``name`` (V, m), then its diagnostics, then mark it done.
 
@@ -262,8 +342,7 @@ class Writer:
         """
         g = self._file["maps"][name]
         data = g["data"]
-        values = np.asarray(values, dtype=np.float64).reshape(data.shape[1:])
-        data[index] = values
+        data[index] = np.asarray(values, dtype=np.float64).reshape(data.shape[1:]).astype(self.dtype, copy=False)
         if diagnostics:
             self._write_diagnostics(name, index, diagnostics)
         g["done"][index] = 1
@@ -287,7 +366,7 @@ class Writer:
 
     # -- publishing -------------------------------------------------------
     def finish(self) -> Path:
-        """Repack into a compressed file chunked per frame and rename it into place.
+        """Publish the file: renamed into place (or, with ``compress``, repacked with gzip first).
 
         Raises ``RuntimeError`` if a declared map has frames that are not done.
         """
@@ -297,6 +376,10 @@ class Writer:
                 raise RuntimeError(f"{self.path}: map {name!r} has {int((~mask).sum())} unfinished frames")
         self._file.attrs["complete"] = True
         self._file.flush()
+        if not self.compress:
+            self._file.close()
+            os.replace(self.partial, self.path)
+            return self.path
         tmp = _tmp_path(self.path)
         try:
             with h5py.File(tmp, "w", track_order=True) as out:
@@ -344,7 +427,8 @@ def _partial_key(path):
 
 
 def _repack(src, dst):
-    """Copy ``src`` into ``dst`` (in creation order); (T, V, m) map data chunked one frame per chunk, compressed."""
+    """Copy ``src`` into ``dst`` (in creation order), map data gzip-compressed in the same chunks,
+    a block of chunk rows at a time (memory stays bounded)."""
     for k, v in src.attrs.items():
         dst.attrs[k] = v
     for name, obj in src.items():
@@ -352,10 +436,10 @@ def _repack(src, dst):
             _repack(obj, _group(dst, name))
             continue
         if obj.ndim == 3 and obj.parent.parent.name == "/maps":
-            out = dst.create_dataset(name, shape=obj.shape, dtype=obj.dtype,
-                                     chunks=(1,) + obj.shape[1:], **_COMPRESSION)
-            for i in range(obj.shape[0]):  # one frame at a time: memory stays bounded
-                out[i] = obj[i]
+            out = dst.create_dataset(name, shape=obj.shape, dtype=obj.dtype, chunks=obj.chunks, **_COMPRESSION)
+            step = obj.chunks[0]
+            for i in range(0, obj.shape[0], step):
+                out[i:i + step] = obj[i:i + step]
         elif obj.size >= 1024:
             out = dst.create_dataset(name, data=obj[...], **_COMPRESSION)
         else:
@@ -367,7 +451,12 @@ def _repack(src, dst):
 # -- reading ----------------------------------------------------------------
 @dataclass
 class MapData:
-    """One map: ``data`` (T, V, m) with its unit and the step and parameters that made it."""
+    """One map: ``data`` (T, V, m) with its unit and the step and parameters that made it.
+
+    ``factors``: ``{"spatial" (V, r), "temporal" (r, T)[, "singular_values" (r,)]}`` for maps
+    stored in factor form too (EEG maps: the frames are ``spatial @ temporal``); else empty.
+    ``attrs``: the map group's other attributes (``coupling``, ``rank``, ...).
+    """
 
     name: str
     data: np.ndarray
@@ -376,6 +465,8 @@ class MapData:
     parameters: dict
     done: np.ndarray
     diagnostics: dict = field(default_factory=dict)
+    factors: dict = field(default_factory=dict)
+    attrs: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -395,12 +486,19 @@ class Result:
     warnings : list of str
     vertices, faces : ndarray or None
         The surface, in ``surface_unit``.
+    part_names : list of str
+        Names of the surface's parts (empty for a surface of one part).
+    part_of : ndarray or None
+        (V,) part of every vertex.
     sensors : dict or None
         ``names``, ``positions`` and, if stored, ``data`` (T, C), ``unit``, ``sampling_rate``.
     times : ndarray or None
         (T,) seconds.
     maps : dict of MapData
-    levelset : dict of ndarray or None
+    levelsets : dict of dict
+        ``{part: arrays}`` (one entry, ``"surface"``, for a surface of one part).
+    levelset : dict or None
+        The level set of a surface of one part (``levelsets["surface"]``), else None.
     """
 
     path: Path
@@ -414,14 +512,47 @@ class Result:
     vertices: np.ndarray | None = None
     faces: np.ndarray | None = None
     surface_unit: str | None = None
+    part_names: list = field(default_factory=list)
+    part_of: np.ndarray | None = None
     sensors: dict | None = None
     times: np.ndarray | None = None
     maps: dict = field(default_factory=dict)
-    levelset: dict | None = None
+    levelsets: dict = field(default_factory=dict)
+
+    @property
+    def levelset(self):
+        return self.levelsets.get("surface")
 
 
-def read(path, *, maps=None, frames=None) -> Result:
-    """Read a cortexflow HDF5 file (complete or partial).
+def _open(path) -> h5py.File:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as err:
+        raise FormatError(f"{path}: not an HDF5 file ({err})") from None
+    attrs = f.attrs
+    if attrs.get("format") != FORMAT:
+        f.close()
+        raise FormatError(f"{path}: not a cortexflow file (root attribute 'format' is "
+                          f"{attrs.get('format')!r}, expected {FORMAT!r})")
+    version = str(attrs.get("format_version", ""))
+    if version.split(".")[0] != FORMAT_VERSION.split(".")[0]:
+        f.close()
+        raise FormatError(f"{path}: format_version {version!r} is not readable by this reader "
+                          f"(knows {FORMAT_VERSION})")
+    return f
+
+
+def _levelset_arrays(group):
+    out = {k: v[...] for k, v in group.items()}
+    out["unit"] = str(group.attrs.get("unit", ""))
+    return out
+
+
+def read(path, *, maps=None, frames=None, vertices=None) -> Result:
+    """Read a cortexflow HDF5 file (complete or partial; format 1.x).
 
     Parameters
     ----------
@@ -430,9 +561,12 @@ def read(path, *, maps=None, frames=None) -> Result:
         Names of the maps to load (default: all).
     frames : int, slice or increasing sequence of int, optional
         Frames of the map data and of ``/sensors/data`` to load (default: all);
-        ``times``, ``done`` masks and diagnostics are always whole. For long
+        ``times``, ``done`` masks, diagnostics and factors are always whole. For long
         recordings this keeps memory bounded, as does slicing ``/maps/<name>/data``
         with h5py.
+    vertices : int, slice or increasing sequence of int, optional
+        Vertices of the map data to load (default: all): ``read(path, vertices=[v])``
+        gives vertex v's time course, ``data`` (T, 1, m), reading only its chunks.
 
     Raises
     ------
@@ -440,25 +574,16 @@ def read(path, *, maps=None, frames=None) -> Result:
         The file is not HDF5, is not a cortexflow file, or has an unknown major version.
     """
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such file")
-    try:
-        f = h5py.File(path, "r")
-    except OSError as err:
-        raise FormatError(f"{path}: not an HDF5 file ({err})") from None
-    with f:
+
+    def selection(sel):
+        return slice(None) if sel is None else ([sel] if isinstance(sel, (int, np.integer)) else sel)
+
+    tsel, vsel = selection(frames), selection(vertices)
+    with _open(path) as f:
         attrs = f.attrs
-        if attrs.get("format") != FORMAT:
-            raise FormatError(f"{path}: not a cortexflow file (root attribute 'format' is "
-                              f"{attrs.get('format')!r}, expected {FORMAT!r})")
-        version = str(attrs.get("format_version", ""))
-        if version.split(".")[0] != FORMAT_VERSION.split(".")[0]:
-            raise FormatError(f"{path}: format_version {version!r} is not readable by this reader "
-                              f"(knows {FORMAT_VERSION})")
-        sel = slice(None) if frames is None else ([frames] if isinstance(frames, (int, np.integer)) else frames)
         res = Result(
             path=path,
-            format_version=version,
+            format_version=str(attrs.get("format_version", "")),
             cortexflow_version=str(attrs.get("cortexflow_version", "")),
             created=str(attrs.get("created", "")),
             complete=bool(attrs.get("complete", False)),
@@ -467,9 +592,13 @@ def read(path, *, maps=None, frames=None) -> Result:
             warnings=json.loads(attrs.get("warnings", "[]")),
         )
         if "surface" in f:
-            res.vertices = f["surface/vertices"][...]
-            res.faces = f["surface/faces"][...]
-            res.surface_unit = str(f["surface"].attrs.get("unit", ""))
+            s = f["surface"]
+            res.vertices = s["vertices"][...]
+            res.faces = s["faces"][...]
+            res.surface_unit = str(s.attrs.get("unit", ""))
+            if "part" in s:
+                res.part_names = json.loads(s.attrs.get("part_names", "[]"))
+                res.part_of = s["part"][...]
         if "sensors" in f:
             s = f["sensors"]
             res.sensors = {
@@ -478,13 +607,14 @@ def read(path, *, maps=None, frames=None) -> Result:
                 "position_unit": str(s["positions"].attrs.get("unit", "")),
             }
             if "data" in s:
-                res.sensors.update(data=s["data"][sel], unit=str(s["data"].attrs.get("unit", "")),
+                res.sensors.update(data=s["data"][tsel], unit=str(s["data"].attrs.get("unit", "")),
                                    sampling_rate=float(s["data"].attrs.get("sampling_rate", np.nan)))
         if "times" in f:
             res.times = f["times"][...]
         if "levelset" in f:
-            res.levelset = {k: v[...] for k, v in f["levelset"].items()}
-            res.levelset["unit"] = str(f["levelset"].attrs.get("unit", ""))
+            res.levelsets["surface"] = _levelset_arrays(f["levelset"])
+        for part, g in f.get("levelsets", {}).items():
+            res.levelsets[part] = _levelset_arrays(g)
         wanted = None if maps is None else set(maps)
         for name, g in f.get("maps", {}).items():
             if wanted is not None and name not in wanted:
@@ -492,27 +622,33 @@ def read(path, *, maps=None, frames=None) -> Result:
             diag = {}
             if "diagnostics" in f and name in f["diagnostics"]:
                 diag = {k: v[...] for k, v in f["diagnostics"][name].items()}
+            data = g["data"][tsel]
+            if vertices is not None:
+                data = data[:, vsel] if isinstance(tsel, list) else g["data"][tsel, vsel]
             res.maps[name] = MapData(
                 name=name,
-                data=g["data"][sel],
+                data=data,
                 unit=str(g.attrs.get("unit", "")),
                 step=str(g.attrs.get("step", "")),
                 parameters=json.loads(g.attrs.get("parameters", "{}")),
                 done=g["done"][...].astype(bool),
                 diagnostics=diag,
+                factors={k: v[...] for k, v in g["factors"].items()} if "factors" in g else {},
+                attrs={k: (v.item() if isinstance(v, np.generic) else v) for k, v in g.attrs.items()
+                       if k not in ("unit", "step", "parameters")},
             )
         if wanted is not None and wanted - set(res.maps):
             raise KeyError(f"{path}: no map named {sorted(wanted - set(res.maps))}; has {sorted(res.maps)}")
     return res
 
 
-def frame_rms(path, name, block=64) -> np.ndarray:
+def frame_rms(path, name, block=128) -> np.ndarray:
     """Root-mean-square of every frame of map ``name`` (T,), read ``block`` frames at a time."""
-    with h5py.File(path, "r") as f:
+    with _open(path) as f:
         data = f["maps"][name]["data"]
         out = np.empty(data.shape[0])
         for start in range(0, data.shape[0], block):
-            chunk = data[start:start + block]
+            chunk = data[start:start + block].astype(np.float64)
             out[start:start + len(chunk)] = np.sqrt(np.mean(chunk.reshape(len(chunk), -1) ** 2, axis=1))
     return out
 
@@ -522,43 +658,60 @@ def _shape(a):
 
 
 def describe(path) -> str:
-    """What a cortexflow file holds, in words (what ``cortexflow inspect`` prints)."""
-    res = read(path)
-    lines = [f"{res.path}: cortexflow file, format {res.format_version}, written by cortexflow "
-             f"{res.cortexflow_version} on {res.created} (UTC)"]
-    if not res.complete:
-        lines.append("  PARTIAL: an interrupted run; `cortexflow run` with the same configuration resumes it")
-    for role, info in res.inputs.items():
-        lines.append(f"  input {role}: {info['name']} (sha256 {info['sha256'][:16]}...)")
-    if res.vertices is not None:
-        lines.append(f"  surface: {len(res.vertices)} vertices, {len(res.faces)} triangles, in {res.surface_unit}")
-    if res.sensors:
-        s = res.sensors
-        more = ", ..." if len(s["names"]) > 6 else ""
-        text = f"  sensors: {len(s['names'])} channels ({', '.join(s['names'][:6])}{more})"
-        if "data" in s:
-            text += f", signals {_shape(s['data'])} (time x channels) in {s['unit']} at {s['sampling_rate']:g} Hz"
-        lines.append(text)
-    if res.times is not None and len(res.times):
-        lines.append(f"  times: {len(res.times)} frames from {res.times[0]:.4g} s to {res.times[-1]:.4g} s")
-    if res.levelset:
-        ls = res.levelset
-        grid = " x ".join(map(str, ls["shape"].tolist()))
-        lines.append(f"  level set: {len(ls['band_indices'])} band points of a {grid} grid, "
-                     f"spacing {ls['spacing'].tolist()} {ls['unit']}")
-    for m in res.maps.values():
-        done = int(m.done.sum())
-        lines.append(f"  map {m.name!r}: {_shape(m.data)} (frames x vertices x channels)"
-                     f"{' in ' + m.unit if m.unit else ''}, made by step {m.step!r}"
-                     f"{'' if done == len(m.done) else f', {done} of {len(m.done)} frames done'}")
-        if m.parameters:
-            lines.append(f"    parameters: {json.dumps(m.parameters, sort_keys=True)}")
-        d = m.diagnostics
-        if d and "seconds" in d and np.any(m.done):
-            ok = m.done
-            lines.append(f"    diagnostics: energy {np.nanmean(d['energy_initial'][ok]):.4g} -> "
-                         f"{np.nanmean(d['energy_final'][ok]):.4g} (mean over frames), "
-                         f"{np.nanmean(d['steps'][ok]):.3g} steps and {np.nanmean(d['seconds'][ok]):.3g} s per frame")
-    for w in res.warnings:
-        lines.append(f"  warning: {w}")
+    """What a cortexflow file holds, in words (what ``cortexflow inspect`` prints).
+
+    Reads attributes, shapes and the small per-frame arrays only, never map data.
+    """
+    with _open(path) as f:
+        a = f.attrs
+        lines = [f"{path}: cortexflow file, format {a.get('format_version', '')}, written by cortexflow "
+                 f"{a.get('cortexflow_version', '')} on {a.get('created', '')} (UTC)"]
+        if not bool(a.get("complete", False)):
+            lines.append("  PARTIAL: an interrupted run; `cortexflow run` with the same configuration resumes it")
+        for role, info in json.loads(a.get("inputs", "{}")).items():
+            lines.append(f"  input {role}: {info['name']} (sha256 {info['sha256'][:16]}...)")
+        if "surface" in f:
+            s = f["surface"]
+            parts = json.loads(s.attrs.get("part_names", "[]"))
+            lines.append(f"  surface: {s['vertices'].shape[0]} vertices, {s['faces'].shape[0]} triangles, in "
+                         f"{s.attrs.get('unit', '')}" + (f"; parts {', '.join(parts)}" if parts else ""))
+        if "sensors" in f:
+            s = f["sensors"]
+            names = [n.decode() if isinstance(n, bytes) else str(n) for n in s["names"][...]]
+            more = ", ..." if len(names) > 6 else ""
+            text = f"  sensors: {len(names)} channels ({', '.join(names[:6])}{more})"
+            if "data" in s:
+                d = s["data"]
+                text += (f", signals {_shape(d)} (time x channels) in {d.attrs.get('unit', '')} at "
+                         f"{float(d.attrs.get('sampling_rate', np.nan)):g} Hz")
+            lines.append(text)
+        if "times" in f and len(f["times"]):
+            t = f["times"]
+            lines.append(f"  times: {len(t)} frames from {t[0]:.4g} s to {t[-1]:.4g} s")
+        groups = ([("", f["levelset"])] if "levelset" in f else []) + list(f.get("levelsets", {}).items())
+        for part, g in groups:
+            grid = " x ".join(map(str, g["shape"][...].tolist()))
+            lines.append(f"  level set{' ' + part if part else ''}: {g['band_indices'].shape[0]} band points of a "
+                         f"{grid} grid, spacing {g['spacing'][...].tolist()} {g.attrs.get('unit', '')}")
+        for name, g in f.get("maps", {}).items():
+            done = g["done"][...].astype(bool)
+            unit = str(g.attrs.get("unit", ""))
+            d = g["data"]
+            extra = [f"{k} {g.attrs[k]}" for k in ("coupling", "rank") if k in g.attrs]
+            lines.append(f"  map {name!r}: {_shape(d)} (frames x vertices x channels), {d.dtype}"
+                         f"{' in ' + unit if unit else ''}, made by step {g.attrs.get('step', '')!r}"
+                         f"{'' if done.all() else f', {int(done.sum())} of {len(done)} frames done'}"
+                         + (f" ({', '.join(extra)})" if extra else ""))
+            params = json.loads(g.attrs.get("parameters", "{}"))
+            if params:
+                lines.append(f"    parameters: {json.dumps(params, sort_keys=True)}")
+            if "diagnostics" in f and name in f["diagnostics"] and done.any():
+                dg = f["diagnostics"][name]
+                if "seconds" in dg:
+                    lines.append(f"    diagnostics: energy {np.nanmean(dg['energy_initial'][...][done]):.4g} -> "
+                                 f"{np.nanmean(dg['energy_final'][...][done]):.4g} (mean over frames), "
+                                 f"{np.nanmean(dg['steps'][...][done]):.3g} steps and "
+                                 f"{np.nanmean(dg['seconds'][...][done]):.3g} s per frame")
+        for w in json.loads(a.get("warnings", "[]")):
+            lines.append(f"  warning: {w}")
     return "\n".join(lines)

@@ -18,7 +18,7 @@ import numpy as np
 from ..utils.units import LENGTH_UNITS, length_factor
 
 __all__ = ["MeshError", "MeshReport", "unique_rows", "validate_arrays", "inspect_mesh", "check_mesh", "repair_mesh",
-           "check_units"]
+           "check_units", "components", "self_intersecting_faces", "untangle"]
 
 
 class MeshError(ValueError):
@@ -188,18 +188,78 @@ def inspect_mesh(vertices, faces, self_intersections: bool = True, name: str = "
     volume = float(_face_volumes(v, f).sum() / 6.0)
     n_self = None
     if self_intersections:
-        n_self = _self_intersecting_faces(v, f)
+        n_self = len(self_intersecting_faces(v, f))
     return MeshReport(len(v), len(f), dup_v, unref, degenerate, dup_f, int(np.sum(counts > 2)),
                       int(np.sum(counts == 1)), int(n_comp), consistent, volume, n_self)
 
 
-def _self_intersecting_faces(v, f) -> int:
+def self_intersecting_faces(vertices, faces) -> np.ndarray:
+    """Indices of the faces that intersect another face (pymeshlab's test)."""
     import pymeshlab
 
     ms = pymeshlab.MeshSet()
-    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=v, face_matrix=f.astype(np.int32)))
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=np.asarray(vertices, float),
+                               face_matrix=np.asarray(faces).astype(np.int32)))
     ms.compute_selection_by_self_intersections_per_face()
-    return int(ms.current_mesh().selected_face_number())
+    return np.flatnonzero(ms.current_mesh().face_selection_array())
+
+
+def components(faces, n_vertices: int) -> np.ndarray:
+    """(V,) connected-component label of every vertex (-1 for vertices no face uses), numbered in
+    the order of their first vertex."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    f = np.asarray(faces, dtype=np.int64)
+    edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    adj = sp.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n_vertices, n_vertices))
+    _, labels = connected_components(adj, directed=False)
+    used = np.unique(f)
+    found, first = np.unique(labels[used], return_index=True)
+    rank = np.empty(len(found), dtype=np.int64)
+    rank[np.argsort(used[first])] = np.arange(len(found))  # components by their first vertex
+    out = np.full(n_vertices, -1, dtype=np.int64)
+    out[used] = rank[np.searchsorted(found, labels[used])]
+    return out
+
+
+def untangle(vertices, faces, max_iter: int = 20, name: str = "mesh"):
+    """Move the vertices of self-intersecting faces until no face intersects another.
+
+    Each round moves the vertices of the intersecting faces halfway to the centroid of
+    their neighbours (a local Laplacian step; after five rounds their one-ring too).
+    Vertices are moved, never added or removed, so per-vertex data still match. Meant
+    for a few crossed faces (e.g. 4 of nilearn's right fsaverage5 hemisphere); a mesh
+    whose intersections survive ``max_iter`` rounds is refused.
+
+    Returns
+    -------
+    vertices : (V, 3) float64
+    moved : (K,) int64
+        The vertices that moved.
+    displacement : float
+        The largest distance a vertex moved.
+    """
+    import igl
+
+    v0, f = validate_arrays(vertices, faces, name)
+    v = v0.copy()
+    adj = igl.adjacency_matrix(f).tocsr()
+    degree = np.maximum(np.asarray(adj.sum(axis=1)).ravel(), 1)
+    for rounds in range(max_iter + 1):
+        bad = self_intersecting_faces(v, f)
+        if not len(bad):
+            moved = np.flatnonzero(np.any(v != v0, axis=1))
+            return v, moved, float(np.max(np.linalg.norm(v - v0, axis=1), initial=0.0))
+        if rounds == max_iter:
+            break
+        move = np.unique(f[bad])
+        if rounds >= 5:
+            move = np.union1d(move, adj[move].indices)
+        centroid = (adj @ v) / degree[:, None]
+        v[move] = 0.5 * v[move] + 0.5 * centroid[move]
+    raise MeshError(f"{name}: {len(bad)} faces still intersect after {max_iter} rounds of untangling; fix the "
+                    f"surface (e.g. FreeSurfer's surface fix)")
 
 
 def check_mesh(vertices, faces, *, require_closed: bool = True, allow_self_intersections: bool = False,

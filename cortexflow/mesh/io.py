@@ -48,12 +48,19 @@ class Mesh:
         Length unit of ``vertices`` (a key of :data:`LENGTH_UNITS`).
     source : str
         The file it was read from ('' if built in memory).
+    part_names : tuple of str
+        Names of the mesh's parts (e.g. ``("left", "right")`` for two hemispheres);
+        empty: the parts are its connected components (see :func:`cortexflow.mesh.mesh_parts`).
+    part_of : (V,) int array, optional
+        The part of every vertex, with ``part_names``.
     """
 
     vertices: np.ndarray
     faces: np.ndarray
     unit: str = "mm"
     source: str = ""
+    part_names: tuple = ()
+    part_of: np.ndarray | None = None
 
 
 def _kind(path: Path) -> str:

@@ -298,7 +298,7 @@ def _smooth_projection(x, vertices, faces, vnormals, face, closest, sd, iters=5,
 def mesh_level_set(vertices, faces, spacing: float | None = None, *, half_width: float | None = None,
                    unit: str = "mm", repair: bool = True, allow_self_intersections: bool = False,
                    projection: str = "smooth", tag_by: str = "normal", tag_min_dot: float = TAG_MIN_DOT,
-                   name: str = "mesh") -> MeshLevelSet:
+                   name: str = "mesh", gaps=None) -> MeshLevelSet:
     """The narrow-band level set of a closed triangle mesh.
 
     Parameters
@@ -335,6 +335,8 @@ def mesh_level_set(vertices, faces, spacing: float | None = None, *, half_width:
         sheets whose normals are more than 90 degrees apart face each other).
     name : str
         For messages.
+    gaps : tuple of (V,) arrays, optional
+        :func:`surface_gaps` of the (repaired) mesh, if already computed.
 
     Returns
     -------
@@ -363,7 +365,8 @@ def mesh_level_set(vertices, faces, spacing: float | None = None, *, half_width:
     check_mesh(vertices, faces, require_closed=True, allow_self_intersections=allow_self_intersections, name=name)
     v = np.ascontiguousarray(vertices, dtype=float)
     f = np.ascontiguousarray(faces, dtype=np.int64)
-    gaps = surface_gaps(v, f)  # the ray casts serve the spacing and the fold report
+    if gaps is None:
+        gaps = surface_gaps(v, f)  # the ray casts serve the spacing and the fold report
     h = default_spacing(v, f, gaps) if spacing is None else float(spacing)
     if not np.isfinite(h) or h <= 0:
         raise ValueError(f"{name}: spacing must be a positive number, got {spacing!r}")

@@ -14,7 +14,9 @@ import numpy as np
 
 from ..flows import Flow, Heat, PHarmonic, flow_from_name, regularize
 from ..utils import check_number
-from .levelset import mesh_level_set
+from .checks import validate_arrays
+from .io import Mesh
+from .parts import SurfaceLevelSet, surface_level_set
 from .transfer import band_to_vertices, vertex_to_band
 
 __all__ = ["smooth_vertex_values", "regularize_vertices", "flow_and_time", "fwhm_to_time", "as_frames"]
@@ -86,7 +88,8 @@ def regularize_vertices(levelset, frames, flow, time: float, *, constraint=None,
 
     Parameters
     ----------
-    levelset : MeshLevelSet
+    levelset : MeshLevelSet or SurfaceLevelSet
+        With several parts, each part's vertices run on its own band.
     frames : (T, V, m) array
         Vertex values (see :func:`as_frames`).
     flow : Flow
@@ -101,9 +104,17 @@ def regularize_vertices(levelset, frames, flow, time: float, *, constraint=None,
     -------
     regularized : (T, V, m) float64
     results : list of FlowResult
-        One per run: frames whose channels evolve independently (heat, p-harmonic,
-        without a constraint) share one run; otherwise one run per frame.
+        One per run (and part): frames whose channels evolve independently (heat,
+        p-harmonic, without a constraint) share one run; otherwise one run per frame.
     """
+    if isinstance(levelset, SurfaceLevelSet):  # each part on its own band
+        out = np.empty(frames.shape)
+        results = []
+        for part, ls in zip(levelset.parts, levelset.levelsets):
+            out[:, part.vertices], part_results = regularize_vertices(ls, frames[:, part.vertices], flow, time,
+                                                                      constraint=constraint, progress=progress)
+            results.extend(part_results)
+        return out, results
     T, V, m = frames.shape
     if V != len(levelset.vertices):
         raise ValueError(f"regularize_vertices: frames have {V} vertices, the level set's mesh "
@@ -134,7 +145,8 @@ def smooth_vertex_values(vertices, faces, values, flow, time: float | None = Non
     vertices : (V, 3) array
         Mesh coordinates, in ``unit``.
     faces : (F, 3) int array
-        Triangles of a closed surface (checked; see :func:`cortexflow.mesh.check_mesh`).
+        Triangles of a closed surface, or of several (each part runs on its own band; see
+        :func:`cortexflow.mesh.surface_level_set`); checked (:func:`cortexflow.mesh.check_mesh`).
     values : array
         (V,), (V, m), (T, V) or (T, V, m): m channels per vertex, T frames
         (time points) regularized independently.
@@ -193,17 +205,13 @@ def smooth_vertex_values(vertices, faces, values, flow, time: float | None = Non
     flow_obj, time = flow_and_time(flow, time, fwhm, beta=beta, p=p, epsilon=epsilon, where="smooth_vertex_values")
     frames = as_frames(values, len(np.asarray(vertices)), "smooth_vertex_values: values")
     start = _time.perf_counter()
-    ls = mesh_level_set(vertices, faces, spacing, half_width=half_width, unit=unit,
-                        allow_self_intersections=allow_self_intersections, name=name)
-    if len(ls.vertices) != frames.shape[1]:
-        raise ValueError(f"{name}: repairing the mesh changed its vertex count ({frames.shape[1]} -> "
-                         f"{len(ls.vertices)}: duplicate or unreferenced vertices); repair it first "
-                         f"(cortexflow.mesh.repair_mesh) and map the values to the repaired vertices")
+    mesh = Mesh(*validate_arrays(vertices, faces, name), unit=unit, source=name)
+    ls = surface_level_set(mesh, spacing, half_width=half_width, allow_self_intersections=allow_self_intersections)
     seconds_ls = _time.perf_counter() - start
     regularized, results = regularize_vertices(ls, frames, flow_obj, time, progress=progress)
-    info = {"spacing": ls.spacing, "half_width": ls.half_width, "band_size": len(ls.band), "unit": unit,
+    info = {"spacing": ls.spacing, "half_width": ls.half_width, "band_size": ls.band_size, "unit": unit,
             "time": time, "fwhm": None if fwhm is None else float(fwhm), "flow": flow_obj.name,
-            "flow_parameters": flow_obj.parameters(), "folds": ls.folds.summary(),
+            "flow_parameters": flow_obj.parameters(), "folds": ls.fold_summary(),
             "n_polyhedral": ls.n_polyhedral, "seconds_level_set": seconds_ls,
             "seconds_flow": sum(r.seconds for r in results), "steps": [r.steps for r in results],
             "stop_reasons": [r.stop_reason for r in results]}

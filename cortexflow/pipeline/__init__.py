@@ -7,20 +7,12 @@ from .backends import BACKENDS, run_frames
 from .cache import Cache, hash_key
 from .config import SCHEMA, ConfigError, load_config, validate_config
 from .runner import RunResult, run_key, run_pipeline
-from .steps import (
-                    Regularizer,
-                    build_levelset,
-                    load_mesh,
-                    load_montage,
-                    load_signals,
-                    load_values,
-                    render,
-                    sensor_operator,
-                    write_maps,
-)
+from .steps import (ComputedMap, OutputFile, Regularizer, StoredMap, build_levelset, load_mesh, load_montage,
+                    load_signals, load_values, render, sensor_operator, write_maps)
 
 __all__ = [
     "BACKENDS", "run_frames", "Cache", "hash_key", "SCHEMA", "ConfigError", "load_config", "validate_config",
-    "RunResult", "run_key", "run_pipeline", "Regularizer", "build_levelset", "load_mesh", "load_montage",
-    "load_signals", "load_values", "render", "sensor_operator", "write_maps",
+    "RunResult", "run_key", "run_pipeline", "ComputedMap", "OutputFile", "Regularizer", "StoredMap",
+    "build_levelset", "load_mesh", "load_montage", "load_signals", "load_values", "render", "sensor_operator",
+    "write_maps",
 ]

@@ -14,6 +14,8 @@ from pathlib import Path
 
 from ..flows.constraints import CONSTRAINTS
 from ..flows.models import FLOWS
+from ..io.hdf5 import DTYPES
+from ..mesh.recording import COUPLINGS
 from ..sensors.interpolation import METHODS
 from ..sensors.signals import LAYOUTS
 from ..synthetic.eeg import HEAD_MODELS
@@ -69,10 +71,13 @@ SCHEMA = {
         "cache": Key(bool, True, help="reuse finished steps from <output>.cache/"),
         "report": Key(bool, True, help="write <output>.html with figures"),
         "figures": Key(bool, True, help="write PNG figures next to the output"),
+        "dtype": Key(str, "float64", choices=DTYPES, help="storage type of the maps (float32 halves the file)"),
+        "compress": Key(bool, False, help="gzip the maps (EEG maps shrink little; publishing takes longer)"),
     },
     "mesh": {
-        "path": Key(str, required=True, path=True,
-                    help="mesh file, or fsaverage5:<surface>_<hemi> (e.g. fsaverage5:pial_left)"),
+        "path": Key((str, list), required=True, path=True,
+                    help="mesh file, a list of files (the parts, e.g. two hemispheres), or "
+                         "fsaverage5:<surface>[_<hemi>] (e.g. fsaverage5:pial: both hemispheres)"),
         "unit": Key(str, "mm", choices=LENGTH_UNITS.names),
     },
     "levelset": {
@@ -120,6 +125,12 @@ SCHEMA = {
         "beta": Key(_NUM, 1.0, minimum=0.0, exclusive_minimum=True),
         "p": Key(_NUM, 1.5, minimum=1.0, maximum=2.0, help="exponent of the p-harmonic flow"),
         "epsilon": Key(_NUM, None, minimum=0.0, exclusive_minimum=True),
+        "coupling": Key(str, None, choices=COUPLINGS.names,
+                        help="joint: one metric for all frames of a recording (default for [sensors]); "
+                             "frame: each frame its own (default for [values])"),
+        "rank_tolerance": Key(_NUM, 0.0, minimum=0.0, maximum=1.0,
+                              help="joint coupling: drop the signals' singular values below this fraction of "
+                                   "the largest (0: keep the numerical rank)"),
         "constraint": Key(str, "none", choices=CONSTRAINTS.names, help="tangent: vectors tangent to the surface "
                                                                   "(3 channels); unit: unit vectors"),
         "name": Key(str, "regularized"),
@@ -140,6 +151,11 @@ def _check_value(where, key, spec, value):
         bad = value <= spec.minimum if spec.exclusive_minimum else value < spec.minimum
         if bad or (spec.maximum is not None and value > spec.maximum):
             raise ConfigError(f"{where}.{key}: expected {spec.expected()}, got {value!r}")
+
+
+def _resolve(base, value):
+    """A path relative to the configuration file's directory (built-in names stay as they are)."""
+    return value if ":" in value else str((Path(base) / value).resolve())
 
 
 def validate_config(raw: dict, *, source="configuration", base=None) -> dict:
@@ -189,8 +205,8 @@ def validate_config(raw: dict, *, source="configuration", base=None) -> dict:
             if key in table:
                 _check_value(where, key, spec, table[key])
                 value = table[key]
-                if spec.path and value and base is not None and ":" not in value:
-                    value = str((Path(base) / value).resolve())
+                if spec.path and value and base is not None:
+                    value = [_resolve(base, v) for v in value] if isinstance(value, list) else _resolve(base, value)
                 filled[key] = value
             elif spec.required:
                 raise ConfigError(f"{where}.{key}: missing; expected {spec.expected()}"
@@ -206,6 +222,15 @@ def validate_config(raw: dict, *, source="configuration", base=None) -> dict:
                           f"or 'fwhm' (heat flow, mesh units)")
     if reg["fwhm"] is not None and reg["flow"] != "heat":
         raise ConfigError(f"{source}: regularize.fwhm: only meaningful for flow = 'heat', got flow = {reg['flow']!r}")
+    if reg["coupling"] is None:
+        reg["coupling"] = "joint" if "sensors" in out else "frame"
+    elif reg["coupling"] == "joint" and "values" in out:
+        raise ConfigError(f"{source}: regularize.coupling: 'joint' regularizes a recording in its sensor subspace "
+                          "and needs [sensors]; per-vertex [values] run frame by frame (coupling = 'frame')")
+    if reg["coupling"] == "joint" and reg["constraint"] != "none":
+        raise ConfigError(f"{source}: regularize.constraint: a value constraint acts on every frame alone and "
+                          "breaks the joint flow's equivalence in the sensor subspace; use coupling = 'frame' "
+                          f"with constraint = {reg['constraint']!r}")
     return out
 
 

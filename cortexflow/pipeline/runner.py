@@ -14,10 +14,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import h5py
+import numpy as np
 
 from .._version import __version__
 from ..io import OutputExistsError, partial_path
 from . import steps
+from ..mesh.recording import is_linear, joint_flow, regularize_operator, regularize_recording
 from ..utils import logger, use_log_level
 from .cache import Cache, hash_key
 from .config import validate_config
@@ -26,7 +28,7 @@ __all__ = ["RunResult", "run_pipeline", "run_key", "EXECUTION_KEYS"]
 
 # keys of [run] that change how, not what, is computed: left out of the run key so that a
 # run interrupted on one backend can be resumed on another
-EXECUTION_KEYS = ("overwrite", "backend", "workers", "scheduler", "cache", "report", "figures")
+EXECUTION_KEYS = ("overwrite", "backend", "workers", "scheduler", "cache", "report", "figures", "compress")
 
 
 @dataclass
@@ -58,19 +60,23 @@ class RunResult:
 _FILE_KEYS = (("mesh", "path"), ("values", "path"), ("signals", "path"), ("sensors", "montage"))
 
 
-def _is_file(value):
-    return bool(value) and not str(value).startswith(steps.BUILTIN_PREFIX)
+def _input_files(config) -> dict:
+    """``{(section, key, n): Path}`` of the input files a configuration names (n counts the files of
+    a list, e.g. two hemispheres; 0 for a single file); built-in names are no files."""
+    out = {}
+    for section, key in _FILE_KEYS:
+        value = config.get(section, {}).get(key)
+        for n, item in enumerate(value if isinstance(value, list) else [value]):
+            if item and not str(item).startswith(steps.BUILTIN_PREFIX) and Path(item).is_file():
+                out[(section, key, n)] = Path(item)
+    return out
 
 
 def run_key(config: dict) -> str:
     """The hash of everything that determines a run's result: configuration, input files, version."""
     what = {s: dict(t) for s, t in config.items()}
     what["run"] = {k: v for k, v in what["run"].items() if k not in EXECUTION_KEYS}
-    files = {}
-    for section, key in _FILE_KEYS:
-        value = config.get(section, {}).get(key)
-        if _is_file(value) and Path(value).is_file():
-            files[f"{section}.{key}"] = Path(value)
+    files = {f"{s}.{k}" + (f"[{n}]" if n else ""): path for (s, k, n), path in _input_files(config).items()}
     return hash_key("cortexflow-run", __version__, what, files)
 
 
@@ -145,55 +151,96 @@ def _run(config, key, output, cache, quiet):
 
     mesh = steps.load_mesh(config["mesh"]["path"], unit=config["mesh"]["unit"])
     logger.info("mesh %s: %d vertices, %d faces (%s)", mesh.source, len(mesh.vertices), len(mesh.faces), mesh.unit)
-    inputs = {s: Path(config[s][k]) for s, k in _FILE_KEYS
-              if s in config and _is_file(config[s][k]) and Path(config[s][k]).is_file()}
+    inputs = {s + (f" {n + 1}" if n else ""): path for (s, _, n), path in _input_files(config).items()}
     warnings = []
-    maps, sensors, times = {}, None, None
-    if "values" in config:
-        vcfg = config["values"]
-        data = steps.load_values(vcfg["path"], mesh)
-        n_frames = data.shape[0]
-
-        def frame(i):
-            return data[i]
-
-        maps[vcfg["name"]] = (frame, vcfg["unit"], "load_values", {"path": Path(vcfg["path"]).name})
-        unit = vcfg["unit"]
-    else:
-        sig, truth, montage, sensors = _eeg_inputs(config, mesh, warnings)
-        op = _cached_operator(cache, config, montage, mesh)
-        data = sig.data
-        n_frames = data.shape[1]
-        times = sig.times
-
-        def frame(i):
-            return (op @ data[:, i])[:, None]
-
-        maps["interpolated"] = (frame, "V", "interpolate", {"method": config["interpolate"]["method"]})
-        if truth is not None:
-            maps["truth"] = (lambda i: truth[:, i:i + 1], "V", "synthetic",
-                             {"model": "homogeneous sphere", **config["synthetic"]})
-        unit = "V"
     levelset = _cached_levelset(cache, mesh, config["levelset"]["spacing"] or None)
-    logger.info("level set: %d band nodes at spacing %g %s", len(levelset.band), levelset.spacing, levelset.unit)
+    logger.info("level sets: %d band nodes at spacing %g %s (%s)", levelset.band_size, levelset.spacing,
+                levelset.unit, ", ".join(levelset.names))
     warnings.extend(steps.fold_warnings(levelset))
     reg = config["regularize"]
     regularizer = steps.Regularizer(levelset, reg["flow"], time=reg["time"], fwhm=reg["fwhm"], beta=reg["beta"],
                                     p=reg["p"], epsilon=reg["epsilon"], constraint=reg["constraint"])
-    computed = []
-    out = steps.write_maps(
-        output, key=key, config=config, mesh=mesh, n_frames=n_frames, frame=frame, func=regularizer, maps=maps,
-        result=(reg["name"], unit, "regularize", regularizer.parameters), times=times, inputs=inputs,
-        sensors=sensors, levelset=steps.levelset_arrays(levelset), warnings=warnings, backend=run["backend"],
-        workers=run["workers"] or None, scheduler=run["scheduler"] or None, overwrite=run["overwrite"],
-        quiet=quiet, on_frame=computed.append)
-    made = steps.render(out, report=run["report"], figures=run["figures"])
+    sensors = times = computed = None
+    if "values" in config:
+        vcfg = config["values"]
+        data = steps.load_values(vcfg["path"], mesh)
+        n_frames = data.shape[0]
+        maps = [steps.StoredMap(vcfg["name"], vcfg["unit"], "load_values", {"path": Path(vcfg["path"]).name},
+                                data.shape[2], block=lambda a, b: data[a:b])]
+        computed = steps.ComputedMap(reg["name"], vcfg["unit"], "regularize", regularizer.parameters, regularizer,
+                                     lambda i: data[i])
+    else:
+        sig, truth, montage, sensors = _eeg_inputs(config, mesh, warnings)
+        op = _cached_operator(cache, config, montage, mesh)
+        X = sig.data
+        n_frames, times = X.shape[1], sig.times
+        maps = [steps.StoredMap("interpolated", "V", "interpolate", {"method": config["interpolate"]["method"]},
+                                factors=(op, X))]
+        if truth is not None:
+            maps.append(steps.StoredMap("truth", "V", "synthetic", {"model": config["synthetic"]["model"],
+                                                                      **config["synthetic"]}, factors=truth))
+        if reg["coupling"] == "joint" or is_linear(regularizer.flow):
+            maps.append(_regularized_recording(cache, config, levelset, regularizer, op, X))
+        else:
+            computed = steps.ComputedMap(reg["name"], "V", "regularize", {**regularizer.parameters,
+                                                                          "coupling": "frame"},
+                                         regularizer, lambda i: (op @ X[:, i])[:, None])
+    out = steps.OutputFile(output, key, config, mesh, n_frames, inputs, times, sensors, levelset, warnings,
+                           dtype=run["dtype"], compress=run["compress"], overwrite=run["overwrite"])
+    done = []
+    path = steps.write_maps(out, maps, computed, backend=run["backend"], workers=run["workers"] or None,
+                            scheduler=run["scheduler"] or None, quiet=quiet, on_frame=done.append)
+    made = steps.render(path, report=run["report"], figures=run["figures"])
     status = "resumed" if resumed else "computed"
-    return RunResult(out, status, n_frames, len(computed), made["report"], made["figures"], warnings)
+    frames_computed = len(done) if computed is not None else (0 if resumed else n_frames)
+    return RunResult(path, status, n_frames, frames_computed, made["report"], made["figures"], warnings)
+
+
+def _regularized_recording(cache, config, levelset, regularizer, op, X):
+    """The regularized map of a recording as factors: a linear flow as an operator, else the joint flow
+    in the sensor subspace (cached: a rerun after an interruption does not repeat the flow)."""
+    reg = config["regularize"]
+    T = X.shape[1]
+    linear = is_linear(regularizer.flow)
+    key = hash_key("recording", __version__, reg, levelset.vertices, levelset.faces, levelset.spacing, op, X)
+
+    def compute():
+        if linear:
+            R, results = regularize_operator(levelset, op, regularizer.flow, regularizer.time)
+            return {"spatial": R, "temporal": X, **_energies(results)}
+        flow, time = joint_flow(regularizer.flow, regularizer.time, T)
+        f = regularize_recording(levelset, op, X, flow, time, rank_tolerance=reg["rank_tolerance"])
+        return {"spatial": f.spatial, "temporal": f.temporal, "singular_values": f.singular_values,
+                "discarded": np.float64(f.discarded), **_energies(f.results)}
+
+    a, hit = cache.get_or_compute("recording", key, compute)
+    if hit:
+        logger.info("regularized recording: from the cache")
+    factors = (a["spatial"], a["temporal"]) + ((a["singular_values"],) if "singular_values" in a else ())
+    attrs = {"coupling": "operator" if linear else "joint"}
+    if not linear:
+        attrs.update(rank=int(len(a["singular_values"])), rank_tolerance=float(reg["rank_tolerance"]),
+                     discarded=float(a["discarded"]))
+    params = {**regularizer.parameters, "coupling": attrs["coupling"]}
+    diagnostics = {k: a[k] for k in ("energy", "energy_time")}
+    return steps.StoredMap(reg["name"], "V", "regularize", params, factors=factors, attrs=attrs,
+                           diagnostics=diagnostics)
+
+
+def _energies(results):
+    """The runs' energy curves (one row per part), resampled to a common length."""
+    S = 32
+    curves = np.full((len(results), S), np.nan)
+    grid = np.full((len(results), S), np.nan)
+    for k, r in enumerate(results):
+        if len(r.energies):
+            grid[k] = np.linspace(r.times[0], r.times[-1], S)
+            curves[k] = np.interp(grid[k], r.times, r.energies)
+    return {"energy": curves, "energy_time": grid}
 
 
 def _eeg_inputs(config, mesh, warnings):
-    """Signals (recorded or simulated), ground truth at the vertices if simulated, montage, sensors dict."""
+    """Signals (recorded or simulated), ground truth factors at the vertices if simulated, montage, sensors."""
     from ..sensors import align, check_coregistration
 
     scfg = config["sensors"]
@@ -215,7 +262,7 @@ def _eeg_inputs(config, mesh, warnings):
         eeg = simulate_eeg(montage, n_dipoles=y["dipoles"], sfreq=y["sfreq"], n_times=y["frames"],
                            noise=y["noise"] * 1e-6, model=y["model"], seed=y["seed"])
         sig = eeg.signals
-        truth = eeg.potentials_at(mesh.vertices, unit=mesh.unit)
+        truth = eeg.potential_factors(mesh.vertices, unit=mesh.unit)
     report = check_coregistration(montage, mesh.vertices, mesh.faces, surface_unit=mesh.unit)
     warnings.extend(report.warnings)
     sensors = {"names": list(montage.names), "positions": montage.positions, "data": sig.data.T,
@@ -233,19 +280,16 @@ def _cached_operator(cache, config, montage, mesh):
 
 
 def _cached_levelset(cache, mesh, spacing):
-    """The mesh's level set, from the cache when the same mesh and spacing were banded before."""
-    from ..mesh import MeshLevelSet
+    """The mesh parts' level sets, from the cache when the same mesh and spacing were banded before."""
+    from ..mesh import SurfaceLevelSet
 
-    key = hash_key("levelset", __version__, mesh.vertices, mesh.faces, mesh.unit, spacing)
+    key = hash_key("levelset", __version__, mesh.vertices, mesh.faces, mesh.unit, mesh.part_names,
+                   mesh.part_of, spacing)
     found = cache.load("levelset", key)
     if found is not None:
-        logger.info("level set: from the cache")
-        return MeshLevelSet.from_arrays(found)
-    logger.info("building the level set of %s", mesh.source or "the mesh")
+        logger.info("level sets: from the cache")
+        return SurfaceLevelSet.from_arrays(found)
+    logger.info("building the level sets of %s", mesh.source or "the mesh")
     ls = steps.build_levelset(mesh, spacing=spacing)
-    if len(ls.vertices) != len(mesh.vertices):
-        raise ValueError(f"{mesh.source or 'mesh'}: repairing the mesh changed its vertex count "
-                         f"({len(mesh.vertices)} -> {len(ls.vertices)}); per-vertex data would no longer "
-                         f"match: repair the mesh first (cortexflow.mesh.repair_mesh) and save it")
     cache.store("levelset", key, ls.to_arrays())
     return ls

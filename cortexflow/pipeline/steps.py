@@ -10,7 +10,8 @@ step                              what it does
 :func:`sensor_operator`           the (V, C) operator carrying sensors onto vertices
 :func:`build_levelset`            the narrow-band level set of the mesh
 :class:`Regularizer`              one frame (V, m) -> regularized frame, picklable
-:func:`write_maps`                frames -> resumable HDF5 file, on any backend
+:func:`write_maps`                maps -> resumable HDF5 file (:class:`OutputFile`,
+                                  :class:`StoredMap`, :class:`ComputedMap`), on any backend
 :func:`render`                    PNG figures and the HTML report of an HDF5 file
 ================================  ===================================================
 
@@ -19,7 +20,9 @@ potentials or a thickness map, 3 for a vector field).
 """
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -39,6 +42,9 @@ __all__ = [
     "fold_warnings",
     "levelset_arrays",
     "Regularizer",
+    "OutputFile",
+    "StoredMap",
+    "ComputedMap",
     "write_maps",
     "render",
 ]
@@ -50,39 +56,73 @@ _HEMIS = {"left": "left", "right": "right", "lh": "left", "rh": "right"}
 
 
 def _split_builtin(name, table, what):
+    """(nilearn's name, hemispheres) of ``fsaverage5:<kind>[_<hemi>]``; no hemisphere means both."""
     spec = name[len(BUILTIN_PREFIX):]
-    kind, _, hemi = spec.rpartition("_")
-    if kind not in table or hemi not in _HEMIS:
-        raise ValueError(f"{name!r}: expected {BUILTIN_PREFIX}<{what}>_<hemi> with <{what}> one of "
-                         f"{', '.join(table)} and <hemi> one of left, right (e.g. {BUILTIN_PREFIX}"
-                         f"{next(iter(table))}_left)")
-    return table[kind], _HEMIS[hemi]
+    kind, _, hemi = spec.rpartition("_") if spec.rpartition("_")[2] in _HEMIS else (spec, "", "")
+    if kind not in table or (hemi and hemi not in _HEMIS):
+        raise ValueError(f"{name!r}: expected {BUILTIN_PREFIX}<{what}>[_<hemi>] with <{what}> one of "
+                         f"{', '.join(table)} and <hemi> one of left, right (none: both hemispheres; e.g. "
+                         f"{BUILTIN_PREFIX}{next(iter(table))}_left)")
+    return table[kind], ((_HEMIS[hemi],) if hemi else ("left", "right"))
+
+
+def _concatenate(meshes, names, source):
+    """One mesh of several parts (vertex blocks in order), e.g. two hemispheres."""
+    from ..mesh import Mesh
+
+    offsets = np.cumsum([0] + [len(m.vertices) for m in meshes])
+    return Mesh(np.vstack([m.vertices for m in meshes]), np.vstack([m.faces + o for m, o in zip(meshes, offsets)]),
+                meshes[0].unit, source, tuple(names),
+                np.repeat(np.arange(len(meshes)), [len(m.vertices) for m in meshes]))
+
+
+def _fsaverage5_surface(kind, hemi):
+    from nilearn import datasets
+
+    from ..mesh import Mesh, untangle
+    from ..utils import logger
+
+    part = datasets.load_fsaverage("fsaverage5")[kind].parts[hemi]
+    vertices = np.asarray(part.coordinates, dtype=float)
+    faces = np.asarray(part.faces, dtype=np.int64)
+    name = f"{BUILTIN_PREFIX}{kind}_{hemi}"
+    # nilearn's right hemispheres have 4 crossed faces: move their 6 vertices (about 1.5 mm) apart
+    vertices, moved, shift = untangle(vertices, faces, name=name)
+    if len(moved):
+        logger.info("%s: moved %d vertices by at most %.2f mm so that no faces intersect", name, len(moved), shift)
+    return Mesh(vertices, faces, "mm", name)
 
 
 def load_mesh(path, *, unit="mm"):
-    """Read a surface.
+    """Read a surface: a mesh file, a pair of hemisphere files, or a built-in fsaverage5 surface.
 
     Parameters
     ----------
-    path : str or Path
-        A mesh file (see :func:`cortexflow.mesh.read_mesh`), or a built-in surface
-        ``fsaverage5:<pial|white|inflated|sphere>_<left|right>`` (nilearn's, in mm).
+    path : str, Path or sequence of them
+        A mesh file (see :func:`cortexflow.mesh.read_mesh`); several files (e.g.
+        ``["lh.pial", "rh.pial"]``): one mesh of several parts, named after the files;
+        or a built-in surface ``fsaverage5:<pial|white|inflated|sphere>[_<left|right>]``
+        (nilearn's, in mm; without a hemisphere, both, as parts ``left`` and ``right``).
     unit : str
-        Length unit of the file's coordinates.
+        Length unit of the file's coordinates (built-in surfaces are in mm).
 
     Returns
     -------
     cortexflow.mesh.Mesh
     """
-    from ..mesh import Mesh, read_mesh
+    from ..mesh import read_mesh
 
+    if not isinstance(path, (str, Path)):
+        paths = [str(p) for p in path]
+        meshes = [load_mesh(p, unit=unit) for p in paths]
+        return _concatenate(meshes, [Path(p).name for p in paths], " + ".join(paths))
     path = str(path)
     if path.startswith(BUILTIN_PREFIX):
-        from nilearn import datasets
-
-        kind, hemi = _split_builtin(path, _FS_SURFACES, "surface")
-        part = datasets.load_fsaverage("fsaverage5")[kind].parts[hemi]
-        return Mesh(np.asarray(part.coordinates, dtype=float), np.asarray(part.faces, dtype=np.int64), "mm", path)
+        if unit != "mm":
+            raise ValueError(f"{path}: built-in surfaces are in millimetres; got unit={unit!r}")
+        kind, hemis = _split_builtin(path, _FS_SURFACES, "surface")
+        meshes = [_fsaverage5_surface(kind, h) for h in hemis]
+        return meshes[0] if len(meshes) == 1 else _concatenate(meshes, hemis, path)
     return read_mesh(path, unit=unit)
 
 
@@ -94,7 +134,7 @@ def load_values(path, mesh):
     path : str or Path
         NPY, CSV, GIFTI or FreeSurfer morphometry file (see
         :func:`cortexflow.mesh.read_vertex_values`), or a built-in fsaverage5 map
-        ``fsaverage5:<thickness|sulc|curv|area>_<left|right>``.
+        ``fsaverage5:<thickness|sulc|curv|area>[_<left|right>]`` (both hemispheres without one).
     mesh : Mesh
     """
     from ..mesh import read_vertex_values
@@ -104,8 +144,9 @@ def load_values(path, mesh):
     if path.startswith(BUILTIN_PREFIX):
         from nilearn import datasets
 
-        kind, hemi = _split_builtin(path, _FS_MAPS, "map")
-        values = datasets.load_fsaverage_data("fsaverage5", "pial", kind).data.parts[hemi]
+        kind, hemis = _split_builtin(path, _FS_MAPS, "map")
+        data = datasets.load_fsaverage_data("fsaverage5", "pial", kind).data
+        values = np.concatenate([np.asarray(data.parts[h], dtype=float) for h in hemis])
     else:
         values = read_vertex_values(path, n_vertices=len(mesh.vertices))
     return as_frames(values, len(mesh.vertices), name=path)
@@ -140,20 +181,21 @@ def sensor_operator(montage, mesh, *, method="spline"):
 
 
 def build_levelset(mesh, *, spacing=None):
-    """The narrow-band level set of a closed mesh (see :func:`cortexflow.mesh.mesh_level_set`).
+    """The narrow-band level sets of a closed mesh's parts (see :func:`cortexflow.mesh.surface_level_set`).
 
     Parameters
     ----------
     mesh : Mesh
+        One closed surface, or several (two hemispheres): each part gets its own band.
     spacing : float, optional
         Grid spacing in mesh units (default: chosen from the mesh's edges and folds);
         at most a tenth of the mesh's smallest extent.
 
     Returns
     -------
-    cortexflow.mesh.MeshLevelSet
+    cortexflow.mesh.SurfaceLevelSet
     """
-    from ..mesh import mesh_level_set
+    from ..mesh import surface_level_set
 
     name = mesh.source or "mesh"
     extent = float(np.min(np.ptp(mesh.vertices, axis=0)))
@@ -161,12 +203,12 @@ def build_levelset(mesh, *, spacing=None):
         raise ValueError(f"{name}: spacing {spacing:g} {mesh.unit} is too coarse for a surface {extent:.3g} "
                          f"{mesh.unit} across (at most {extent / 10:.3g}: ten grid points across); "
                          f"omit it to have one chosen from the mesh")
-    return mesh_level_set(mesh.vertices, mesh.faces, spacing, unit=mesh.unit, name=name)
+    return surface_level_set(mesh, spacing)
 
 
 def fold_warnings(levelset, threshold=0.01):
-    """Plain-language warnings about the folds the band does not resolve."""
-    s = levelset.folds.summary()
+    """Plain-language warnings about the folds the band does not resolve (a SurfaceLevelSet)."""
+    s = levelset.fold_summary()
     out = []
     if s["fraction_vertices_unresolved"] > threshold:
         out.append(f"{100 * s['fraction_vertices_unresolved']:.1f}% of the vertices have the opposite bank of a "
@@ -180,11 +222,16 @@ def fold_warnings(levelset, threshold=0.01):
 
 
 def levelset_arrays(levelset):
-    """The ``/levelset/`` content of a MeshLevelSet (grid, band indices, signed distance, closest points)."""
-    band = levelset.band
-    return {"origin": band.grid.origin, "spacing": band.grid.spacing, "shape": band.grid.shape,
-            "band_indices": band.flat, "values": levelset.distance, "unit": levelset.unit,
-            "closest_face": levelset.closest_face, "half_width": np.float64(levelset.half_width)}
+    """The ``/levelset/`` content of a SurfaceLevelSet: per part, the grid, band indices, signed
+    distance, closest faces and half-width."""
+    out = {}
+    for part, ls in zip(levelset.parts, levelset.levelsets):
+        band = ls.band
+        out[part.name] = {"origin": band.grid.origin, "spacing": band.grid.spacing, "shape": band.grid.shape,
+                          "band_indices": band.flat, "values": ls.distance, "unit": ls.unit,
+                          "closest_face": ls.closest_face, "half_width": np.float64(ls.half_width),
+                          "vertices": part.vertices}
+    return out
 
 
 class Regularizer:
@@ -243,14 +290,13 @@ class Regularizer:
         return values[0], diag
 
 
-def write_maps(output, *, key, config, mesh, n_frames, frame, func, maps, result, times=None, inputs=None,
-               sensors=None, levelset=None, warnings=(), backend="serial", workers=None, scheduler=None,
-               overwrite=False, quiet=False, energy_samples=32, on_frame=None):
-    """Compute every frame with ``func`` and stream the results into a resumable HDF5 file.
+@dataclass
+class OutputFile:
+    """One output file: where, what identifies its run, and its static content (everything but the maps).
 
-    Parameters
+    Attributes
     ----------
-    output : path-like
+    path : Path
         The ``.h5`` file; it appears only when every frame is done.
     key : str
         Hash of everything that determines the result; a partial file left by an
@@ -259,75 +305,147 @@ def write_maps(output, *, key, config, mesh, n_frames, frame, func, maps, result
         Full configuration, stored in the file.
     mesh : Mesh
     n_frames : int
-    frame : callable
-        ``frame(i) -> (V, m)`` input of frame ``i`` (computed lazily, in this process).
-    func : callable
-        ``func(frame) -> (values (V, m), diagnostics dict)``; picklable for the
-        parallel backends (e.g. a :class:`Regularizer`).
-    maps : dict
-        ``{name: (frame_fn, unit, step, parameters)}`` of maps stored as they are
-        (e.g. the input, a ground truth); ``frame_fn(i) -> (V, m')``.
-    result : tuple
-        ``(name, unit, step, parameters)`` of the map ``func`` makes.
+    inputs : dict
+        ``{role: path}`` of input files (hashed into the file).
     times : (T,) array, optional
         Frame times in seconds.
-    inputs : dict, optional
-        ``{role: path}`` of input files (hashed into the file).
     sensors : dict, optional
         ``names``, ``positions`` (metres) and optionally ``data`` (T, C), ``sfreq``.
-    levelset : dict, optional
-        Arrays for ``/levelset/`` (``origin``, ``spacing``, ``shape``, ``band_indices``,
-        ``values`` and extras).
-    warnings : sequence of str
-    backend, workers, scheduler
-        See :func:`cortexflow.pipeline.backends.run_frames`.
+    levelset : SurfaceLevelSet, optional
+        Stored under ``/levelset`` (one part) or ``/levelsets/<part>``.
+    warnings : list of str
+    dtype : {'float64', 'float32'}
+        Storage type of the maps.
+    compress : bool
+        gzip the maps when publishing.
     overwrite : bool
-    quiet : bool
-    energy_samples : int
-        Samples of each frame's energy curve kept in ``/diagnostics``.
+    """
+
+    path: Path
+    key: str
+    config: dict
+    mesh: object
+    n_frames: int
+    inputs: dict = field(default_factory=dict)
+    times: np.ndarray | None = None
+    sensors: dict | None = None
+    levelset: object = None
+    warnings: list = field(default_factory=list)
+    dtype: str = "float64"
+    compress: bool = False
+    overwrite: bool = False
+
+
+@dataclass
+class StoredMap:
+    """A map whose frames are known without a per-frame computation.
+
+    ``block(start, stop)`` gives frames ``start:stop`` as (k, V, m); with ``factors``
+    (``spatial`` (V, r), ``temporal`` (r, T)[, singular values]) the block function is
+    their product and the factors are stored too. ``diagnostics``: arrays stored under
+    ``/diagnostics/<name>/`` (e.g. the flow's energy curve of a joint run).
+    """
+
+    name: str
+    unit: str
+    step: str
+    parameters: dict
+    n_components: int = 1
+    block: Callable | None = None
+    factors: tuple | None = None
+    attrs: dict = field(default_factory=dict)
+    diagnostics: dict = field(default_factory=dict)
+
+    def frames(self, start, stop):
+        if self.block is not None:
+            return self.block(start, stop)
+        spatial, temporal = self.factors[:2]
+        return (spatial @ temporal[:, start:stop]).T[:, :, None]
+
+
+@dataclass
+class ComputedMap:
+    """A map computed frame by frame: ``func(source(i)) -> (values (V, m), diagnostics)`` on a backend
+    (``func`` picklable for the parallel ones, e.g. a :class:`Regularizer`)."""
+
+    name: str
+    unit: str
+    step: str
+    parameters: dict
+    func: Callable
+    source: Callable
+    energy_samples: int = 32
+
+
+def _write_static(w, out: OutputFile, maps, computed):
+    mesh = out.mesh
+    parts = (mesh.part_names, mesh.part_of) if mesh.part_of is not None else None
+    w.write_surface(mesh.vertices, mesh.faces, unit=mesh.unit, parts=parts)
+    if out.sensors is not None:
+        s = out.sensors
+        w.write_sensors(s["names"], s["positions"], s.get("data"), unit="V", position_unit="m", sfreq=s.get("sfreq"))
+    if out.times is not None:
+        w.write_times(out.times)
+    if out.levelset is not None:
+        arrays = levelset_arrays(out.levelset)
+        for part, a in arrays.items():
+            w.write_levelset(**a, part=None if len(arrays) == 1 else part)
+    V = len(mesh.vertices)
+    for m in maps:
+        w.create_map(m.name, out.n_frames, V, m.n_components, unit=m.unit, step=m.step, parameters=m.parameters,
+                     attrs=m.attrs)
+        if m.factors is not None:
+            w.write_factors(m.name, *m.factors)
+        for key, value in m.diagnostics.items():
+            w.write_diagnostics_array(m.name, key, value)
+    if computed is not None:
+        probe = np.asarray(computed.source(0))
+        if probe.ndim != 2 or probe.shape[0] != V:
+            raise ValueError(f"write_maps: frames must be (V, m) with V = {V}, got {probe.shape}")
+        w.create_map(computed.name, out.n_frames, V, probe.shape[1], unit=computed.unit, step=computed.step,
+                     parameters=computed.parameters, diagnostics=True, energy_samples=computed.energy_samples)
+    w.set_warnings(list(out.warnings))
+    w.mark_ready()
+
+
+def write_maps(out: OutputFile, maps=(), computed: ComputedMap | None = None, *, backend="serial", workers=None,
+               scheduler=None, quiet=False, on_frame=None, block=128):
+    """Stream maps into a resumable HDF5 file: stored maps block by block, a computed map frame by frame.
+
+    Parameters
+    ----------
+    out : OutputFile
+    maps : sequence of StoredMap
+        Written ``block`` frames at a time as they are formed (never a whole (T, V) array).
+    computed : ComputedMap, optional
+        Computed on ``backend`` (see :func:`cortexflow.pipeline.backends.run_frames`).
     on_frame : callable, optional
-        ``on_frame(i)`` after frame ``i`` is safely on disk.
+        ``on_frame(i)`` after frame ``i`` of the computed map is safely on disk.
 
     Returns
     -------
     Path
         The published file.
     """
-    output = Path(output)
-    probe = np.asarray(frame(0))
-    V = len(mesh.vertices)
-    if probe.ndim != 2 or probe.shape[0] != V:
-        raise ValueError(f"write_maps: frames must be (V, m) with V = {V}, got {probe.shape}")
-    with Writer(output, key=key, config=config, inputs=inputs, overwrite=overwrite) as w:
+    with Writer(out.path, key=out.key, config=out.config, inputs=out.inputs, overwrite=out.overwrite,
+                dtype=out.dtype, compress=out.compress) as w:
         if not w.resumed:
-            w.write_surface(mesh.vertices, mesh.faces, unit=mesh.unit)
-            if sensors is not None:
-                w.write_sensors(sensors["names"], sensors["positions"], sensors.get("data"),
-                                unit="V", position_unit="m", sfreq=sensors.get("sfreq"))
-            if times is not None:
-                w.write_times(times)
-            if levelset is not None:
-                w.write_levelset(**levelset)
-            for name, (fn, unit, step, params) in maps.items():
-                w.create_map(name, n_frames, V, np.asarray(fn(0)).shape[1], unit=unit, step=step,
-                             parameters=params)
-            name, unit, step, params = result
-            w.create_map(name, n_frames, V, probe.shape[1], unit=unit, step=step, parameters=params,
-                         diagnostics=True, energy_samples=energy_samples)
-            w.set_warnings(list(warnings))
-            w.mark_ready()
-        name = result[0]
-        todo = np.flatnonzero(~w.done(name))
+            _write_static(w, out, maps, computed)
+        for m in maps:
+            done = w.done(m.name)
+            for start in range(0, out.n_frames, block):
+                stop = min(out.n_frames, start + block)
+                if not done[start:stop].all():
+                    w.write_frames(m.name, start, m.frames(start, stop))
+        if computed is not None:
+            def store(i, values, diag):
+                w.write_frame(computed.name, i, values, diag)
+                if on_frame is not None:
+                    on_frame(i)
 
-        def store(i, values, diag):
-            for other, (fn, *_rest) in maps.items():
-                w.write_frame(other, i, fn(i))
-            w.write_frame(name, i, values, diag)
-            if on_frame is not None:
-                on_frame(i)
-
-        run_frames(func, frame, todo, store, backend=backend, workers=workers, scheduler=scheduler,
-                   quiet=quiet, total=n_frames, desc=name)
+            run_frames(computed.func, computed.source, np.flatnonzero(~w.done(computed.name)), store,
+                       backend=backend, workers=workers, scheduler=scheduler, quiet=quiet, total=out.n_frames,
+                       desc=computed.name)
         return w.finish()
 
 

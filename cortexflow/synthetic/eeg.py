@@ -210,14 +210,18 @@ class SyntheticEEG:
     dipole_moments: np.ndarray
     time_courses: np.ndarray
 
-    def potentials_at(self, points, unit="m"):
-        """Ground-truth potentials (V), shape (P, T), at the radial projections of ``points``.
-
-        ``unit`` ('m', 'cm', 'mm') is the unit of ``points``.
-        """
+    def potential_factors(self, points, unit="m"):
+        """Ground-truth potentials at the radial projections of ``points`` as factors:
+        ``spatial`` (P, D), the potential of each dipole at unit amplitude (V), and
+        ``temporal`` (D, T), the amplitudes. ``unit`` ('m', 'cm', 'mm') is that of ``points``."""
         scale = length_factor(unit, "unit")
         lead = sphere_leadfield(np.asarray(points, dtype=np.float64) * scale, self.dipole_positions, self.head)
-        return np.einsum("pdk,dk,dt->pt", lead, self.dipole_moments, self.time_courses)
+        return np.einsum("pdk,dk->pd", lead, self.dipole_moments), self.time_courses
+
+    def potentials_at(self, points, unit="m"):
+        """Ground-truth potentials (V), shape (P, T), at the radial projections of ``points``."""
+        spatial, temporal = self.potential_factors(points, unit)
+        return spatial @ temporal
 
 
 def _time_courses(n_dipoles, times, rng):
