@@ -20,10 +20,27 @@ def test_builtin_fsaverage5():
     assert thickness.shape == (1, 10242, 1) and 1.5 < np.median(thickness) < 3.5  # mm
 
 
-@pytest.mark.parametrize("name", ["fsaverage5:pial", "fsaverage5:pial_middle", "fsaverage5:wm_left"])
+@pytest.mark.parametrize("name", ["fsaverage5:pial_middle", "fsaverage5:wm_left", "fsaverage5:"])
 def test_builtin_names_checked(name):
-    with pytest.raises(ValueError, match="expected fsaverage5:<surface>_<hemi>"):
+    with pytest.raises(ValueError, match=r"expected fsaverage5:<surface>\[_<hemi>\]"):
         load_mesh(name)
+
+
+def test_builtin_whole_cortex_has_two_parts_without_crossed_faces():
+    from cortexflow.mesh import inspect_mesh, mesh_parts
+
+    mesh = load_mesh("fsaverage5:pial")
+    assert mesh.part_names == ("left", "right") and mesh.vertices.shape == (20484, 3)
+    parts = mesh_parts(mesh)
+    assert [p.name for p in parts] == ["left", "right"] and [len(p.vertices) for p in parts] == [10242, 10242]
+    for p in parts:  # nilearn's right hemisphere has 4 crossed faces; the built-in one none
+        assert inspect_mesh(p.mesh.vertices, p.mesh.faces).self_intersecting_faces == 0
+    right = load_mesh("fsaverage5:pial_right")
+    np.testing.assert_array_equal(right.vertices, mesh.vertices[10242:])
+    thickness = load_values("fsaverage5:thickness", mesh)
+    assert thickness.shape == (1, 20484, 1)
+    with pytest.raises(ValueError, match="built-in surfaces are in millimetres"):
+        load_mesh("fsaverage5:pial", unit="m")
 
 
 def test_regularizer_arguments(sphere_levelset):

@@ -1,0 +1,101 @@
+"""Whole recordings: linear flows as operators, the sensor subspace, surfaces of several parts."""
+import numpy as np
+import pytest
+
+import cortexflow as cf
+from cortexflow.mesh import Mesh, mesh_parts, regularize_vertices, surface_level_set, untangle
+from cortexflow.mesh.recording import regularize_operator, regularize_recording, subspace
+from data_synth.surfaces import icosphere
+
+
+@pytest.fixture(scope="module")
+def two_spheres():
+    """Two unit spheres 0.5 apart (one mesh, two parts), each on its own band."""
+    v, f = icosphere(2)
+    mesh = Mesh(np.vstack([v, v + [2.5, 0, 0]]), np.vstack([f, f + len(v)]), "m", "two spheres")
+    return mesh, surface_level_set(mesh, 0.2)
+
+
+def test_parts_are_the_components_and_each_has_its_band(two_spheres):
+    mesh, ls = two_spheres
+    assert ls.names == ("part 0", "part 1") and len(ls.levelsets) == 2
+    assert [len(p.vertices) for p in ls.parts] == [162, 162]
+    assert ls.band_size == sum(len(x.band) for x in ls.levelsets)
+    back = type(ls).from_arrays(ls.to_arrays())
+    assert back.names == ls.names and np.array_equal(back.parts[1].vertices, ls.parts[1].vertices)
+
+
+def test_nothing_crosses_between_parts(two_spheres):
+    """A field on one part only stays on it, though the parts' bands touch."""
+    mesh, ls = two_spheres
+    frames = np.zeros((1, len(mesh.vertices), 1))
+    frames[0, :162, 0] = mesh.vertices[:162, 2]
+    out, results = regularize_vertices(ls, frames, cf.Heat(), 0.05)
+    assert len(results) == 2
+    assert np.all(out[0, 162:] == 0.0)
+    assert np.abs(out[0, :162, 0] - np.exp(-2 * 0.05) * mesh.vertices[:162, 2]).max() < 0.02
+
+
+def test_parts_by_name_and_faces_across_parts_refused():
+    v, f = icosphere(1)
+    mesh = Mesh(np.vstack([v, v + 3]), np.vstack([f, f + len(v)]), "m", "pair", ("lh", "rh"),
+                np.repeat([0, 1], len(v)))
+    assert [p.name for p in mesh_parts(mesh)] == ["lh", "rh"]
+    bad = Mesh(mesh.vertices, mesh.faces, "m", "pair", ("lh", "rh"), np.repeat([0, 1], [len(v) + 1, len(v) - 1]))
+    with pytest.raises(cf.mesh.MeshError, match="faces join vertices of different parts"):
+        mesh_parts(bad)
+
+
+def test_untangle_moves_only_the_crossed_faces_vertices():
+    v, f = icosphere(3)
+    tangled = v.copy()
+    tangled[100] = v[200]  # one vertex dragged across the sphere: its fan's long faces cross others
+    assert len(cf.mesh.checks.self_intersecting_faces(tangled, f)) > 0
+    fixed, moved, shift = untangle(tangled, f)
+    assert len(cf.mesh.checks.self_intersecting_faces(fixed, f)) == 0
+    assert 100 in moved and len(moved) < 20 and shift > 0
+
+
+def test_regularized_operator_equals_frame_by_frame(two_spheres):
+    """Heat commutes with the sensor operator: R x equals the flow of Phi x, to 1e-10."""
+    mesh, ls = two_spheres
+    rng = np.random.default_rng(0)
+    V, C, T = len(mesh.vertices), 6, 4
+    phi = np.cos(mesh.vertices @ rng.standard_normal((3, C)))  # smooth columns
+    X = rng.standard_normal((C, T))
+    R, _ = regularize_operator(ls, phi, cf.Heat(), 0.05)
+    frames = (phi @ X).T[:, :, None]
+    per_frame, _ = regularize_vertices(ls, frames, cf.Heat(), 0.05)
+    for t in range(T):
+        expected = per_frame[t, :, 0]
+        assert np.linalg.norm(R @ X[:, t] - expected) <= 1e-10 * np.linalg.norm(expected)
+    with pytest.raises(ValueError, match="not linear"):
+        regularize_operator(ls, phi, cf.Beltrami(1.0), 0.05)
+
+
+def test_heat_in_the_subspace_equals_heat_per_frame(two_spheres):
+    mesh, ls = two_spheres
+    rng = np.random.default_rng(1)
+    V, C, T = len(mesh.vertices), 5, 40
+    phi = np.cos(mesh.vertices @ rng.standard_normal((3, C)))
+    X = rng.standard_normal((C, 3)) @ rng.standard_normal((3, T))  # rank 3
+    f = regularize_recording(ls, phi, X, cf.Heat(), 0.05)
+    assert f.rank == 3 and f.discarded < 1e-12
+    per_frame, _ = regularize_vertices(ls, (phi @ X).T[:, :, None], cf.Heat(), 0.05)
+    np.testing.assert_allclose(f.frames(0, T), per_frame, rtol=0, atol=1e-10 * np.abs(per_frame).max())
+
+
+def test_subspace_rank_and_bad_signals():
+    rng = np.random.default_rng(2)
+    X = rng.standard_normal((8, 2)) @ rng.standard_normal((2, 100)) + 1e-6 * rng.standard_normal((8, 100))
+    U, S, Vt, discarded = subspace(X)
+    assert len(S) == 8 and discarded == 0.0
+    U, S, Vt, discarded = subspace(X, rank_tolerance=1e-3)
+    assert len(S) == 2 and 0 < discarded < 1e-5
+    np.testing.assert_allclose(Vt @ Vt.T, np.eye(2), atol=1e-12)
+    with pytest.raises(ValueError, match="rank 0"):
+        subspace(np.zeros((4, 10)))
+    with pytest.raises(ValueError, match="NaN"):
+        subspace(np.full((4, 10), np.nan))
+    with pytest.raises(ValueError, match="rank_tolerance must be"):
+        subspace(X, rank_tolerance=2.0)
