@@ -1,19 +1,23 @@
-"""The demo: synthetic EEG from known sources, carried onto a real cortex and regularized.
+"""The demo: synthetic EEG from known sources, carried onto a whole cortex and regularized.
 
 ``cortexflow demo`` (or :func:`run_demo`) runs, offline:
 
-1. nilearn's fsaverage5 pial surface (left hemisphere, shipped with nilearn, mm);
+1. nilearn's fsaverage5 pial surfaces, both hemispheres, each on its own band (mm);
 2. MNE's ``fsaverage_1005`` montage restricted to the 64 channels of ``biosemi64``
    (same frame as fsaverage5, metres);
-3. synthetic EEG from three current dipoles on the cortex (MNE's four-shell sphere head,
-   0.25 µV sensor noise; :func:`data_synth.eeg.simulate_eeg`), whose exact potential
-   at every cortex vertex (radially projected onto the head sphere) is the ground truth;
+3. one second of synthetic EEG at 250 Hz from three current dipoles on the cortex (MNE's
+   four-shell sphere head, 0.25 µV sensor noise; :func:`cortexflow.synthetic.simulate_eeg`),
+   whose exact potential at every cortex vertex (radially projected onto the head sphere) is
+   the ground truth;
 4. spherical-spline interpolation onto the cortex vertices;
-5. Beltrami regularization of every frame on the cortex's narrow-band level set;
-6. ``demo.h5``, PNG figures, the HTML report ``demo.html`` and a printed summary
-   of the errors against the ground truth, before and after regularization.
+5. the joint Beltrami flow of all frames at once, in the signals' sensor subspace (one metric
+   for the whole second: edges that stay where they are over time), and, for comparison, the
+   frame-by-frame Beltrami flow of a few of the same frames;
+6. ``demo.h5``, PNG figures, the HTML report ``demo.html`` and a printed summary: the rank kept,
+   frames per second, and the errors against the ground truth before and after, joint and
+   frame by frame.
 
-The same run is a pipeline file, written beside the outputs as ``demo.toml``:
+The joint run is a pipeline file, written beside the outputs as ``demo.toml``:
 ``cortexflow run cortexflow-demo/demo.toml`` reproduces it.
 """
 from __future__ import annotations
@@ -24,23 +28,25 @@ from pathlib import Path
 import numpy as np
 
 from ..io import OutputExistsError, read
-from ..pipeline import run_pipeline, validate_config
+from ..pipeline import Regularizer, run_pipeline, validate_config
 from ..pipeline.steps import render
 
-__all__ = ["DEMO_CONFIG", "run_demo", "errors_against_truth"]
+__all__ = ["DEMO_CONFIG", "run_demo", "errors_against_truth", "FRAME_BY_FRAME"]
 
 DEMO_CONFIG = {
-    # serial: the frames share one level set whose set-up costs more than a frame (a process pool
-    # would repeat it in every worker)
-    "run": {"output": "demo.h5", "backend": "serial", "report": False, "figures": False},
-    "mesh": {"path": "fsaverage5:pial_left"},
-    "levelset": {"spacing": 2.0},
+    "run": {"output": "demo.h5", "report": False, "figures": False},
+    "mesh": {"path": "fsaverage5:pial"},
+    # 90.9% of the vertices resolved (the opposite bank of a fold at least 4 spacings away)
+    "levelset": {"spacing": 0.9},
     "sensors": {"montage": "fsaverage_1005", "channels": "biosemi64"},
-    "synthetic": {"dipoles": 3, "frames": 8, "sfreq": 250.0, "noise": 0.25, "model": "mne-sphere", "seed": 1},
+    "synthetic": {"dipoles": 3, "frames": 250, "sfreq": 250.0, "noise": 0.25, "model": "mne-sphere", "seed": 1},
     "interpolate": {"method": "spline"},
     # EEG is in volts and the cortex in mm, so beta is in mm/V: 1e6 makes gradients of 1 uV/mm count
-    "regularize": {"flow": "beltrami", "beta": 1e6, "time": 100.0},
+    "regularize": {"flow": "beltrami", "beta": 1e6, "time": 100.0, "coupling": "joint"},
 }
+
+#: frames also regularized one by one (the strongest frames of the ground truth)
+FRAME_BY_FRAME = 3
 
 
 def errors_against_truth(estimate, truth):
@@ -72,8 +78,10 @@ def run_demo(out_dir="cortexflow-demo", *, overwrite=False, quiet=False) -> dict
     Returns
     -------
     dict
-        ``output``, ``report``, ``figures``, ``seconds`` and the errors
-        (``interpolated_rel_error``, ``regularized_rel_error``, and correlations).
+        ``output``, ``report``, ``figures``, ``seconds``, ``rank``, ``frames_per_second`` and the
+        errors (``interpolated_rel_error``, ``regularized_rel_error``, their correlations, and
+        on the frames also regularized one by one, ``frame_rel_error`` against
+        ``joint_rel_error_same_frames``).
 
     Raises
     ------
@@ -95,31 +103,55 @@ def run_demo(out_dir="cortexflow-demo", *, overwrite=False, quiet=False) -> dict
     result = run_pipeline(validate_config(raw, source="demo"), quiet=quiet, source="demo")
     res = read(result.output)
     truth = res.maps["truth"].data
-    interp_rel, interp_corr = errors_against_truth(res.maps["interpolated"].data, truth)
-    reg_rel, reg_corr = errors_against_truth(res.maps["regularized"].data, truth)
+    joint = res.maps["regularized"].data
+    interp = res.maps["interpolated"].data
+    interp_rel, interp_corr = errors_against_truth(interp, truth)
+    reg_rel, reg_corr = errors_against_truth(joint, truth)
+    # the same flow frame by frame, each frame its own metric, on the frames of strongest signal
+    picked = np.sort(np.argsort(-np.linalg.norm(truth[:, :, 0], axis=1))[:FRAME_BY_FRAME])
+    reg = raw["regularize"]
+    step = Regularizer(result.levelset, reg["flow"], time=reg["time"], beta=reg["beta"])
+    t_frame = time.perf_counter()
+    per_frame = np.stack([step(interp[i])[0] for i in picked])
+    seconds_per_frame = (time.perf_counter() - t_frame) / len(picked)
+    frame_rel, _ = errors_against_truth(per_frame, truth[picked])
+    joint_rel, _ = errors_against_truth(joint[picked], truth[picked])
+    joint_seconds = result.seconds.get("flow", 0.0)
+    n = truth.shape[0]
     summary = {
-        "surface": f"fsaverage5 pial, left hemisphere ({len(res.vertices)} vertices)",
+        "surface": f"fsaverage5 pial, both hemispheres ({len(res.vertices)} vertices, each hemisphere on its "
+                   f"own band)",
         "sensors": f"{len(res.sensors['names'])} channels (biosemi64 names on fsaverage_1005)",
-        "frames": f"{truth.shape[0]} at {res.sensors['sampling_rate']:g} Hz",
-        "level-set band": f"{len(res.levelset['band_indices'])} points at {res.levelset['spacing'][0]:g} mm",
+        "frames": f"{n} at {res.sensors['sampling_rate']:g} Hz ({n / res.sensors['sampling_rate']:g} s)",
+        "level-set bands": f"{sum(len(g['band_indices']) for g in res.levelsets.values())} points at "
+                           f"{next(iter(res.levelsets.values()))['spacing'][0]:g} mm",
+        "joint flow": f"rank {result.rank} (the signals' subspace), {joint_seconds:.1f} s for all {n} frames: "
+                      f"{n / max(joint_seconds, 1e-9):.1f} frames per second",
+        "frame-by-frame flow": f"{seconds_per_frame:.1f} s per frame ({FRAME_BY_FRAME} frames: {picked.tolist()})",
         "relative L2 error, interpolated vs truth": interp_rel,
-        "relative L2 error, regularized vs truth": reg_rel,
+        "relative L2 error, joint Beltrami vs truth": reg_rel,
         "mean correlation, interpolated vs truth": interp_corr,
-        "mean correlation, regularized vs truth": reg_corr,
+        "mean correlation, joint Beltrami vs truth": reg_corr,
+        f"relative L2 error on frames {picked.tolist()}, joint vs truth": joint_rel,
+        f"relative L2 error on frames {picked.tolist()}, frame by frame vs truth": frame_rel,
     }
     made = render(result.output, summary=summary, warnings=None, title="cortexflow demo")
     seconds = time.perf_counter() - start
     summary["wall time (s)"] = seconds
     if not quiet:
-        print("cortexflow demo: synthetic EEG (3 dipoles) -> fsaverage5 cortex -> Beltrami regularization")
+        print("cortexflow demo: synthetic EEG (3 dipoles) -> fsaverage5 cortex (both hemispheres) -> "
+              "joint Beltrami regularization")
         for k, v in summary.items():
             print(f"  {k}: {v if isinstance(v, str) else f'{v:.4g}'}")
         for w in result.warnings:
-            print(f"  warning: {w}")
+            print(f"  note: {w}")
         print(f"  wrote {result.output}")
         print(f"  report {made['report']}")
         for f in made["figures"]:
             print(f"  figure {f}")
     return {"output": result.output, "report": made["report"], "figures": made["figures"], "seconds": seconds,
+            "rank": result.rank, "frames_per_second": n / max(joint_seconds, 1e-9),
             "interpolated_rel_error": interp_rel, "regularized_rel_error": reg_rel,
-            "interpolated_correlation": interp_corr, "regularized_correlation": reg_corr}
+            "interpolated_correlation": interp_corr, "regularized_correlation": reg_corr,
+            "frame_rel_error": frame_rel, "joint_rel_error_same_frames": joint_rel,
+            "seconds_per_frame_frame_by_frame": seconds_per_frame}

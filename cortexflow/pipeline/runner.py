@@ -8,8 +8,10 @@ it is, and a partial output of an interrupted run is resumed.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -45,6 +47,13 @@ class RunResult:
     report : Path or None
     figures : list of Path
     warnings : list of str
+    seconds : dict
+        Wall time of each stage (``mesh``, ``inputs``, ``operator``, ``level sets``,
+        ``flow``, ``write``, ``render``; the flow of frame-by-frame runs is in ``write``).
+    rank : int or None
+        The rank kept by a joint run.
+    levelset : SurfaceLevelSet or None
+        The level sets the run used (None when the output was up to date).
     """
 
     output: Path
@@ -54,6 +63,22 @@ class RunResult:
     report: Path | None = None
     figures: list = field(default_factory=list)
     warnings: list = field(default_factory=list)
+    seconds: dict = field(default_factory=dict)
+    rank: int | None = None
+    levelset: object = None
+
+
+class _Stages:
+    """Times the stages of a run and says what each did (at INFO)."""
+
+    def __init__(self):
+        self.seconds = {}
+
+    @contextlib.contextmanager
+    def __call__(self, name):
+        start = time.perf_counter()
+        yield
+        self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - start
 
 
 # configuration keys that may name input files (hashed into the run key, listed with SHA-256)
@@ -148,12 +173,14 @@ def run_pipeline(config, *, overwrite=None, backend=None, workers=None, schedule
 def _run(config, key, output, cache, quiet):
     run = config["run"]
     resumed = partial_path(output).exists()
-
-    mesh = steps.load_mesh(config["mesh"]["path"], unit=config["mesh"]["unit"])
+    stage = _Stages()
+    with stage("mesh"):
+        mesh = steps.load_mesh(config["mesh"]["path"], unit=config["mesh"]["unit"])
     logger.info("mesh %s: %d vertices, %d faces (%s)", mesh.source, len(mesh.vertices), len(mesh.faces), mesh.unit)
     inputs = {s + (f" {n + 1}" if n else ""): path for (s, _, n), path in _input_files(config).items()}
     warnings = []
-    levelset = _cached_levelset(cache, mesh, config["levelset"]["spacing"] or None)
+    with stage("level sets"):
+        levelset = _cached_levelset(cache, mesh, config["levelset"]["spacing"] or None)
     logger.info("level sets: %d band nodes at spacing %g %s (%s)", levelset.band_size, levelset.spacing,
                 levelset.unit, ", ".join(levelset.names))
     warnings.extend(steps.fold_warnings(levelset))
@@ -163,15 +190,18 @@ def _run(config, key, output, cache, quiet):
     sensors = times = computed = None
     if "values" in config:
         vcfg = config["values"]
-        data = steps.load_values(vcfg["path"], mesh)
+        with stage("inputs"):
+            data = steps.load_values(vcfg["path"], mesh)
         n_frames = data.shape[0]
         maps = [steps.StoredMap(vcfg["name"], vcfg["unit"], "load_values", {"path": Path(vcfg["path"]).name},
                                 data.shape[2], block=lambda a, b: data[a:b])]
         computed = steps.ComputedMap(reg["name"], vcfg["unit"], "regularize", regularizer.parameters, regularizer,
                                      lambda i: data[i])
     else:
-        sig, truth, montage, sensors = _eeg_inputs(config, mesh, warnings)
-        op = _cached_operator(cache, config, montage, mesh)
+        with stage("inputs"):
+            sig, truth, montage, sensors = _eeg_inputs(config, mesh, warnings)
+        with stage("operator"):
+            op = _cached_operator(cache, config, montage, mesh)
         X = sig.data
         n_frames, times = X.shape[1], sig.times
         maps = [steps.StoredMap("interpolated", "V", "interpolate", {"method": config["interpolate"]["method"]},
@@ -180,7 +210,8 @@ def _run(config, key, output, cache, quiet):
             maps.append(steps.StoredMap("truth", "V", "synthetic", {"model": config["synthetic"]["model"],
                                                                       **config["synthetic"]}, factors=truth))
         if reg["coupling"] == "joint" or is_linear(regularizer.flow):
-            maps.append(_regularized_recording(cache, config, levelset, regularizer, op, X))
+            with stage("flow"):
+                maps.append(_regularized_recording(cache, config, levelset, regularizer, op, X))
         else:
             computed = steps.ComputedMap(reg["name"], "V", "regularize", {**regularizer.parameters,
                                                                           "coupling": "frame"},
@@ -188,12 +219,17 @@ def _run(config, key, output, cache, quiet):
     out = steps.OutputFile(output, key, config, mesh, n_frames, inputs, times, sensors, levelset, warnings,
                            dtype=run["dtype"], compress=run["compress"], overwrite=run["overwrite"])
     done = []
-    path = steps.write_maps(out, maps, computed, backend=run["backend"], workers=run["workers"] or None,
-                            scheduler=run["scheduler"] or None, quiet=quiet, on_frame=done.append)
-    made = steps.render(path, report=run["report"], figures=run["figures"])
+    with stage("write"):
+        path = steps.write_maps(out, maps, computed, backend=run["backend"], workers=run["workers"] or None,
+                                scheduler=run["scheduler"] or None, quiet=quiet, on_frame=done.append)
+    with stage("render"):
+        made = steps.render(path, report=run["report"], figures=run["figures"])
+    logger.info("stages (s): %s", ", ".join(f"{k} {v:.1f}" for k, v in stage.seconds.items()))
     status = "resumed" if resumed else "computed"
     frames_computed = len(done) if computed is not None else (0 if resumed else n_frames)
-    return RunResult(path, status, n_frames, frames_computed, made["report"], made["figures"], warnings)
+    rank = maps[-1].attrs.get("rank") if computed is None and "values" not in config else None
+    return RunResult(path, status, n_frames, frames_computed, made["report"], made["figures"], warnings,
+                     stage.seconds, rank, levelset)
 
 
 def _regularized_recording(cache, config, levelset, regularizer, op, X):
