@@ -99,3 +99,27 @@ def test_subspace_rank_and_bad_signals():
         subspace(np.full((4, 10), np.nan))
     with pytest.raises(ValueError, match="rank_tolerance must be"):
         subspace(X, rank_tolerance=2.0)
+
+
+def test_flat_or_nan_signals_fail_before_any_level_set(tmp_path, monkeypatch):
+    """Bad signals are refused before the heavy work, and nothing is written."""
+    from cortexflow.mesh import write_mesh
+    from cortexflow.pipeline import runner, steps
+    from cortexflow.synthetic import fsaverage_montage
+
+    v, f = icosphere(2, radius=0.08)
+    write_mesh(tmp_path / "head.obj", v, f)
+    montage = fsaverage_montage()
+    names = list(montage.names[:8])
+    monkeypatch.setattr(steps, "build_levelset", lambda *a, **k: pytest.fail("the level set was built"))
+    for label, data, message in (("flat", np.zeros((8, 20)), "rank 0"), ("nan", np.full((8, 20), np.nan), "NaN")):
+        np.save(tmp_path / f"{label}.npy", data)
+        cfg = {"run": {"output": str(tmp_path / f"{label}.h5")}, "mesh": {"path": str(tmp_path / "head.obj"),
+                                                                         "unit": "m"},
+               "sensors": {"montage": "fsaverage_1005", "channels": names},
+               "signals": {"path": str(tmp_path / f"{label}.npy"), "layout": "channels x time", "sfreq": 100.0,
+                           "unit": "V", "channels": names},
+               "regularize": {"flow": "beltrami", "time": 1e-4, "beta": 1e6}}
+        with pytest.raises(ValueError, match=message):
+            runner.run_pipeline(cfg)
+        assert not (tmp_path / f"{label}.h5").exists() and not (tmp_path / f"{label}.h5.partial").exists()

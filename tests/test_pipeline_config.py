@@ -88,3 +88,29 @@ def test_file_errors(tmp_path):
     binary.write_bytes(b"\xff\xfe\x00garbage")
     with pytest.raises(ConfigError, match="not valid TOML"):
         load_config(binary)
+
+
+def _eeg(**regularize):
+    return {"run": {"output": "o.h5"}, "mesh": {"path": "fsaverage5:pial"},
+            "sensors": {"montage": "fsaverage_1005"}, "synthetic": {"frames": 4},
+            "regularize": {"flow": "beltrami", "time": 1.0, **regularize}}
+
+
+def test_coupling_defaults_and_rules(tmp_path):
+    assert validate_config(_eeg())["regularize"]["coupling"] == "joint"
+    assert validate_config(_raw())["regularize"]["coupling"] == "frame"
+    assert validate_config(_eeg(coupling="frame", constraint="unit"))["regularize"]["constraint"] == "unit"
+    with pytest.raises(ConfigError, match="regularize.constraint: a value constraint acts on every frame alone"):
+        validate_config(_eeg(constraint="unit"))
+    with pytest.raises(ConfigError, match="'joint' regularizes a recording in its sensor subspace and needs "):
+        validate_config({**_raw(), "regularize": {"flow": "heat", "time": 1.0, "coupling": "joint"}})
+    with pytest.raises(ConfigError, match=r"regularize.rank_tolerance: expected a number >= 0.0 and <= 1.0"):
+        validate_config(_eeg(rank_tolerance=1.5))
+    with pytest.raises(ConfigError, match=r"run.dtype: expected one of 'float64', 'float32', got 'float16'"):
+        validate_config({**_eeg(), "run": {"output": "o.h5", "dtype": "float16"}})
+
+
+def test_two_mesh_files_resolve_relative_to_the_pipeline(tmp_path):
+    p = tmp_path / "p.toml"
+    p.write_text(GOOD.replace('path = "lh.pial.gii"', 'path = ["lh.pial", "rh.pial"]'))
+    assert load_config(p)["mesh"]["path"] == [str((tmp_path / n).resolve()) for n in ("lh.pial", "rh.pial")]

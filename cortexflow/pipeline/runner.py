@@ -21,7 +21,7 @@ import numpy as np
 from .._version import __version__
 from ..io import OutputExistsError, partial_path
 from . import steps
-from ..mesh.recording import is_linear, joint_flow, regularize_operator, regularize_recording
+from ..mesh.recording import is_linear, joint_flow, regularize_operator, regularize_recording, subspace
 from ..utils import logger, use_log_level
 from .cache import Cache, hash_key
 from .config import validate_config
@@ -179,27 +179,31 @@ def _run(config, key, output, cache, quiet):
     logger.info("mesh %s: %d vertices, %d faces (%s)", mesh.source, len(mesh.vertices), len(mesh.faces), mesh.unit)
     inputs = {s + (f" {n + 1}" if n else ""): path for (s, _, n), path in _input_files(config).items()}
     warnings = []
+    reg = config["regularize"]
+    sensors = times = computed = None
+    # inputs first: bad signals (NaN, flat, channels that do not match) fail before the level sets
+    with stage("inputs"):
+        if "values" in config:
+            data = steps.load_values(config["values"]["path"], mesh)
+        else:
+            sig, truth, montage, sensors = _eeg_inputs(config, mesh, warnings)
+            if reg["coupling"] == "joint":
+                subspace(sig.data, reg["rank_tolerance"], sig.source)
     with stage("level sets"):
         levelset = _cached_levelset(cache, mesh, config["levelset"]["spacing"] or None)
     logger.info("level sets: %d band nodes at spacing %g %s (%s)", levelset.band_size, levelset.spacing,
                 levelset.unit, ", ".join(levelset.names))
     warnings.extend(steps.fold_warnings(levelset))
-    reg = config["regularize"]
     regularizer = steps.Regularizer(levelset, reg["flow"], time=reg["time"], fwhm=reg["fwhm"], beta=reg["beta"],
                                     p=reg["p"], epsilon=reg["epsilon"], constraint=reg["constraint"])
-    sensors = times = computed = None
     if "values" in config:
         vcfg = config["values"]
-        with stage("inputs"):
-            data = steps.load_values(vcfg["path"], mesh)
         n_frames = data.shape[0]
         maps = [steps.StoredMap(vcfg["name"], vcfg["unit"], "load_values", {"path": Path(vcfg["path"]).name},
                                 data.shape[2], block=lambda a, b: data[a:b])]
         computed = steps.ComputedMap(reg["name"], vcfg["unit"], "regularize", regularizer.parameters, regularizer,
                                      lambda i: data[i])
     else:
-        with stage("inputs"):
-            sig, truth, montage, sensors = _eeg_inputs(config, mesh, warnings)
         with stage("operator"):
             op = _cached_operator(cache, config, montage, mesh)
         X = sig.data
