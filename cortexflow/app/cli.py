@@ -20,6 +20,7 @@ from pathlib import Path
 
 from ..flows.constraints import CONSTRAINTS
 from ..flows.models import FLOWS
+from ..io.export import EXPORT_FORMATS
 from ..io.hdf5 import DTYPES
 from ..mesh.recording import COUPLINGS
 from ..pipeline.backends import BACKENDS
@@ -48,6 +49,21 @@ def _number(kind, minimum=None, exclusive=True, maximum=None):
             raise argparse.ArgumentTypeError(f"expected a number <= {maximum}, got {text}")
         return value
     return parse
+
+
+def _frames(text):
+    """``--frames``: ``5``, ``1,3,8`` or a slice ``0:100`` / ``0:100:10`` (Python's, end excluded)."""
+    try:
+        if ":" in text:
+            return slice(*[int(x) if x.strip() else None for x in text.split(":")])
+        return [int(x) for x in text.split(",") if x.strip()]
+    except (TypeError, ValueError):
+        raise argparse.ArgumentTypeError(f"expected frames as 5, 1,3,8 or start:stop[:step], got {text!r}") from None
+
+
+def _add_debug(p):
+    # also after the subcommand; SUPPRESS keeps the top-level value when it is not repeated here
+    p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks")
 
 
 def _add_execution(p):
@@ -146,6 +162,20 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("inspect", help="describe a cortexflow HDF5 file in words")
     p.add_argument("file", metavar="FILE.h5")
 
+    p = sub.add_parser("export", help="write a map in another tool's format (GIFTI, MGH, CIFTI, MNE, NumPy)",
+                       description="Write one map of a cortexflow file as " + EXPORT_FORMATS.help()
+                                   + ". Frames are written block by block (see docs/ecosystem.md).",
+                       epilog="example: cortexflow export eeg.h5 --map regularized --format cifti --out eeg")
+    p.add_argument("file", metavar="FILE.h5")
+    p.add_argument("--map", help="the map (default: regularized, else the first)")
+    p.add_argument("--format", required=True, choices=EXPORT_FORMATS.names, help=EXPORT_FORMATS.help())
+    p.add_argument("--out", metavar="PATH", help="output stem (default FILE_MAP beside the file); a suffix of "
+                                                 "the format is kept (x.mgz: compressed, x-stc.h5: MNE's HDF5)")
+    p.add_argument("--frames", type=_frames, help="frames to write: 5, 1,3,8 or start:stop[:step] (default all)")
+    p.add_argument("--hemi", choices=("lh", "rh"), help="hemisphere of a one-part surface whose name does not "
+                                                         "say it (cifti, stc)")
+    p.add_argument("--quiet", "-q", action="store_true", help="print only errors")
+
     sub.add_parser("bench", help="run the benchmarks (arguments are passed on; see cortexflow bench --help)",
                    add_help=False)
 
@@ -155,6 +185,9 @@ def build_parser() -> argparse.ArgumentParser:
                                                                              "./cortexflow-demo)")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--quiet", "-q", action="store_true")
+    for name, command in sub.choices.items():
+        if name != "bench":
+            _add_debug(command)
     return parser
 
 
@@ -276,6 +309,12 @@ def _dispatch(args) -> int:
         from ..io import describe
 
         print(describe(args.file))
+        return EXIT_OK
+    if args.command == "export":
+        from ..io.export import export_map
+
+        for path in export_map(args.file, args.map, args.format, args.out, frames=args.frames, hemi=args.hemi):
+            _say(args.quiet, f"wrote {path}")
         return EXIT_OK
     if args.command == "demo":
         from .demo import run_demo
