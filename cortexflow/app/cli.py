@@ -96,6 +96,10 @@ def _add_flow(p):
     g.add_argument("--spacing", type=_number(float, 0.0), help="grid spacing in mesh units "
                                                                 "(default: chosen from the mesh)")
     g.add_argument("--unit", default="mm", choices=LENGTH_UNITS.names, help="length unit of the mesh (default mm)")
+    g.add_argument("--mask", nargs="+", metavar="FILE",
+                   help="the region the flows run on (values outside are kept; nothing diffuses across its "
+                        "border): a FreeSurfer .label or .annot (FILE.annot:name,name), a GIFTI label file, a "
+                        "0/1 per-vertex array, one file per hemisphere, or fsaverage5:cortex (no medial wall)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -226,6 +230,8 @@ def _common(args):
            "regularize": _regularize_section(args)}
     if args.spacing:
         raw["levelset"] = {"spacing": args.spacing}
+    if args.mask:
+        raw["mask"] = {"path": [_abs(m) for m in args.mask] if len(args.mask) > 1 else _abs(args.mask[0])}
     return raw
 
 

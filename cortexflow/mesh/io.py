@@ -4,7 +4,7 @@ Meshes: PLY, OBJ, OFF and STL through pymeshlab (STL triangles are welded into a
 shared-vertex mesh), GIFTI (``.gii``, ``.gii.gz``) and FreeSurfer surfaces
 (``lh.pial``, ``rh.white``, ...; recognised by their magic number) through
 nibabel. Per-vertex data: NPY, CSV, GIFTI functional/shape files and FreeSurfer
-morphometry files (``lh.thickness``, ``lh.sulc``, ``lh.curv``).
+morphometry files (``lh.thickness``, ``lh.sulc``, ``lh.curv``) and overlays (``.mgh``, ``.mgz``).
 
 Units
 -----
@@ -71,6 +71,8 @@ def _kind(path: Path) -> str:
         return "pymeshlab"
     if name.endswith(".npy"):
         return "npy"
+    if name.endswith((".mgh", ".mgz")):
+        return "mgh"
     if name.endswith((".csv", ".txt")):
         return "csv"
     with open(path, "rb") as fh:
@@ -224,8 +226,9 @@ def read_vertex_values(path, n_vertices: int | None = None) -> np.ndarray:
     path : str or Path
         ``.npy``, ``.csv`` / ``.txt`` (comma or whitespace separated, one row per
         vertex; a non-numeric header line is skipped), ``.gii`` / ``.gii.gz``
-        functional or shape file (one data array per time point), or a FreeSurfer
-        morphometry file (``lh.thickness``, ``lh.sulc``, ...).
+        functional or shape file (one data array per time point), a FreeSurfer
+        morphometry file (``lh.thickness``, ``lh.sulc``, ...) or overlay (``.mgh``,
+        ``.mgz``: (V, 1, 1, T) gives (T, V)).
     n_vertices : int, optional
         The mesh's vertex count; if given, some axis of the data must match it.
 
@@ -254,9 +257,17 @@ def read_vertex_values(path, n_vertices: int | None = None) -> np.ndarray:
             import nibabel.freesurfer as fs
 
             values = fs.read_morph_data(str(path))
+        elif kind == "mgh":  # a FreeSurfer overlay: (V, 1, 1[, T]), frames last
+            import nibabel as nib
+
+            data = np.asarray(nib.load(str(path)).dataobj)
+            if data.ndim < 3 or any(n != 1 for n in data.shape[1:3]):
+                raise MeshError(f"{path}: not a surface overlay: shape {data.shape}, expected (V, 1, 1) or "
+                                "(V, 1, 1, T)")
+            values = data[:, 0, 0].T if data.ndim == 4 and data.shape[3] > 1 else data.reshape(-1)
         else:
-            raise MeshError(f"{path}: unknown data format; expected .npy, .csv, .gii, .gii.gz or a FreeSurfer "
-                            f"morphometry file (lh.thickness, lh.sulc, ...)")
+            raise MeshError(f"{path}: unknown data format; expected .npy, .csv, .gii, .gii.gz, .mgh, .mgz or a "
+                            f"FreeSurfer morphometry file (lh.thickness, lh.sulc, ...)")
     except MeshError:
         raise
     except Exception as exc:

@@ -108,6 +108,8 @@ class MeshLevelSet:
         Nodes whose closest point stayed the polyhedral one (the smooth projection
         along interpolated vertex normals failed there; see Notes of
         :func:`mesh_level_set`).
+    vertex_labels, node_labels : (V,) and (N,) int32, optional
+        With a mask (:meth:`with_mask`): 1 inside, 0 outside; the manifold never mixes labels.
     """
 
     manifold: BandedManifold
@@ -121,10 +123,37 @@ class MeshLevelSet:
     unit: str
     folds: FoldReport
     n_polyhedral: int = 0
+    vertex_labels: np.ndarray | None = None
+    node_labels: np.ndarray | None = None
 
     @property
     def band(self) -> Band:
         return self.manifold.band
+
+    def with_mask(self, mask) -> "MeshLevelSet":
+        """The same level set split by a vertex mask (V,) into two sheets that never exchange values
+        (see :mod:`cortexflow.mesh.masks`): nodes take the label of their closest face's corner
+        nearest to their closest point."""
+        from dataclasses import replace
+
+        from .masks import as_mask, check_tag_threshold, label_tags, node_labels
+
+        inside = as_mask(mask, len(self.vertices), f"{self.manifold.name}: mask").astype(np.int32)
+        check_tag_threshold(self.manifold.tag_min_dot, self.manifold.name)
+        labels = node_labels(self.faces, self.closest_face, self.barycentric, inside)
+        m = self.manifold
+        manifold = BandedManifold(m.band, m.closest, m.normals, tags=label_tags(m.tags, labels), name=m.name,
+                                  tag_min_dot=m.tag_min_dot)
+        return replace(self, manifold=manifold, vertex_labels=inside, node_labels=labels)
+
+    def vertex_tags(self) -> np.ndarray:
+        """The tags of the vertices when the band is sampled there: their normals (and labels)."""
+        tags = vertex_normals(self.vertices, self.faces)
+        if self.vertex_labels is None:
+            return tags
+        from .masks import label_tags
+
+        return label_tags(tags, self.vertex_labels)
 
     _ARRAYS = ("distance", "closest_face", "barycentric", "vertices", "faces")
 

@@ -110,6 +110,18 @@ class SurfaceLevelSet:
     def n_polyhedral(self) -> int:
         return sum(ls.n_polyhedral for ls in self.levelsets)
 
+    def with_mask(self, mask) -> "SurfaceLevelSet":
+        """Every part's level set split by the whole surface's vertex mask (V,) (see
+        :meth:`MeshLevelSet.with_mask`); a part the mask leaves out entirely keeps its values."""
+        from dataclasses import replace
+
+        from .masks import as_mask
+
+        mask = as_mask(mask, len(self.vertices), "mask")
+        levelsets = tuple(ls.with_mask(mask[p.vertices]) if mask[p.vertices].any() else _frozen(ls)
+                          for p, ls in zip(self.parts, self.levelsets))
+        return replace(self, levelsets=levelsets)
+
     def fold_summary(self) -> dict:
         """The parts' fold reports together: vertex fractions over all vertices, node fractions over all nodes."""
         sums = [ls.folds.summary() for ls in self.levelsets]
@@ -143,6 +155,14 @@ class SurfaceLevelSet:
             levelsets.append(ls)
         return cls(tuple(parts), tuple(levelsets), np.asarray(arrays["vertices"]), np.asarray(arrays["faces"]), unit,
                    float(arrays["spacing"]))
+
+
+def _frozen(ls):
+    """A part entirely outside a mask: every vertex labelled 0, so its values are kept."""
+    from dataclasses import replace
+
+    return replace(ls, vertex_labels=np.zeros(len(ls.vertices), dtype=np.int32),
+                   node_labels=np.zeros(len(ls.band), dtype=np.int32))
 
 
 def surface_level_set(mesh: Mesh, spacing: float | None = None, **options) -> SurfaceLevelSet:

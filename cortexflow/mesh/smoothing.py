@@ -119,19 +119,29 @@ def regularize_vertices(levelset, frames, flow, time: float, *, constraint=None,
     if V != len(levelset.vertices):
         raise ValueError(f"regularize_vertices: frames have {V} vertices, the level set's mesh "
                          f"{len(levelset.vertices)}")
+    if levelset.vertex_labels is not None and not levelset.vertex_labels.any():  # all outside a mask
+        return np.array(frames, dtype=float), []
     if _separable(flow, constraint):  # every frame's channels in one run
         result = regularize(levelset.manifold, vertex_to_band(levelset, frames.transpose(1, 0, 2).reshape(V, T * m)),
                             flow, time, progress=progress)
         regularized = band_to_vertices(levelset, result.u).reshape(V, T, m).transpose(1, 0, 2)
-        return np.ascontiguousarray(regularized), [result]
+        return _keep_outside(levelset, frames, regularized), [result]
     out, results = [], []
     for frame in frames:
         result = regularize(levelset.manifold, vertex_to_band(levelset, frame), flow, time, constraint=constraint,
                             progress=progress)
         out.append(band_to_vertices(levelset, result.u))
         results.append(result)
-    regularized = np.stack(out)
-    return np.ascontiguousarray(regularized), results
+    return _keep_outside(levelset, frames, np.stack(out)), results
+
+
+def _keep_outside(levelset, frames, regularized):
+    """The vertices outside a mask keep their input values (the flow ran inside it only)."""
+    regularized = np.ascontiguousarray(regularized)
+    if levelset.vertex_labels is not None:
+        outside = levelset.vertex_labels == 0
+        regularized[:, outside] = frames[:, outside]
+    return regularized
 
 
 def smooth_vertex_values(vertices, faces, values, flow, time: float | None = None, spacing: float | None = None,

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .levelset import MeshLevelSet, vertex_normals
+from .levelset import MeshLevelSet
 
 __all__ = ["vertex_to_band", "band_to_vertices"]
 
@@ -30,6 +30,9 @@ def vertex_to_band(level_set: MeshLevelSet, values) -> np.ndarray:
     vals = _as_2d(values, len(level_set.vertices), "vertex_to_band: values")
     corners = level_set.faces[level_set.closest_face]  # (N, 3)
     w = level_set.barycentric
+    if level_set.node_labels is not None:  # a node reads the corners of its own label only
+        w = w * (level_set.vertex_labels[corners] == level_set.node_labels[:, None])
+        w = w / w.sum(axis=1, keepdims=True)
     if vals.ndim == 1:
         return np.einsum("nk,nk->n", vals[corners], w)
     return np.einsum("nkm,nk->nm", vals[corners], w)
@@ -38,5 +41,4 @@ def vertex_to_band(level_set: MeshLevelSet, values) -> np.ndarray:
 def band_to_vertices(level_set: MeshLevelSet, u) -> np.ndarray:
     """Vertex values (V,) or (V, m) from band data (N,) or (N, m) by tagged cubic interpolation."""
     u = _as_2d(u, len(level_set.band), "band_to_vertices: u")
-    v = level_set.vertices
-    return level_set.manifold.sample(u, v, point_tags=vertex_normals(v, level_set.faces))
+    return level_set.manifold.sample(u, level_set.vertices, point_tags=level_set.vertex_tags())

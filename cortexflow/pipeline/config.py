@@ -89,6 +89,12 @@ SCHEMA = {
         "unit": Key(str, ""),
         "name": Key(str, "input", help="name of the map in the output"),
     },
+    "mask": {
+        "path": Key((str, list), required=True, path=True,
+                    help="the region the flows run on (values outside are kept): a FreeSurfer .label or .annot "
+                         "(FILE.annot:name,name), a GIFTI label file, a per-vertex 0/1 array, one file per part, "
+                         "or fsaverage5:cortex[_<hemi>] (fsaverage5 without the medial wall)"),
+    },
     "sensors": {
         "montage": Key(str, required=True, help="an MNE montage name (e.g. fsaverage_1005) or an electrodes file"),
         "unit": Key(str, None, choices=LENGTH_UNITS.names, help="unit of the positions in a montage table"),

@@ -57,7 +57,7 @@ class RunResult:
 
 
 # configuration keys that may name input files (hashed into the run key, listed with SHA-256)
-_FILE_KEYS = (("mesh", "path"), ("values", "path"), ("signals", "path"), ("sensors", "montage"))
+_FILE_KEYS = (("mesh", "path"), ("values", "path"), ("signals", "path"), ("sensors", "montage"), ("mask", "path"))
 
 
 def _input_files(config) -> dict:
@@ -157,6 +157,10 @@ def _run(config, key, output, cache, quiet):
     logger.info("level sets: %d band nodes at spacing %g %s (%s)", levelset.band_size, levelset.spacing,
                 levelset.unit, ", ".join(levelset.names))
     warnings.extend(steps.fold_warnings(levelset))
+    if "mask" in config:
+        mask = steps.load_mask(config["mask"]["path"], mesh)
+        levelset = levelset.with_mask(mask)
+        logger.info("mask: the flows run on %d of %d vertices; the others keep their values", mask.sum(), len(mask))
     reg = config["regularize"]
     regularizer = steps.Regularizer(levelset, reg["flow"], time=reg["time"], fwhm=reg["fwhm"], beta=reg["beta"],
                                     p=reg["p"], epsilon=reg["epsilon"], constraint=reg["constraint"])
@@ -202,7 +206,8 @@ def _regularized_recording(cache, config, levelset, regularizer, op, X):
     reg = config["regularize"]
     T = X.shape[1]
     linear = is_linear(regularizer.flow)
-    key = hash_key("recording", __version__, reg, levelset.vertices, levelset.faces, levelset.spacing, op, X)
+    key = hash_key("recording", __version__, reg, config.get("mask"), levelset.vertices, levelset.faces,
+                   levelset.spacing, op, X)
 
     def compute():
         if linear:

@@ -5,6 +5,7 @@ step                              what it does
 ================================  ===================================================
 :func:`load_mesh`                 a mesh file, or a built-in fsaverage5 surface
 :func:`load_values`               per-vertex data as a (T, V, m) array
+:func:`load_mask`                 the region the flows run on (labels, annotations, arrays)
 :func:`load_montage`              electrode positions (MNE name or file)
 :func:`load_signals`              EEG recordings, channels x time, in volts
 :func:`sensor_operator`           the (V, C) operator carrying sensors onto vertices
@@ -35,6 +36,7 @@ __all__ = [
     "BUILTIN_PREFIX",
     "load_mesh",
     "load_values",
+    "load_mask",
     "load_montage",
     "load_signals",
     "sensor_operator",
@@ -150,6 +152,42 @@ def load_values(path, mesh):
     else:
         values = read_vertex_values(path, n_vertices=len(mesh.vertices))
     return as_frames(values, len(mesh.vertices), name=path)
+
+
+#: fsaverage's mean cortical thickness (nilearn's, offline) below which a vertex is medial wall: FreeSurfer
+#: gives non-cortex vertices thickness 0, so the average is low where most subjects had none; below
+#: 1 mm lie 602 (left) and 588 (right) of fsaverage5's 10242 vertices per hemisphere, almost all in
+#: one region on the medial wall (cortex itself is thicker than 1.5 mm)
+CORTEX_MIN_THICKNESS = 1.0
+
+
+def load_mask(source, mesh):
+    """A vertex mask (V,) for ``mesh``: a mask file or array (:func:`cortexflow.mesh.read_mask`), one file
+    per part of the mesh (e.g. ``["lh.cortex.label", "rh.cortex.label"]``), or the built-in
+    ``fsaverage5:cortex[_<left|right>]`` (fsaverage5 without its medial wall: mean thickness >= 1 mm)."""
+    from ..mesh import mesh_parts, read_mask
+
+    V = len(mesh.vertices)
+    if isinstance(source, (list, tuple)):
+        parts = mesh_parts(mesh)
+        if len(source) != len(parts):
+            raise ValueError(f"mask: {len(source)} files for a surface of {len(parts)} parts "
+                             f"({', '.join(p.name for p in parts)}); give one per part, in order")
+        mask = np.zeros(V, dtype=bool)
+        for part, item in zip(parts, source):
+            mask[part.vertices] = load_mask(item, part.mesh)
+        return mask
+    if isinstance(source, str) and source.startswith(BUILTIN_PREFIX):
+        from nilearn import datasets
+
+        kind, hemis = _split_builtin(source, {"cortex": "thickness"}, "mask")
+        data = datasets.load_fsaverage_data("fsaverage5", "pial", kind).data
+        mask = np.concatenate([np.asarray(data.parts[h], dtype=float) >= CORTEX_MIN_THICKNESS for h in hemis])
+        if len(mask) != V:
+            raise ValueError(f"{source}: {len(mask)} vertices, the mesh {mesh.source or ''} has {V}; use it with "
+                             f"the fsaverage5 surface of the same hemispheres")
+        return mask
+    return read_mask(source, V)
 
 
 def load_montage(source, *, unit=None, bads=None):
