@@ -83,7 +83,7 @@ def test_far_sensors_and_poor_sphere_fit_warn_with_numbers(cortex, montage):
     V, F = cortex
     pos = montage.positions.copy()
     pos[montage.names.index("Cz")] *= 1.8
-    with pytest.warns(CoregistrationWarning, match=r"1 sensor\(s\) farther than 50 mm.*Cz \d+\.\d mm"):
+    with pytest.warns(CoregistrationWarning, match=r"1 sensor\(s\) over the surface farther than 50 mm.*Cz \d+\.\d mm"):
         check_coregistration(Montage(montage.names, pos, "far"), V, F, max_sphere_residual=1.0)
     rng = np.random.default_rng(0)
     bumpy = montage.positions * rng.uniform(0.75, 1.25, (len(montage), 1))

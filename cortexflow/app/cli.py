@@ -24,7 +24,7 @@ from ..io.export import EXPORT_FORMATS
 from ..io.hdf5 import DTYPES
 from ..mesh.recording import COUPLINGS
 from ..pipeline.backends import BACKENDS
-from ..sensors.interpolation import METHODS
+from ..sensors.interpolation import EEG_MAP_MEANING, METHODS
 from ..sensors.signals import LAYOUTS
 from ..utils import LENGTH_UNITS, VOLTAGE_UNITS, use_log_level, warnings_to_log
 
@@ -137,12 +137,18 @@ def build_parser() -> argparse.ArgumentParser:
     _add_execution(p)
 
     p = sub.add_parser("map", help="EEG sensors -> cortex -> regularize -> HDF5, in one go",
-                       description="Interpolate EEG signals onto a surface and regularize every frame.",
+                       description="Interpolate EEG signals onto a surface and regularize every frame. "
+                                   + EEG_MAP_MEANING,
                        epilog="example: cortexflow map fsaverage5:pial_left --montage fsaverage_1005 "
                               "--signals eeg.fif --out eeg.h5 --flow beltrami --beta 1 --time 4")
     p.add_argument("mesh", metavar="MESH", nargs="+",
                    help="mesh file, two hemisphere files (lh.pial rh.pial), or fsaverage5:pial (both hemispheres)")
-    p.add_argument("--montage", required=True, help="MNE montage name (in the mesh's frame) or electrodes file")
+    p.add_argument("--montage", help="MNE montage name (in the mesh's frame), electrodes file, or a recording with "
+                                     "digitized positions (FIF); default: the --signals file's own digitization")
+    p.add_argument("--trans", metavar="FILE", help="head -> MRI transform of the montage: MNE -trans.fif or a 4x4 "
+                                                   "text file (metres)")
+    p.add_argument("--scalp", metavar="FILE", help="head surface for the coregistration check (-head.fif or a "
+                                                   "mesh); fsaverage5 meshes use MNE's fsaverage head")
     p.add_argument("--montage-unit", choices=LENGTH_UNITS.names, help="unit of a montage table")
     p.add_argument("--signals", required=True, metavar="FILE", help="NPY/CSV/HDF5 or any file MNE reads")
     p.add_argument("--layout", choices=LAYOUTS.names, help="orientation of an array file")
@@ -178,6 +184,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=_frames, help="frames to write: 5, 1,3,8 or start:stop[:step] (default all)")
     p.add_argument("--hemi", choices=("lh", "rh"), help="hemisphere of a one-part surface whose name does not "
                                                          "say it (cifti, stc)")
+    p.add_argument("--quiet", "-q", action="store_true", help="print only errors")
+
+    p = sub.add_parser("view", help="an interactive HTML view of a map (both hemispheres, frames, electrodes)",
+                       description="Write a self-contained HTML page (plotly, works offline) showing a map of a "
+                                   "cortexflow file on its surface: a frame slider, the electrodes, the colour bar "
+                                   "in the map's unit and the RMS time course.",
+                       epilog="example: cortexflow view eeg.h5 --map interpolated --frames 0:200:10")
+    p.add_argument("file", metavar="FILE.h5")
+    p.add_argument("--map", help="the map (default: regularized, else the first)")
+    p.add_argument("--out", metavar="PAGE.html", help="default: FILE_MAP_view.html beside the file")
+    p.add_argument("--frames", type=_frames, help="frames of the slider: 5, 1,3,8 or start:stop[:step] "
+                                                  "(default: up to 60 evenly spaced)")
     p.add_argument("--quiet", "-q", action="store_true", help="print only errors")
 
     sub.add_parser("bench", help="run the benchmarks (arguments are passed on; see cortexflow bench --help)",
@@ -247,7 +265,11 @@ def _smooth_config(args):
 
 def _map_config(args):
     raw = _common(args)
-    raw["sensors"] = {"montage": args.montage if not Path(args.montage).suffix else _abs(args.montage)}
+    montage = args.montage or ""
+    raw["sensors"] = {"montage": montage if not Path(montage).suffix else _abs(montage)}
+    for key in ("trans", "scalp"):
+        if getattr(args, key):
+            raw["sensors"][key] = _abs(getattr(args, key))
     if args.montage_unit:
         raw["sensors"]["unit"] = args.montage_unit
     sig = {"path": _abs(args.signals), "average_reference": args.average_reference}
@@ -321,6 +343,11 @@ def _dispatch(args) -> int:
 
         for path in export_map(args.file, args.map, args.format, args.out, frames=args.frames, hemi=args.hemi):
             _say(args.quiet, f"wrote {path}")
+        return EXIT_OK
+    if args.command == "view":
+        from ..viz.viewer import write_viewer
+
+        _say(args.quiet, f"wrote {write_viewer(args.file, args.map, args.out, frames=args.frames)}")
         return EXIT_OK
     if args.command == "demo":
         from .demo import run_demo

@@ -232,8 +232,9 @@ class Writer:
             g.attrs["part_names"] = _json_attr([str(n) for n in names])
             _static(g, "part", np.asarray(part_of, dtype=np.int32))
 
-    def write_sensors(self, names, positions, data=None, *, unit="V", position_unit="m", sfreq=None):
-        """``/sensors/names``, ``/sensors/positions`` (C, 3) and ``/sensors/data`` (T, C)."""
+    def write_sensors(self, names, positions, data=None, *, unit="V", position_unit="m", sfreq=None, extra=None):
+        """``/sensors/names``, ``/sensors/positions`` (C, 3) and ``/sensors/data`` (T, C); ``extra``: more
+        per-sensor arrays in metres (the coregistration check's ``distance_to_surface``, ...)."""
         g = _group(self._file, "sensors")
         g.create_dataset("names", data=np.array([str(n) for n in names], dtype=h5py.string_dtype()))
         pos = g.create_dataset("positions", data=np.asarray(positions, dtype=np.float64))
@@ -242,6 +243,8 @@ class Writer:
             d = _static(g, "data", np.asarray(data, dtype=np.float64))
             d.attrs["unit"] = unit
             d.attrs["sampling_rate"] = float(sfreq) if sfreq is not None else np.nan
+        for key, value in (extra or {}).items():
+            g.create_dataset(key, data=np.asarray(value, dtype=np.float64)).attrs["unit"] = "m"
 
     def write_times(self, times):
         """``/times`` (T,) in seconds."""
@@ -606,6 +609,9 @@ def read(path, *, maps=None, frames=None, vertices=None) -> Result:
                 "positions": s["positions"][...],
                 "position_unit": str(s["positions"].attrs.get("unit", "")),
             }
+            for key in ("distance_to_surface", "distance_to_scalp"):
+                if key in s:
+                    res.sensors[key] = s[key][...]
             if "data" in s:
                 res.sensors.update(data=s["data"][tsel], unit=str(s["data"].attrs.get("unit", "")),
                                    sampling_rate=float(s["data"].attrs.get("sampling_rate", np.nan)))

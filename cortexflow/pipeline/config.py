@@ -96,7 +96,14 @@ SCHEMA = {
                          "or fsaverage5:cortex[_<hemi>] (fsaverage5 without the medial wall)"),
     },
     "sensors": {
-        "montage": Key(str, required=True, help="an MNE montage name (e.g. fsaverage_1005) or an electrodes file"),
+        "montage": Key(str, "", help="an MNE montage name (e.g. fsaverage_1005), an electrodes file, or a "
+                                                "recording with digitized positions (FIF); empty: the [signals] "
+                                                "file's own digitization"),
+        "trans": Key(str, "", path=True, help="head -> MRI transform of the montage: an MNE -trans.fif or a 4x4 "
+                                              "text file (metres)"),
+        "scalp": Key(str, "", path=True, help="the head surface the sensors sit on, for the coregistration check "
+                                              "(-head.fif, or a mesh in the mesh's unit); fsaverage5 meshes use "
+                                              "MNE's fsaverage head"),
         "unit": Key(str, None, choices=LENGTH_UNITS.names, help="unit of the positions in a montage table"),
         "bads": Key(list, [], help="channels to exclude"),
         "channels": Key((list, str), [], help="channels to keep: a list of names, or an MNE montage name "
@@ -202,6 +209,8 @@ def validate_config(raw: dict, *, source="configuration", base=None) -> dict:
                           f"[sensors] (EEG), got {inputs or 'neither'}")
     if "sensors" in raw and not ({"signals", "synthetic"} & set(raw)):
         raise ConfigError(f"{source}: [sensors] needs [signals] (a recording) or [synthetic] (simulated EEG)")
+    if "synthetic" in raw and not raw.get("sensors", {}).get("montage"):
+        raise ConfigError(f"{source}: sensors.montage: missing; simulated EEG needs a montage (e.g. fsaverage_1005)")
     if "signals" in raw and "synthetic" in raw:
         raise ConfigError(f"{source}: give either [signals] or [synthetic], not both")
     for section, table in raw.items():

@@ -20,6 +20,7 @@ from .._version import __version__
 from ..io import OutputExistsError, partial_path
 from . import steps
 from ..mesh.recording import is_linear, joint_flow, regularize_operator, regularize_recording
+from ..sensors.interpolation import EEG_MAP_MEANING
 from ..utils import logger, use_log_level
 from .cache import Cache, hash_key
 from .config import validate_config
@@ -57,7 +58,8 @@ class RunResult:
 
 
 # configuration keys that may name input files (hashed into the run key, listed with SHA-256)
-_FILE_KEYS = (("mesh", "path"), ("values", "path"), ("signals", "path"), ("sensors", "montage"), ("mask", "path"))
+_FILE_KEYS = (("mesh", "path"), ("values", "path"), ("signals", "path"), ("sensors", "montage"),
+              ("sensors", "trans"), ("sensors", "scalp"), ("mask", "path"))
 
 
 def _input_files(config) -> dict:
@@ -179,7 +181,7 @@ def _run(config, key, output, cache, quiet):
         X = sig.data
         n_frames, times = X.shape[1], sig.times
         maps = [steps.StoredMap("interpolated", "V", "interpolate", {"method": config["interpolate"]["method"]},
-                                factors=(op, X))]
+                                factors=(op, X), attrs={"description": EEG_MAP_MEANING})]
         if truth is not None:
             maps.append(steps.StoredMap("truth", "V", "synthetic", {"model": config["synthetic"]["model"],
                                                                       **config["synthetic"]}, factors=truth))
@@ -188,7 +190,8 @@ def _run(config, key, output, cache, quiet):
         else:
             computed = steps.ComputedMap(reg["name"], "V", "regularize", {**regularizer.parameters,
                                                                           "coupling": "frame"},
-                                         regularizer, lambda i: (op @ X[:, i])[:, None])
+                                         regularizer, lambda i: (op @ X[:, i])[:, None],
+                                         attrs={"description": _REGULARIZED_MEANING})
     out = steps.OutputFile(output, key, config, mesh, n_frames, inputs, times, sensors, levelset, warnings,
                            dtype=run["dtype"], compress=run["compress"], overwrite=run["overwrite"])
     done = []
@@ -222,7 +225,7 @@ def _regularized_recording(cache, config, levelset, regularizer, op, X):
     if hit:
         logger.info("regularized recording: from the cache")
     factors = (a["spatial"], a["temporal"]) + ((a["singular_values"],) if "singular_values" in a else ())
-    attrs = {"coupling": "operator" if linear else "joint"}
+    attrs = {"coupling": "operator" if linear else "joint", "description": _REGULARIZED_MEANING}
     if not linear:
         attrs.update(rank=int(len(a["singular_values"])), rank_tolerance=float(reg["rank_tolerance"]),
                      discarded=float(a["discarded"]))
@@ -230,6 +233,10 @@ def _regularized_recording(cache, config, levelset, regularizer, op, X):
     diagnostics = {k: a[k] for k in ("energy", "energy_time")}
     return steps.StoredMap(reg["name"], "V", "regularize", params, factors=factors, attrs=attrs,
                            diagnostics=diagnostics)
+
+
+_REGULARIZED_MEANING = "The interpolated map regularized along the cortex (still a scalp potential). " \
+                       + EEG_MAP_MEANING
 
 
 def _energies(results):
@@ -246,21 +253,28 @@ def _energies(results):
 
 def _eeg_inputs(config, mesh, warnings):
     """Signals (recorded or simulated), ground truth factors at the vertices if simulated, montage, sensors."""
-    from ..sensors import align, check_coregistration
+    from ..sensors import align, check_coregistration, read_transform
 
     scfg = config["sensors"]
-    montage = steps.load_montage(scfg["montage"], unit=scfg["unit"], bads=scfg["bads"] or None)
+    # no montage named: the positions digitized in the recording itself
+    montage = steps.load_montage(scfg["montage"] or config["signals"]["path"], unit=scfg["unit"],
+                                 bads=scfg["bads"] or None)
     if scfg["channels"]:
         keep = scfg["channels"]
         montage = montage.pick(steps.load_montage(keep).names if isinstance(keep, str) else keep)
-    truth = None
     if "signals" in config:
         g = config["signals"]
         sig = steps.load_signals(g["path"], layout=g["layout"], sfreq=g["sfreq"], unit=g["unit"],
                                  channels=g["channels"], tmin=g["tmin"], tmax=g["tmax"],
                                  average_reference=g["average_reference"])
         montage, sig = align(montage, sig)
-    else:
+    report = check_coregistration(montage, mesh.vertices, mesh.faces, surface_unit=mesh.unit,
+                                  transform=read_transform(scfg["trans"]) if scfg["trans"] else None,
+                                  scalp=_scalp(scfg, mesh))
+    warnings.extend(report.warnings)
+    montage = report.montage  # in the surface's frame
+    truth = None
+    if "signals" not in config:
         from ..synthetic import simulate_eeg
 
         y = config["synthetic"]
@@ -268,11 +282,21 @@ def _eeg_inputs(config, mesh, warnings):
                            noise=y["noise"] * 1e-6, model=y["model"], seed=y["seed"])
         sig = eeg.signals
         truth = eeg.potential_factors(mesh.vertices, unit=mesh.unit)
-    report = check_coregistration(montage, mesh.vertices, mesh.faces, surface_unit=mesh.unit)
-    warnings.extend(report.warnings)
     sensors = {"names": list(montage.names), "positions": montage.positions, "data": sig.data.T,
-               "sfreq": sig.sfreq}
+               "sfreq": sig.sfreq, "distance_to_surface": report.distances}
+    if report.scalp_distances is not None:
+        sensors["distance_to_scalp"] = report.scalp_distances
     return sig, truth, montage, sensors
+
+
+def _scalp(scfg, mesh):
+    """The head surface for the coregistration check: the configured one, MNE's fsaverage head for the
+    built-in fsaverage5 surfaces, else none."""
+    from ..sensors import fsaverage_scalp, read_scalp
+
+    if scfg["scalp"]:
+        return read_scalp(scfg["scalp"], unit=mesh.unit)
+    return fsaverage_scalp() if str(mesh.source).startswith(steps.BUILTIN_PREFIX) else None
 
 
 def _cached_operator(cache, config, montage, mesh):

@@ -348,7 +348,8 @@ class OutputFile:
     times : (T,) array, optional
         Frame times in seconds.
     sensors : dict, optional
-        ``names``, ``positions`` (metres) and optionally ``data`` (T, C), ``sfreq``.
+        ``names``, ``positions`` (metres) and optionally ``data`` (T, C), ``sfreq``,
+        ``distance_to_surface`` and ``distance_to_scalp`` (C,) (metres, the coregistration check's).
     levelset : SurfaceLevelSet, optional
         Stored under ``/levelset`` (one part) or ``/levelsets/<part>``.
     warnings : list of str
@@ -413,6 +414,7 @@ class ComputedMap:
     func: Callable
     source: Callable
     energy_samples: int = 32
+    attrs: dict = field(default_factory=dict)
 
 
 def _write_static(w, out: OutputFile, maps, computed):
@@ -421,7 +423,8 @@ def _write_static(w, out: OutputFile, maps, computed):
     w.write_surface(mesh.vertices, mesh.faces, unit=mesh.unit, parts=parts)
     if out.sensors is not None:
         s = out.sensors
-        w.write_sensors(s["names"], s["positions"], s.get("data"), unit="V", position_unit="m", sfreq=s.get("sfreq"))
+        w.write_sensors(s["names"], s["positions"], s.get("data"), unit="V", position_unit="m", sfreq=s.get("sfreq"),
+                        extra={k: s[k] for k in ("distance_to_surface", "distance_to_scalp") if k in s})
     if out.times is not None:
         w.write_times(out.times)
     if out.levelset is not None:
@@ -441,7 +444,8 @@ def _write_static(w, out: OutputFile, maps, computed):
         if probe.ndim != 2 or probe.shape[0] != V:
             raise ValueError(f"write_maps: frames must be (V, m) with V = {V}, got {probe.shape}")
         w.create_map(computed.name, out.n_frames, V, probe.shape[1], unit=computed.unit, step=computed.step,
-                     parameters=computed.parameters, diagnostics=True, energy_samples=computed.energy_samples)
+                     parameters=computed.parameters, diagnostics=True, energy_samples=computed.energy_samples,
+                     attrs=computed.attrs)
     w.set_warnings(list(out.warnings))
     w.mark_ready()
 

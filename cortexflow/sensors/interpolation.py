@@ -20,7 +20,14 @@ from .signals import Signals
 from .splines import fit_sphere, spline_operator
 
 __all__ = ["SensorOperator", "interpolation_operator", "project_to_surface", "apply_operator", "leave_one_out",
-           "METHODS"]
+           "METHODS", "EEG_MAP_MEANING"]
+
+#: what an EEG map on the cortex is (stated in the maps' HDF5 attributes, the report and ``map --help``)
+EEG_MAP_MEANING = ("An EEG map on the cortex is the scalp potential carried onto the cortex: each vertex gets the "
+                   "potential of the interpolated scalp field above it (spherical splines: at the vertex's radial "
+                   "projection onto the sensors' sphere; surface methods: interpolated along the surface between "
+                   "the sensors' projections). It is not a source estimate: no head model or inverse solution is "
+                   "involved, and the values are volts at the scalp, not source amplitudes.")
 
 #: the sensor interpolation methods (``interpolation_operator(method=...)``)
 METHODS = Registry("method", [

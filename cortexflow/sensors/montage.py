@@ -180,6 +180,28 @@ def _from_mne(dig, source):
     return Montage(list(ch_pos), np.array(list(ch_pos.values()), dtype=np.float64), source)
 
 
+def _from_recording(path):
+    """The digitized EEG positions stored in a recording MNE reads (FIF, BrainVision, EEGLAB, ...), in its
+    head frame (metres)."""
+    import mne
+
+    try:
+        if path.lower().endswith((".fif", ".fif.gz")):
+            info = mne.io.read_info(path, verbose="error")
+        else:
+            info = mne.io.read_raw(path, preload=False, verbose="error").info
+    except Exception as exc:  # MNE's readers raise many kinds
+        raise ValueError(f"montage {path!r}: MNE cannot read this file ({exc})") from None
+    dig = info.get_montage()
+    eeg = set(info.ch_names[i] for i in mne.pick_types(info, eeg=True, exclude=[]))
+    positions = {} if dig is None else {n: p for n, p in dig.get_positions()["ch_pos"].items()
+                                        if n in eeg and np.all(np.isfinite(p))}
+    if not positions:
+        raise ValueError(f"montage {path!r}: the recording holds no digitized EEG positions; give a montage "
+                         "(an MNE name such as fsaverage_1005, or an electrodes file)")
+    return Montage(list(positions), np.array(list(positions.values())), os.path.basename(path))
+
+
 def read_montage(source, unit=None, *, bads=None):
     """Read electrode positions.
 
@@ -195,7 +217,10 @@ def read_montage(source, unit=None, *, bads=None):
         - a plain CSV (comma) or TSV/TXT (tab) table ``name, x, y, z`` (header optional);
           ``unit`` is required;
         - an MNE ``DigMontage`` (e.g. from ``mne.channels.read_custom_montage`` for
-          ``.elc``, ``.sfp``, ``.bvef`` files), in metres.
+          ``.elc``, ``.sfp``, ``.bvef`` files), in metres;
+        - a recording MNE reads (``sub-01_raw.fif``, ...) whose digitization holds the EEG
+          positions, in its head frame (give the head -> MRI transform to
+          :func:`check_coregistration`).
     unit : {'m', 'cm', 'mm'}, optional
         Unit of the coordinates in a table.  Must agree with a BIDS sidecar if both exist.
     bads : sequence of str, optional
@@ -240,6 +265,8 @@ def read_montage(source, unit=None, *, bads=None):
             except ImportError:  # pragma: no cover - mne is a dependency
                 raise ValueError(f"montage {path!r}: not a table file and MNE is not installed") from None
             builtin = mne.channels.get_builtin_montages()
+            if path not in builtin and os.path.isfile(path):
+                return _from_recording(path).exclude(bads) if bads else _from_recording(path)
             if path not in builtin:
                 raise ValueError(
                     f"montage {path!r}: not a .csv/.tsv/.txt table and not an MNE built-in montage; "

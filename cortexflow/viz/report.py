@@ -1,9 +1,10 @@
 """A self-contained HTML report of one run, written next to its HDF5 file.
 
-The page embeds its figures (PNG, base64), so it can be mailed or archived
-alone: inputs with their SHA-256, the full configuration, warnings, the maps
-before and after regularization on lateral and medial views, energy curves and
-per-frame diagnostics.
+The page embeds its figures (PNG, base64) and an interactive view (plotly), so it can
+be mailed or archived alone: inputs with their SHA-256, the full configuration,
+warnings, what the maps are, the maps before and after regularization on lateral and
+medial views of each hemisphere with the electrodes, their time course, the sensors'
+coregistration table, energy curves and per-frame diagnostics.
 """
 from __future__ import annotations
 
@@ -18,6 +19,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from ..io import frame_rms, read
+from ..sensors.coregistration import SCALP_MEDIAN_MAX, SCALP_SENSOR_MAX
+from ..utils import length_factor
 from . import figures
 
 __all__ = ["write_report", "report_path", "display_frame", "result_figures"]
@@ -63,8 +66,10 @@ def _fmt(x) -> str:
 
 def result_figures(h5_path) -> dict:
     """The figures of a file: ``"maps"`` (up to four maps at the most informative frame, lateral and
-    medial views) and ``"energy_<map>"`` (energy along the flow for up to six frames).
-    Only that one frame of the maps is read."""
+    medial views of each hemisphere, electrodes as dots, in the unit that suits them: µV for EEG in
+    V), ``"time_course"`` (every map's RMS over the vertices along the frames, the frame shown
+    marked) and ``"energy_<map>"`` (energy along the flow for up to six frames, with units).
+    Only that one frame of the maps is read (the time course streams the file)."""
     t = display_frame(h5_path)
     res = read(h5_path, frames=[t])
     out = {}
@@ -73,17 +78,53 @@ def result_figures(h5_path) -> dict:
         when = f", t = {res.times[t]:.4g} s" if res.times is not None and len(res.times) > t else ""
         vec = first.data.shape[2] > 1
         shown = {name: _scalar(m.data[0]) for name, m in list(res.maps.items())[:4]}
-        out["maps"] = figures.surface_maps_figure(res.vertices, res.faces, shown, unit=first.unit,
+        factor, unit = figures.display_scale(first.unit, np.concatenate(list(shown.values())))
+        sensors = None
+        if res.sensors is not None and res.surface_unit:
+            sensors = res.sensors["positions"] / length_factor(res.surface_unit)
+        out["maps"] = figures.surface_maps_figure(res.vertices, res.faces,
+                                                  {k: v * factor for k, v in shown.items()}, unit=unit,
                                                   cmap="viridis" if vec else "RdBu_r",
-                                                  title=f"frame {t}{when}" + (" (vector norm)" if vec else ""))
+                                                  title=f"frame {t}{when}" + (" (vector norm)" if vec else ""),
+                                                  part_of=res.part_of, part_names=res.part_names, sensors=sensors)
+        n_frames = len(first.done)
+        if n_frames > 1:
+            curves = {name: frame_rms(h5_path, name) * factor for name in list(res.maps)[:4]}
+            times = res.times if res.times is not None and len(res.times) == n_frames else None
+            out["time_course"] = figures.time_course_figure(times, curves, unit=unit,
+                                                            mark=None if times is None else times[t])
     for name, m in res.maps.items():
         d = m.diagnostics
         if "energy" in d and np.any(np.isfinite(d["energy"])):
             pick = np.unique(np.linspace(0, len(d["energy"]) - 1, min(6, len(d["energy"]))).astype(int))
-            out[f"energy_{name}"] = figures.energy_figure(d["energy_time"][pick], d["energy"][pick],
-                                                          labels=[f"frame {k}" for k in pick],
-                                                          title=f"Energy along the flow: {name}")
+            length = res.surface_unit or ""
+            out[f"energy_{name}"] = figures.energy_figure(
+                d["energy_time"][pick], d["energy"][pick], labels=[f"frame {k}" for k in pick],
+                title=f"Energy along the flow: {name}", unit=f"{length}²" if length else "",
+                energy_unit=figures.energy_unit(m.parameters.get("flow"), m.parameters.get("p", 2.0), m.unit,
+                                                length))
     return out
+
+
+def _sensor_table(res) -> str:
+    """Per sensor: distance to the surface and to the scalp (the coregistration check's), in mm."""
+    s = res.sensors
+    if not s or "distance_to_surface" not in s:
+        return ""
+    scalp = s.get("distance_to_scalp")
+    rows = []
+    for k, name in enumerate(s["names"]):
+        row = [name, f"{1e3 * s['distance_to_surface'][k]:.1f}"]
+        if scalp is not None:
+            far = scalp[k] > SCALP_SENSOR_MAX
+            row += [f"{1e3 * scalp[k]:.1f}", f"over {SCALP_SENSOR_MAX * 1e3:.0f} mm off the scalp" if far else ""]
+        rows.append(row)
+    header = ("sensor", "to the surface (mm)") + (("to the scalp (mm)", "") if scalp is not None else ())
+    text = ("<p>Electrodes sit on the scalp: in the surface's frame they lie within a few mm of a head surface "
+            f"(median under {SCALP_MEDIAN_MAX * 1e3:.0f} mm in a right frame) and 1-4 cm above the cortex.</p>")
+    if scalp is not None:
+        text += f"<p>Median distance to the scalp: {1e3 * np.median(scalp):.1f} mm.</p>"
+    return "<h2>Sensors and coregistration</h2>" + text + _table(rows, header=header)
 
 
 _CSS = """body{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}
@@ -92,7 +133,7 @@ th{background:#f0f0f0}pre{background:#f7f7f7;padding:1em;overflow-x:auto;font-si
 .warn{background:#fff3cd;border:1px solid #e0c060;padding:0.5em 1em}img{max-width:100%}"""
 
 
-def write_report(h5_path, out=None, *, warnings=None, summary=None, title=None) -> Path:
+def write_report(h5_path, out=None, *, warnings=None, summary=None, title=None, viewer=True) -> Path:
     """Write the HTML report of a cortexflow file.
 
     Parameters
@@ -106,6 +147,9 @@ def write_report(h5_path, out=None, *, warnings=None, summary=None, title=None) 
     summary : dict, optional
         Extra ``{label: value}`` rows (e.g. errors against a ground truth).
     title : str, optional
+    viewer : bool
+        Embed the interactive view of the first map (plotly, its JavaScript included: the page
+        stays self-contained, a few MB larger).
 
     Returns
     -------
@@ -141,9 +185,20 @@ def write_report(h5_path, out=None, *, warnings=None, summary=None, title=None) 
     parts.append(_table([(m.name, "×".join(map(str, (len(m.done),) + m.data.shape[1:])), m.unit, m.step,
                           json.dumps(m.parameters))
                          for m in res.maps.values()], header=("map", "shape (T, V, m)", "unit", "step", "parameters")))
+    meanings = {m.attrs["description"] for m in res.maps.values() if m.attrs.get("description")}
+    parts.extend(f"<p><b>What the maps are.</b> {html.escape(text)}</p>" for text in sorted(meanings))
     figs = result_figures(h5_path)
     if "maps" in figs:
         parts.append("<h2>Before and after</h2>" + _img(figures.png_bytes(figs.pop("maps")), "maps"))
+    if "time_course" in figs:
+        parts.append("<h2>Time course</h2>" + _img(figures.png_bytes(figs.pop("time_course")), "time course"))
+    if viewer and res.maps and res.vertices is not None:
+        from .viewer import viewer_html
+
+        parts.append("<h2>Interactive view</h2><p>Drag to turn, scroll to zoom, the slider picks the frame "
+                     "(<code>cortexflow view</code> writes this view alone).</p>"
+                     + viewer_html(h5_path, full_html=False))
+    parts.append(_sensor_table(res))
     parts.append("<h2>Diagnostics</h2>")
     for name, m in res.maps.items():
         d = m.diagnostics
