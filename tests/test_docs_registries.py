@@ -4,6 +4,7 @@ from pathlib import Path
 import pytest
 
 from cortexflow.flows import CONSTRAINTS, FLOWS, INTEGRATORS
+from cortexflow.io.export import EXPORT_FORMATS
 from cortexflow.pipeline.backends import BACKENDS
 from cortexflow.pipeline.config import SCHEMA
 from cortexflow.sensors.interpolation import METHODS
@@ -12,7 +13,8 @@ from cortexflow.synthetic.eeg import HEAD_MODELS
 from cortexflow.utils import LENGTH_UNITS, VOLTAGE_UNITS
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
-REGISTRIES = [FLOWS, CONSTRAINTS, INTEGRATORS, METHODS, BACKENDS, LENGTH_UNITS, VOLTAGE_UNITS, LAYOUTS, HEAD_MODELS]
+REGISTRIES = [FLOWS, CONSTRAINTS, INTEGRATORS, METHODS, BACKENDS, LENGTH_UNITS, VOLTAGE_UNITS, LAYOUTS, HEAD_MODELS,
+              EXPORT_FORMATS]
 
 
 @pytest.mark.parametrize("registry", REGISTRIES, ids=lambda r: r.concept)
@@ -39,3 +41,4 @@ def test_command_line_choices_are_the_registries():
     assert options["flow"] == FLOWS.names and options["constraint"] == CONSTRAINTS.names
     assert options["method"] == METHODS.names and options["backend"] == BACKENDS.names
     assert options["unit"] == LENGTH_UNITS.names and options["layout"] == LAYOUTS.names
+    assert {a.dest: a.choices for a in sub["export"]._actions if a.choices}["format"] == EXPORT_FORMATS.names

@@ -107,6 +107,13 @@ def run_demo(out_dir="cortexflow-demo", *, overwrite=False, quiet=False) -> dict
         "mean correlation, interpolated vs truth": interp_corr,
         "mean correlation, regularized vs truth": reg_corr,
     }
+    # the 2 mm grid is coarse on purpose (the demo runs in seconds): what the fold check says of it is
+    # explained in the summary, not raised at the user; any other warning is reported as one
+    coarse = [w for w in result.warnings if "opposite bank" in w]
+    if coarse:
+        summary["grid, coarse on purpose"] = (f"{res.levelset['spacing'][0]:g} mm so that the demo runs in seconds; "
+                                              f"at that spacing {'; '.join(coarse)} (expected: the default spacing "
+                                              "for this surface, 0.75 mm, resolves more, at a higher cost)")
     made = render(result.output, summary=summary, warnings=None, title="cortexflow demo")
     seconds = time.perf_counter() - start
     summary["wall time (s)"] = seconds
@@ -115,7 +122,8 @@ def run_demo(out_dir="cortexflow-demo", *, overwrite=False, quiet=False) -> dict
         for k, v in summary.items():
             print(f"  {k}: {v if isinstance(v, str) else f'{v:.4g}'}")
         for w in result.warnings:
-            print(f"  warning: {w}")
+            if w not in coarse:
+                print(f"  warning: {w}")
         print(f"  wrote {result.output}")
         print(f"  report {made['report']}")
         for f in made["figures"]:

@@ -67,7 +67,8 @@ def run_frames(func, get_frame, todo, on_result, *, backend="serial", workers=No
     todo = [int(i) for i in todo]
     check_option("backend", backend, BACKENDS.names)
     total = len(todo) if total is None else int(total)
-    bar = progress_bar(total, desc, "frame", initial=total - len(todo), show=False if quiet else None)
+    # one frame: the flow's own bar (its steps) says how far it is
+    bar = progress_bar(total, desc, "frame", initial=total - len(todo), show=False if quiet or total == 1 else None)
     try:
         if not todo:
             return

@@ -213,6 +213,8 @@ def _regularized_recording(cache, config, levelset, regularizer, op, X):
                    levelset.spacing, op, X)
 
     def compute():
+        logger.info("regularizing the recording (%s flow, %s): %d sensor columns on %d band nodes", reg["flow"],
+                    "the operator" if linear else "the sensor subspace", op.shape[1], levelset.band_size)
         if linear:
             R, results = regularize_operator(levelset, op, regularizer.flow, regularizer.time)
             return {"spatial": R, "temporal": X, **_energies(results)}
@@ -302,9 +304,14 @@ def _scalp(scfg, mesh):
 def _cached_operator(cache, config, montage, mesh):
     key = hash_key("operator", __version__, config["interpolate"], list(montage.names), montage.positions,
                    mesh.vertices, mesh.faces, mesh.unit)
-    arrays, _ = cache.get_or_compute(
-        "operator", key,
-        lambda: {"matrix": steps.sensor_operator(montage, mesh, method=config["interpolate"]["method"])})
+    def compute():
+        logger.info("sensor operator: %s interpolation of %d channels onto %d vertices",
+                    config["interpolate"]["method"], len(montage.names), len(mesh.vertices))
+        return {"matrix": steps.sensor_operator(montage, mesh, method=config["interpolate"]["method"])}
+
+    arrays, hit = cache.get_or_compute("operator", key, compute)
+    if hit:
+        logger.info("sensor operator: from the cache")
     return arrays["matrix"]
 
 

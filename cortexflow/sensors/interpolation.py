@@ -361,5 +361,5 @@ def leave_one_out(montage, values, method="spline", *, vertices=None, faces=None
         keep = np.arange(len(montage)) != i
         op = interpolation_operator(montage.exclude([name]), montage.positions[i:i + 1], None, method,
                                     surface_unit="m", **params)
-        predicted[i] = op.matrix @ values[keep]
+        predicted[i] = (op.matrix @ values[keep])[0]  # the one target's row: a value, or (K,) for (C, K)
     return predicted
