@@ -67,12 +67,15 @@ def cortex_mask():
             for h, m in (("left", mask[:10242]), ("right", mask[10242:]))]
 
 
+# the process's own high-water mark (VmHWM; getrusage's maxrss would carry the parent's across exec)
 _MEASURE = """
-import resource, sys, time
+import sys, time
 from cortexflow.io.export import export_map
 start = time.perf_counter()
 export_map(sys.argv[1], None, sys.argv[2], sys.argv[3])
-print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, time.perf_counter() - start)
+seconds = time.perf_counter() - start
+hwm = [line.split()[1] for line in open("/proc/self/status") if line.startswith("VmHWM")][0]
+print(int(hwm) / 1024, seconds)
 """
 
 

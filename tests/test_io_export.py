@@ -147,3 +147,25 @@ def test_export_command(two_hemisphere_file, tmp_path, capsys):
 
 def test_registry_names():
     assert EXPORT_FORMATS.names == ("gifti", "mgh", "cifti", "stc", "npy")
+
+
+def test_one_hemisphere_named_by_its_mesh_or_by_hemi(tmp_path):
+    from cortexflow.io import Writer
+    from data_synth.surfaces import icosphere
+
+    mne = pytest.importorskip("mne")
+    v, f = icosphere(2, radius=50.0)
+    for mesh, name in (("/data/sub-01/surf/rh.pial", "named.h5"), ("brain.obj", "unnamed.h5")):
+        with Writer(tmp_path / name, key="k", config={"mesh": {"path": mesh}}) as w:
+            w.write_surface(v, f)
+            w.create_map("input", 1, len(v), 1, unit="mm")
+            w.write_frames("input", 0, v[None, :, :1])
+            w.mark_ready()
+            w.finish()
+    (gii,) = export_map(tmp_path / "named.h5", None, "gifti", tmp_path / "n")
+    assert gii.name == "n.rh.func.gii" and nib.load(gii).meta["AnatomicalStructurePrimary"] == "CortexRight"
+    with pytest.raises(ValueError, match="needs the hemisphere of every part.*hemi="):
+        export_map(tmp_path / "unnamed.h5", None, "cifti", tmp_path / "u")
+    (lh, rh) = export_map(tmp_path / "unnamed.h5", None, "stc", tmp_path / "u", hemi="lh")
+    stc = mne.read_source_estimate(lh)
+    assert [len(x) for x in stc.vertices] == [len(v), 0] and stc.tstep == 1.0

@@ -62,3 +62,24 @@ def test_one_frame_has_no_time_course(tmp_path):
         w.mark_ready()
         w.finish()
     assert set(result_figures(tmp_path / "one.h5")) == {"maps"}
+
+
+def test_eeg_energy_in_microvolts(tmp_path):
+    from cortexflow.io import Writer
+    from data_synth.surfaces import icosphere
+
+    v, f = icosphere(2, radius=50.0)
+    with Writer(tmp_path / "e.h5", key="k", config={}) as w:
+        w.write_surface(v, f)
+        w.create_map("regularized", 2, len(v), 1, unit="V", parameters={"flow": "beltrami"}, diagnostics=True,
+                     energy_samples=3)
+        for i in range(2):
+            w.write_frame("regularized", i, 1e-6 * v[:, :1], {"energy_initial": 4e-12, "energy_final": 1e-12,
+                                                               "seconds": 1.0, "steps": 3, "residual": np.nan,
+                                                               "energy": np.array([4e-12, 2e-12, 1e-12]),
+                                                               "energy_time": np.array([0.0, 1.0, 2.0])})
+        w.mark_ready()
+        w.finish()
+    ax = result_figures(tmp_path / "e.h5")["energy_regularized"].axes[0]
+    assert ax.get_ylabel() == "energy (µV²)" and ax.get_xlabel() == "flow time (mm²)"
+    assert np.allclose(ax.lines[0].get_ydata(), [4.0, 2.0, 1.0])

@@ -320,7 +320,9 @@ def _stc(src: _Source, out, parts):
         return [target]
     tmin, tstep = _stc_timing(src)
     written = []
-    for hemi, verts in parts:
+    by = dict(parts)
+    for hemi in ("lh", "rh"):  # both files, as MNE writes them (a hemisphere not there has no vertices)
+        verts = by.get(hemi, np.zeros(0, dtype=np.int64))
         target = Path(f"{stem}-{hemi}.stc")
         tmp = target.with_name(target.name + ".tmp")
         # MNE's .stc layout (mne.source_estimate._write_stc): big-endian tmin and tstep in ms, the

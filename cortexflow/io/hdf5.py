@@ -711,6 +711,8 @@ def describe(path) -> str:
             params = json.loads(g.attrs.get("parameters", "{}"))
             if params:
                 lines.append(f"    parameters: {json.dumps(params, sort_keys=True)}")
+            if g.attrs.get("description"):
+                lines.append(f"    what it is: {g.attrs['description']}")
             if "diagnostics" in f and name in f["diagnostics"] and done.any():
                 dg = f["diagnostics"][name]
                 if "seconds" in dg:

@@ -69,6 +69,8 @@ def _input_files(config) -> dict:
     for section, key in _FILE_KEYS:
         value = config.get(section, {}).get(key)
         for n, item in enumerate(value if isinstance(value, list) else [value]):
+            if section == "mask" and item and not Path(item).is_file():
+                item = str(item).rpartition(":")[0] or item  # an annotation with region names: FILE:name,name
             if item and not str(item).startswith(steps.BUILTIN_PREFIX) and Path(item).is_file():
                 out[(section, key, n)] = Path(item)
     return out

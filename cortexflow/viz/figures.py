@@ -16,8 +16,8 @@ import numpy as np  # noqa: E402
 from matplotlib.colors import Normalize  # noqa: E402
 from mpl_toolkits.mplot3d.art3d import Poly3DCollection  # noqa: E402
 
-__all__ = ["surface_maps_figure", "energy_figure", "time_course_figure", "display_scale", "energy_unit", "save",
-           "png_bytes", "VIEWS"]
+__all__ = ["surface_maps_figure", "energy_figure", "time_course_figure", "display_scale", "energy_unit",
+           "energy_exponent", "save", "png_bytes", "VIEWS"]
 
 # (elevation, azimuth) of the camera; a left hemisphere is seen laterally from -x
 VIEWS = {"lateral": (0.0, 180.0), "medial": (0.0, 0.0), "dorsal": (90.0, 270.0), "ventral": (-90.0, 90.0)}
@@ -38,14 +38,21 @@ def display_scale(unit, values=None):
     return 1e9, "nV"
 
 
+def energy_exponent(flow, p) -> float:
+    """The power of the data unit in a flow's energy: p for the p-harmonic family (2: heat, isotropic;
+    1: TV), 2 for Beltrami's excess area over beta^2."""
+    if flow in ("beltrami", "heat", "isotropic"):
+        return 2.0
+    return 1.0 if flow == "tv" else float(p)
+
+
 def energy_unit(flow, p, data_unit, length_unit) -> str:
-    """The unit of a flow's energy: (data unit)^p (length unit)^(2 - p) for the p-harmonic family
-    (p = 2: heat, isotropic; p = 1: TV), (data unit)^2 for Beltrami's excess area over beta^2."""
+    """The unit of a flow's energy: (data unit)^q (length unit)^(2 - q), q = :func:`energy_exponent`."""
     u, L = data_unit or "data unit", length_unit or "length unit"
-    if flow == "beltrami" or flow in ("heat", "isotropic") or (flow == "pharmonic" and p == 2.0):
+    q = energy_exponent(flow, p)
+    if q == 2.0:
         return f"{u}²"
-    p = 1.0 if flow == "tv" else float(p)
-    return f"{u}^{p:g} {L}^{2 - p:g}" if p != 1.0 else f"{u} {L}"
+    return f"{u}^{q:g} {L}^{2 - q:g}" if q != 1.0 else f"{u} {L}"
 
 
 def _hemisphere_views(vertices, views, side=None):

@@ -98,11 +98,14 @@ def result_figures(h5_path) -> dict:
         if "energy" in d and np.any(np.isfinite(d["energy"])):
             pick = np.unique(np.linspace(0, len(d["energy"]) - 1, min(6, len(d["energy"]))).astype(int))
             length = res.surface_unit or ""
+            flow, p = m.parameters.get("flow"), m.parameters.get("p", 2.0)
+            # EEG energies in µV to the energy's power of the data unit
+            factor, unit = (1e6, "µV") if m.unit == "V" else (1.0, m.unit)
+            scale = factor ** figures.energy_exponent(flow, p)
             out[f"energy_{name}"] = figures.energy_figure(
-                d["energy_time"][pick], d["energy"][pick], labels=[f"frame {k}" for k in pick],
+                d["energy_time"][pick], d["energy"][pick] * scale, labels=[f"frame {k}" for k in pick],
                 title=f"Energy along the flow: {name}", unit=f"{length}²" if length else "",
-                energy_unit=figures.energy_unit(m.parameters.get("flow"), m.parameters.get("p", 2.0), m.unit,
-                                                length))
+                energy_unit=figures.energy_unit(flow, p, unit, length))
     return out
 
 
