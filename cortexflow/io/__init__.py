@@ -1,4 +1,5 @@
 """Reading and writing cortexflow files (HDF5; layout in ``docs/hdf5-format.md``)."""
+from .export import EXPORT_FORMATS, export_map, hemispheres, to_source_estimate
 from .hdf5 import (
     FORMAT,
     FORMAT_VERSION,
@@ -17,6 +18,10 @@ from .hdf5 import (
 )
 
 __all__ = [
+    "EXPORT_FORMATS",
+    "export_map",
+    "hemispheres",
+    "to_source_estimate",
     "FORMAT",
     "FORMAT_VERSION",
     "FormatError",

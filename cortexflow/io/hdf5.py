@@ -232,10 +232,14 @@ class Writer:
             g.attrs["part_names"] = _json_attr([str(n) for n in names])
             _static(g, "part", np.asarray(part_of, dtype=np.int32))
 
-    def write_sensors(self, names, positions, data=None, *, unit="V", position_unit="m", sfreq=None, extra=None):
+    def write_sensors(self, names, positions, data=None, *, unit="V", position_unit="m", sfreq=None, extra=None,
+                      attrs=None):
         """``/sensors/names``, ``/sensors/positions`` (C, 3) and ``/sensors/data`` (T, C); ``extra``: more
-        per-sensor arrays in metres (the coregistration check's ``distance_to_surface``, ...)."""
+        per-sensor arrays in metres (the coregistration check's ``distance_to_surface``, ...); ``attrs``:
+        attributes of the group (the check's thresholds, m)."""
         g = _group(self._file, "sensors")
+        for key, value in (attrs or {}).items():
+            g.attrs[key] = value
         g.create_dataset("names", data=np.array([str(n) for n in names], dtype=h5py.string_dtype()))
         pos = g.create_dataset("positions", data=np.asarray(positions, dtype=np.float64))
         pos.attrs["unit"] = position_unit
@@ -612,6 +616,7 @@ def read(path, *, maps=None, frames=None, vertices=None) -> Result:
             for key in ("distance_to_surface", "distance_to_scalp"):
                 if key in s:
                     res.sensors[key] = s[key][...]
+            res.sensors.update({k: float(v) for k, v in s.attrs.items() if k.startswith("scalp_")})
             if "data" in s:
                 res.sensors.update(data=s["data"][tsel], unit=str(s["data"].attrs.get("unit", "")),
                                    sampling_rate=float(s["data"].attrs.get("sampling_rate", np.nan)))

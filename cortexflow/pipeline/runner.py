@@ -20,6 +20,7 @@ from .._version import __version__
 from ..io import OutputExistsError, partial_path
 from . import steps
 from ..mesh.recording import is_linear, joint_flow, regularize_operator, regularize_recording
+from ..sensors.coregistration import SCALP_MEDIAN_MAX, SCALP_SENSOR_MAX
 from ..sensors.interpolation import EEG_MAP_MEANING
 from ..utils import logger, use_log_level
 from .cache import Cache, hash_key
@@ -290,6 +291,7 @@ def _eeg_inputs(config, mesh, warnings):
                "sfreq": sig.sfreq, "distance_to_surface": report.distances}
     if report.scalp_distances is not None:
         sensors["distance_to_scalp"] = report.scalp_distances
+        sensors["attrs"] = {"scalp_median_max": SCALP_MEDIAN_MAX, "scalp_sensor_max": SCALP_SENSOR_MAX}
     return sig, truth, montage, sensors
 
 

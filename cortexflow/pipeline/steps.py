@@ -349,7 +349,8 @@ class OutputFile:
         Frame times in seconds.
     sensors : dict, optional
         ``names``, ``positions`` (metres) and optionally ``data`` (T, C), ``sfreq``,
-        ``distance_to_surface`` and ``distance_to_scalp`` (C,) (metres, the coregistration check's).
+        ``distance_to_surface`` and ``distance_to_scalp`` (C,) (metres, the coregistration check's),
+        ``attrs`` (the check's thresholds, stored as attributes of ``/sensors``).
     levelset : SurfaceLevelSet, optional
         Stored under ``/levelset`` (one part) or ``/levelsets/<part>``.
     warnings : list of str
@@ -424,7 +425,8 @@ def _write_static(w, out: OutputFile, maps, computed):
     if out.sensors is not None:
         s = out.sensors
         w.write_sensors(s["names"], s["positions"], s.get("data"), unit="V", position_unit="m", sfreq=s.get("sfreq"),
-                        extra={k: s[k] for k in ("distance_to_surface", "distance_to_scalp") if k in s})
+                        extra={k: s[k] for k in ("distance_to_surface", "distance_to_scalp") if k in s},
+                        attrs=s.get("attrs"))
     if out.times is not None:
         w.write_times(out.times)
     if out.levelset is not None:

@@ -19,7 +19,6 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from ..io import frame_rms, read
-from ..sensors.coregistration import SCALP_MEDIAN_MAX, SCALP_SENSOR_MAX
 from ..utils import length_factor
 from . import figures
 
@@ -115,16 +114,19 @@ def _sensor_table(res) -> str:
     if not s or "distance_to_surface" not in s:
         return ""
     scalp = s.get("distance_to_scalp")
+    # the check's thresholds, as the run stored them
+    sensor_max, median_max = s.get("scalp_sensor_max", np.inf), s.get("scalp_median_max", np.inf)
     rows = []
     for k, name in enumerate(s["names"]):
         row = [name, f"{1e3 * s['distance_to_surface'][k]:.1f}"]
         if scalp is not None:
-            far = scalp[k] > SCALP_SENSOR_MAX
-            row += [f"{1e3 * scalp[k]:.1f}", f"over {SCALP_SENSOR_MAX * 1e3:.0f} mm off the scalp" if far else ""]
+            far = scalp[k] > sensor_max
+            row += [f"{1e3 * scalp[k]:.1f}", f"over {sensor_max * 1e3:.0f} mm off the scalp" if far else ""]
         rows.append(row)
     header = ("sensor", "to the surface (mm)") + (("to the scalp (mm)", "") if scalp is not None else ())
-    text = ("<p>Electrodes sit on the scalp: in the surface's frame they lie within a few mm of a head surface "
-            f"(median under {SCALP_MEDIAN_MAX * 1e3:.0f} mm in a right frame) and 1-4 cm above the cortex.</p>")
+    text = "<p>Electrodes sit on the scalp: in the surface's frame they lie within a few mm of a head surface"
+    text += (f" (median under {median_max * 1e3:.0f} mm in a right frame)" if np.isfinite(median_max) else "")
+    text += " and 1-4 cm above the cortex.</p>"
     if scalp is not None:
         text += f"<p>Median distance to the scalp: {1e3 * np.median(scalp):.1f} mm.</p>"
     return "<h2>Sensors and coregistration</h2>" + text + _table(rows, header=header)
