@@ -60,11 +60,24 @@ def scalp_check():
 
 
 def cortex_mask():
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
     from cortexflow.pipeline.steps import load_mask, load_mesh
 
-    mask = load_mask("fsaverage5:cortex", load_mesh("fsaverage5:white"))
-    return [{"item": "fsaverage5:cortex", "hemisphere": h, "left_out": int((~m).sum()), "vertices": len(m)}
-            for h, m in (("left", mask[:10242]), ("right", mask[10242:]))]
+    mesh = load_mesh("fsaverage5:white")
+    mask = load_mask("fsaverage5:cortex", mesh)
+    rows = []
+    for h, part in (("left", slice(0, 10242)), ("right", slice(10242, 20484))):
+        out = ~mask[part]
+        faces = mesh.faces[np.all((mesh.faces >= part.start) & (mesh.faces < part.stop), axis=1)] - part.start
+        edges = np.vstack([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+        edges = edges[out[edges[:, 0]] & out[edges[:, 1]]]
+        graph = sp.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(len(out),) * 2)
+        labels = connected_components(graph, directed=False)[1][out]
+        rows.append({"item": "fsaverage5:cortex", "hemisphere": h, "left_out": int(out.sum()), "vertices": len(out),
+                     "largest_region": int(np.bincount(labels).max())})
+    return rows
 
 
 # the process's own high-water mark (VmHWM; getrusage's maxrss would carry the parent's across exec)
