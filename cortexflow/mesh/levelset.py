@@ -142,7 +142,8 @@ class MeshLevelSet:
         check_tag_threshold(self.manifold.tag_min_dot, self.manifold.name)
         labels = node_labels(self.faces, self.closest_face, self.barycentric, inside)
         m = self.manifold
-        manifold = BandedManifold(m.band, m.closest, m.normals, tags=label_tags(m.tags, labels), name=m.name,
+        tags = np.zeros((len(m.band), 0)) if m.tags is None else m.tags
+        manifold = BandedManifold(m.band, m.closest, m.normals, tags=label_tags(tags, labels), name=m.name,
                                   tag_min_dot=m.tag_min_dot)
         return replace(self, manifold=manifold, vertex_labels=inside, node_labels=labels)
 
