@@ -169,3 +169,26 @@ def test_one_hemisphere_named_by_its_mesh_or_by_hemi(tmp_path):
     (lh, rh) = export_map(tmp_path / "unnamed.h5", None, "stc", tmp_path / "u", hemi="lh")
     stc = mne.read_source_estimate(lh)
     assert [len(x) for x in stc.vertices] == [len(v), 0] and stc.tstep == 1.0
+
+
+def test_vector_maps_and_unnamed_parts(tmp_path):
+    """A vector map goes to GIFTI as (V, 3) arrays and is refused, with the reason, by one-value formats;
+    the parts of a surface that names no hemisphere get numbered files."""
+    from cortexflow.io import Writer
+    from data_synth.surfaces import icosphere
+
+    v, f = icosphere(2, radius=50.0)
+    V2, F2 = np.vstack([v, v + [120.0, 0, 0]]), np.vstack([f, f + len(v)])
+    with Writer(tmp_path / "vec.h5", key="k", config={"mesh": {"path": "brain.obj"}}) as w:
+        w.write_surface(V2, F2, parts=(["part 0", "part 1"], np.repeat([0, 1], len(v))))
+        w.create_map("field", 2, len(V2), 3, unit="a.u.")
+        w.write_frames("field", 0, np.stack([V2, 2 * V2]))
+        w.mark_ready()
+        w.finish()
+    files = export_map(tmp_path / "vec.h5", "field", "gifti", tmp_path / "vec")
+    assert [p.name for p in files] == ["vec.part0.func.gii", "vec.part1.func.gii"]
+    img = nib.load(files[1])
+    assert img.darrays[1].data.shape == (len(v), 3) and img.darrays[1].intent == 1007  # NIFTI_INTENT_VECTOR
+    np.testing.assert_allclose(img.darrays[1].data, 2 * V2[len(v):], rtol=1e-6)
+    with pytest.raises(ValueError, match="3 values per vertex.*gifti or npy"):
+        export_map(tmp_path / "vec.h5", "field", "mgh", tmp_path / "vec")

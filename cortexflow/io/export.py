@@ -68,6 +68,11 @@ def hemispheres(path, hemi=None) -> list:
     return out
 
 
+def _tag(hemi, k, parts):
+    """A part's tag in file names: its hemisphere, else its number when there are several parts."""
+    return hemi or (f"part{k}" if len(parts) > 1 else None)
+
+
 def _need_hemis(path, parts, fmt):
     if any(h is None for h, _ in parts) or len({h for h, _ in parts}) != len(parts):
         names = [h for h, _ in parts]
@@ -171,8 +176,9 @@ def _gifti(src: _Source, out, parts):
 
     stem, _ = _stem(out, src, (".func.gii", ".gii"))
     written = []
-    for hemi, verts in parts:
-        target = Path(f"{stem}.{hemi}.func.gii" if hemi else f"{stem}.func.gii")
+    for k, (hemi, verts) in enumerate(parts):
+        tag = _tag(hemi, k, parts)
+        target = Path(f"{stem}.{tag}.func.gii" if tag else f"{stem}.func.gii")
         meta = {"Name": src.name, "cortexflow_unit": src.meta["unit"], "cortexflow_step": src.meta["step"],
                 "cortexflow_parameters": json.dumps(src.meta["parameters"], sort_keys=True),
                 "cortexflow_description": src.meta["description"], "cortexflow_source": src.meta["source"]}
@@ -214,8 +220,9 @@ def _mgh(src: _Source, out, parts):
     stem, suffix = _stem(out, src, (".mgz", ".mgh"))
     suffix = suffix or ".mgh"
     written = []
-    for hemi, verts in parts:
-        name = f"{hemi}.{stem.name}{suffix}" if hemi else f"{stem.name}{suffix}"
+    for k, (hemi, verts) in enumerate(parts):
+        tag = _tag(hemi, k, parts)
+        name = f"{tag}.{stem.name}{suffix}" if tag else f"{stem.name}{suffix}"
         target = stem.with_name(name)
         hdr = MGHHeader()
         hdr.set_data_dtype(np.float32)

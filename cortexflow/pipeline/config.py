@@ -167,7 +167,11 @@ def _check_value(where, key, spec, value):
 
 
 def _resolve(base, value):
-    """A path relative to the configuration file's directory (built-in names stay as they are)."""
+    """A path relative to the configuration file's directory (built-in names stay as they are; an
+    annotation's region names, ``FILE.annot:name,name``, stay after the resolved file)."""
+    head, _, names = value.rpartition(":")
+    if head and Path(head).suffix.lower() in (".annot", ".gii"):
+        return f"{_resolve(base, head)}:{names}"
     return value if ":" in value else str((Path(base) / value).resolve())
 
 
