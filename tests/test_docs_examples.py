@@ -49,6 +49,12 @@ def test_leave_one_out_with_the_documented_shapes():
     assert np.abs(one - z).max() < 0.05 * np.abs(z).max()
 
 
+def test_map_help_says_what_an_eeg_map_is(capsys):
+    assert cli.main(["map", "--help"]) == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert "scalp potential carried onto the cortex" in text and "not a source estimate" in text
+
+
 def test_debug_after_the_subcommand(tmp_path, capsys):
     missing = str(tmp_path / "none.h5")
     assert cli.main(["inspect", missing, "--debug"]) == cli.EXIT_BAD_INPUT

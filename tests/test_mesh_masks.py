@@ -51,6 +51,15 @@ def test_nothing_crosses_the_border(flow, t):
     assert np.abs(unmasked[0, mask, 0] - 2.0).max() > 0.1  # without the mask the outside leaks in
 
 
+def test_smooth_vertex_values_takes_a_mask():
+    from cortexflow.mesh import smooth_vertex_values
+
+    v, f, _, mask = _hemisphere_case(3, 0.1)
+    u = np.where(mask, 1.0, 5.0)
+    out, _ = smooth_vertex_values(v, f, u, "heat", time=0.02, spacing=0.1, unit="m", mask=mask)
+    assert np.abs(out[0, mask, 0] - 1.0).max() < 1e-8 and np.array_equal(out[0, ~mask, 0], u[~mask])
+
+
 def test_a_part_outside_the_mask_keeps_its_values():
     v, f = icosphere(3, radius=1.0)
     mesh = Mesh(np.vstack([v, v + [3.0, 0, 0]]), np.vstack([f, f + len(v)]), "m", "two", ("left", "right"),
@@ -149,6 +158,7 @@ def test_thickness_in_fsaverage5_cortex_stays_in_the_cortex_range(tmp_path, caps
     assert np.array_equal(y[~cortex], x[~cortex])
     assert x[cortex].min() <= y[cortex].min() and y[cortex].max() <= x[cortex].max()
     assert res.config["mask"]["path"] == "fsaverage5:cortex_left"
+    assert res.maps["regularized"].parameters["mask"] == "fsaverage5:cortex_left"
     assert cli.main(argv + ["--overwrite"]) == 0
     unmasked = read(out).maps["regularized"].data[0, :, 0]
     assert unmasked[cortex].min() < x[cortex].min()  # without the mask: pulled below the cortex's range

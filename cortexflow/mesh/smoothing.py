@@ -147,7 +147,8 @@ def _keep_outside(levelset, frames, regularized):
 def smooth_vertex_values(vertices, faces, values, flow, time: float | None = None, spacing: float | None = None,
                          unit: str = "mm", fwhm: float | None = None, *, beta: float | None = None,
                          p: float | None = None, epsilon: float | None = None, half_width: float | None = None,
-                         allow_self_intersections: bool = False, progress: bool | None = None, name: str = "mesh"):
+                         allow_self_intersections: bool = False, progress: bool | None = None, name: str = "mesh",
+                         mask=None):
     """Regularize per-vertex values intrinsically on the surface of a closed mesh.
 
     Parameters
@@ -184,6 +185,9 @@ def smooth_vertex_values(vertices, faces, values, flow, time: float | None = Non
         Progress bars for the flow (default: the package logger's level).
     name : str
         Used in messages.
+    mask : (V,) bool array, optional
+        The region the flow runs on (see :mod:`cortexflow.mesh.masks`): values outside it are
+        returned as they are and nothing diffuses across its border.
 
     Returns
     -------
@@ -217,6 +221,8 @@ def smooth_vertex_values(vertices, faces, values, flow, time: float | None = Non
     start = _time.perf_counter()
     mesh = Mesh(*validate_arrays(vertices, faces, name), unit=unit, source=name)
     ls = surface_level_set(mesh, spacing, half_width=half_width, allow_self_intersections=allow_self_intersections)
+    if mask is not None:
+        ls = ls.with_mask(mask)
     seconds_ls = _time.perf_counter() - start
     regularized, results = regularize_vertices(ls, frames, flow_obj, time, progress=progress)
     info = {"spacing": ls.spacing, "half_width": ls.half_width, "band_size": ls.band_size, "unit": unit,

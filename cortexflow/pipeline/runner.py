@@ -169,6 +169,8 @@ def _run(config, key, output, cache, quiet):
     reg = config["regularize"]
     regularizer = steps.Regularizer(levelset, reg["flow"], time=reg["time"], fwhm=reg["fwhm"], beta=reg["beta"],
                                     p=reg["p"], epsilon=reg["epsilon"], constraint=reg["constraint"])
+    if "mask" in config:
+        regularizer.parameters["mask"] = config["mask"]["path"]
     sensors = times = computed = None
     if "values" in config:
         vcfg = config["values"]
