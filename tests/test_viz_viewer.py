@@ -36,6 +36,21 @@ def test_figure_has_both_hemispheres_frames_electrodes_and_units(two_hemisphere_
         viewer_figure(path, "nope")
 
 
+def test_the_page_says_what_the_map_is(tmp_path):
+    from cortexflow.io import Writer
+    from data_synth.surfaces import icosphere
+
+    v, f = icosphere(2, radius=50.0)
+    with Writer(tmp_path / "d.h5", key="k", config={}) as w:
+        w.write_surface(v, f)
+        w.create_map("interpolated", 1, len(v), 1, unit="V", attrs={"description": "a scalp potential, not <a> source"})
+        w.write_frames("interpolated", 0, 1e-6 * v[None, :, :1])
+        w.mark_ready()
+        w.finish()
+    text = write_viewer(tmp_path / "d.h5").read_text()
+    assert "a scalp potential, not &lt;a&gt; source" in text
+
+
 def test_view_command_writes_a_self_contained_page(two_hemisphere_file, tmp_path, capsys):
     path, *_ = two_hemisphere_file
     out = tmp_path / "view.html"

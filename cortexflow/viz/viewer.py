@@ -8,6 +8,7 @@ the report embeds the same view.
 """
 from __future__ import annotations
 
+import html
 import os
 from pathlib import Path
 
@@ -105,7 +106,7 @@ def viewer_figure(h5_path, name=None, *, frames=None, max_frames=30):
               "args": [[str(j)], {"mode": "immediate", "frame": {"duration": 0, "redraw": True},
                                   "transition": {"duration": 0}}]} for j, t in enumerate(chosen)]
     fig.update_layout(
-        title=f"{name} ({unit})" + (f": {m.attrs['description']}" if m.attrs.get("description") else ""),
+        title=f"{name} ({unit})",
         title_font_size=12, height=860, margin={"l": 10, "r": 10, "t": 60, "b": 110},
         coloraxis={"colorscale": "RdBu_r" if symmetric else "Viridis", "cmin": float(lo), "cmax": float(hi),
                    "colorbar": {"title": {"text": unit}, "len": 0.7, "y": 0.62}},
@@ -118,15 +119,20 @@ def viewer_figure(h5_path, name=None, *, frames=None, max_frames=30):
                       "buttons": [{"label": "play", "method": "animate",
                                    "args": [None, {"frame": {"duration": 300, "redraw": True},
                                                    "fromcurrent": True}]}]}] if len(chosen) > 1 else [],
-        legend={"x": 0.8, "y": 0.99})
+        legend={"x": 0.8, "y": 0.99}, meta={"description": str(m.attrs.get("description", ""))})
     return fig
 
 
 def viewer_html(h5_path, name=None, *, frames=None, max_frames=30, full_html=True) -> str:
     """The view as HTML with plotly's JavaScript inside (no network needed to open it)."""
     fig = viewer_figure(h5_path, name, frames=frames, max_frames=max_frames)
-    return fig.to_html(include_plotlyjs=True, full_html=full_html, auto_play=False,
+    text = fig.to_html(include_plotlyjs=True, full_html=full_html, auto_play=False,
                        config={"displaylogo": False, "responsive": True})
+    description = fig.layout.meta.get("description") if fig.layout.meta else None
+    if full_html and description:  # what the map is, above the view (the report says it itself)
+        text = text.replace("<body>", f"<body><p style='font-family:sans-serif;max-width:70em'>"
+                                      f"{html.escape(description)}</p>", 1)
+    return text
 
 
 def write_viewer(h5_path, name=None, out=None, *, frames=None, max_frames=60) -> Path:
