@@ -20,10 +20,11 @@ from pathlib import Path
 
 from ..flows.constraints import CONSTRAINTS
 from ..flows.models import FLOWS
+from ..io.export import EXPORT_FORMATS
 from ..io.hdf5 import DTYPES
 from ..mesh.recording import COUPLINGS
 from ..pipeline.backends import BACKENDS
-from ..sensors.interpolation import METHODS
+from ..sensors.interpolation import EEG_MAP_MEANING, METHODS
 from ..sensors.signals import LAYOUTS
 from ..utils import LENGTH_UNITS, VOLTAGE_UNITS, use_log_level, warnings_to_log
 
@@ -48,6 +49,21 @@ def _number(kind, minimum=None, exclusive=True, maximum=None):
             raise argparse.ArgumentTypeError(f"expected a number <= {maximum}, got {text}")
         return value
     return parse
+
+
+def _frames(text):
+    """``--frames``: ``5``, ``1,3,8`` or a slice ``0:100`` / ``0:100:10`` (Python's, end excluded)."""
+    try:
+        if ":" in text:
+            return slice(*[int(x) if x.strip() else None for x in text.split(":")])
+        return [int(x) for x in text.split(",") if x.strip()]
+    except (TypeError, ValueError):
+        raise argparse.ArgumentTypeError(f"expected frames as 5, 1,3,8 or start:stop[:step], got {text!r}") from None
+
+
+def _add_debug(p):
+    # also after the subcommand; SUPPRESS keeps the top-level value when it is not repeated here
+    p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks")
 
 
 def _add_execution(p):
@@ -80,6 +96,10 @@ def _add_flow(p):
     g.add_argument("--spacing", type=_number(float, 0.0), help="grid spacing in mesh units "
                                                                 "(default: chosen from the mesh)")
     g.add_argument("--unit", default="mm", choices=LENGTH_UNITS.names, help="length unit of the mesh (default mm)")
+    g.add_argument("--mask", nargs="+", metavar="FILE",
+                   help="the region the flows run on (values outside are kept; nothing diffuses across its "
+                        "border): a FreeSurfer .label or .annot (FILE.annot:name,name), a GIFTI label file, a "
+                        "0/1 per-vertex array, one file per hemisphere, or fsaverage5:cortex (no medial wall)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -117,12 +137,18 @@ def build_parser() -> argparse.ArgumentParser:
     _add_execution(p)
 
     p = sub.add_parser("map", help="EEG sensors -> cortex -> regularize -> HDF5, in one go",
-                       description="Interpolate EEG signals onto a surface and regularize every frame.",
+                       description="Interpolate EEG signals onto a surface and regularize every frame. "
+                                   + EEG_MAP_MEANING,
                        epilog="example: cortexflow map fsaverage5:pial_left --montage fsaverage_1005 "
                               "--signals eeg.fif --out eeg.h5 --flow beltrami --beta 1 --time 4")
     p.add_argument("mesh", metavar="MESH", nargs="+",
                    help="mesh file, two hemisphere files (lh.pial rh.pial), or fsaverage5:pial (both hemispheres)")
-    p.add_argument("--montage", required=True, help="MNE montage name (in the mesh's frame) or electrodes file")
+    p.add_argument("--montage", help="MNE montage name (in the mesh's frame), electrodes file, or a recording with "
+                                     "digitized positions (FIF); default: the --signals file's own digitization")
+    p.add_argument("--trans", metavar="FILE", help="head -> MRI transform of the montage: MNE -trans.fif or a 4x4 "
+                                                   "text file (metres)")
+    p.add_argument("--scalp", metavar="FILE", help="head surface for the coregistration check (-head.fif or a "
+                                                   "mesh); fsaverage5 meshes use MNE's fsaverage head")
     p.add_argument("--montage-unit", choices=LENGTH_UNITS.names, help="unit of a montage table")
     p.add_argument("--signals", required=True, metavar="FILE", help="NPY/CSV/HDF5 or any file MNE reads")
     p.add_argument("--layout", choices=LAYOUTS.names, help="orientation of an array file")
@@ -146,6 +172,32 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("inspect", help="describe a cortexflow HDF5 file in words")
     p.add_argument("file", metavar="FILE.h5")
 
+    p = sub.add_parser("export", help="write a map in another tool's format (GIFTI, MGH, CIFTI, MNE, NumPy)",
+                       description="Write one map of a cortexflow file as " + EXPORT_FORMATS.help()
+                                   + ". Frames are written block by block (see docs/ecosystem.md).",
+                       epilog="example: cortexflow export eeg.h5 --map regularized --format cifti --out eeg")
+    p.add_argument("file", metavar="FILE.h5")
+    p.add_argument("--map", help="the map (default: regularized, else the first)")
+    p.add_argument("--format", required=True, choices=EXPORT_FORMATS.names, help=EXPORT_FORMATS.help())
+    p.add_argument("--out", metavar="PATH", help="output stem (default FILE_MAP beside the file); a suffix of "
+                                                 "the format is kept (x.mgz: compressed, x-stc.h5: MNE's HDF5)")
+    p.add_argument("--frames", type=_frames, help="frames to write: 5, 1,3,8 or start:stop[:step] (default all)")
+    p.add_argument("--hemi", choices=("lh", "rh"), help="hemisphere of a one-part surface whose name does not "
+                                                         "say it (cifti, stc)")
+    p.add_argument("--quiet", "-q", action="store_true", help="print only errors")
+
+    p = sub.add_parser("view", help="an interactive HTML view of a map (both hemispheres, frames, electrodes)",
+                       description="Write a self-contained HTML page (plotly, works offline) showing a map of a "
+                                   "cortexflow file on its surface: a frame slider, the electrodes, the colour bar "
+                                   "in the map's unit and the RMS time course.",
+                       epilog="example: cortexflow view eeg.h5 --map interpolated --frames 0:200:10")
+    p.add_argument("file", metavar="FILE.h5")
+    p.add_argument("--map", help="the map (default: regularized, else the first)")
+    p.add_argument("--out", metavar="PAGE.html", help="default: FILE_MAP_view.html beside the file")
+    p.add_argument("--frames", type=_frames, help="frames of the slider: 5, 1,3,8 or start:stop[:step] "
+                                                  "(default: up to 60 evenly spaced)")
+    p.add_argument("--quiet", "-q", action="store_true", help="print only errors")
+
     sub.add_parser("bench", help="run the benchmarks (arguments are passed on; see cortexflow bench --help)",
                    add_help=False)
 
@@ -155,6 +207,9 @@ def build_parser() -> argparse.ArgumentParser:
                                                                              "./cortexflow-demo)")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--quiet", "-q", action="store_true")
+    for name, command in sub.choices.items():
+        if name != "bench":
+            _add_debug(command)
     return parser
 
 
@@ -193,6 +248,8 @@ def _common(args):
            "regularize": _regularize_section(args)}
     if args.spacing:
         raw["levelset"] = {"spacing": args.spacing}
+    if args.mask:
+        raw["mask"] = {"path": [_abs(m) for m in args.mask] if len(args.mask) > 1 else _abs(args.mask[0])}
     return raw
 
 
@@ -208,7 +265,11 @@ def _smooth_config(args):
 
 def _map_config(args):
     raw = _common(args)
-    raw["sensors"] = {"montage": args.montage if not Path(args.montage).suffix else _abs(args.montage)}
+    montage = args.montage or ""
+    raw["sensors"] = {"montage": montage if not Path(montage).suffix else _abs(montage)}
+    for key in ("trans", "scalp"):
+        if getattr(args, key):
+            raw["sensors"][key] = _abs(getattr(args, key))
     if args.montage_unit:
         raw["sensors"]["unit"] = args.montage_unit
     sig = {"path": _abs(args.signals), "average_reference": args.average_reference}
@@ -276,6 +337,17 @@ def _dispatch(args) -> int:
         from ..io import describe
 
         print(describe(args.file))
+        return EXIT_OK
+    if args.command == "export":
+        from ..io.export import export_map
+
+        for path in export_map(args.file, args.map, args.format, args.out, frames=args.frames, hemi=args.hemi):
+            _say(args.quiet, f"wrote {path}")
+        return EXIT_OK
+    if args.command == "view":
+        from ..viz.viewer import write_viewer
+
+        _say(args.quiet, f"wrote {write_viewer(args.file, args.map, args.out, frames=args.frames)}")
         return EXIT_OK
     if args.command == "demo":
         from .demo import run_demo

@@ -135,6 +135,14 @@ def run_demo(out_dir="cortexflow-demo", *, overwrite=False, quiet=False) -> dict
         f"relative L2 error on frames {picked.tolist()}, joint vs truth": joint_rel,
         f"relative L2 error on frames {picked.tolist()}, frame by frame vs truth": frame_rel,
     }
+    # the grid is coarser than the surface's default on purpose (the demo runs in a minute or two): what the
+    # fold check says of it is explained in the summary, not raised at the user; other warnings are reported
+    coarse = [w for w in result.warnings if "opposite bank" in w]
+    if coarse:
+        spacing = next(iter(res.levelsets.values()))["spacing"][0]
+        summary["grid, coarser than the default on purpose"] = (
+            f"{spacing:g} mm so that the demo runs in a minute or two; at that spacing {'; '.join(coarse)} "
+            "(expected: the default spacing for this surface, 0.75 mm, resolves more, at a higher cost)")
     made = render(result.output, summary=summary, warnings=None, title="cortexflow demo")
     seconds = time.perf_counter() - start
     summary["wall time (s)"] = seconds
@@ -144,7 +152,8 @@ def run_demo(out_dir="cortexflow-demo", *, overwrite=False, quiet=False) -> dict
         for k, v in summary.items():
             print(f"  {k}: {v if isinstance(v, str) else f'{v:.4g}'}")
         for w in result.warnings:
-            print(f"  note: {w}")
+            if w not in coarse:
+                print(f"  warning: {w}")
         print(f"  wrote {result.output}")
         print(f"  report {made['report']}")
         for f in made["figures"]:

@@ -119,25 +119,36 @@ def regularize_vertices(levelset, frames, flow, time: float, *, constraint=None,
     if V != len(levelset.vertices):
         raise ValueError(f"regularize_vertices: frames have {V} vertices, the level set's mesh "
                          f"{len(levelset.vertices)}")
+    if levelset.vertex_labels is not None and not levelset.vertex_labels.any():  # all outside a mask
+        return np.array(frames, dtype=float), []
     if _separable(flow, constraint):  # every frame's channels in one run
         result = regularize(levelset.manifold, vertex_to_band(levelset, frames.transpose(1, 0, 2).reshape(V, T * m)),
                             flow, time, progress=progress)
         regularized = band_to_vertices(levelset, result.u).reshape(V, T, m).transpose(1, 0, 2)
-        return np.ascontiguousarray(regularized), [result]
+        return _keep_outside(levelset, frames, regularized), [result]
     out, results = [], []
     for frame in frames:
         result = regularize(levelset.manifold, vertex_to_band(levelset, frame), flow, time, constraint=constraint,
                             progress=progress)
         out.append(band_to_vertices(levelset, result.u))
         results.append(result)
-    regularized = np.stack(out)
-    return np.ascontiguousarray(regularized), results
+    return _keep_outside(levelset, frames, np.stack(out)), results
+
+
+def _keep_outside(levelset, frames, regularized):
+    """The vertices outside a mask keep their input values (the flow ran inside it only)."""
+    regularized = np.ascontiguousarray(regularized)
+    if levelset.vertex_labels is not None:
+        outside = levelset.vertex_labels == 0
+        regularized[:, outside] = frames[:, outside]
+    return regularized
 
 
 def smooth_vertex_values(vertices, faces, values, flow, time: float | None = None, spacing: float | None = None,
                          unit: str = "mm", fwhm: float | None = None, *, beta: float | None = None,
                          p: float | None = None, epsilon: float | None = None, half_width: float | None = None,
-                         allow_self_intersections: bool = False, progress: bool | None = None, name: str = "mesh"):
+                         allow_self_intersections: bool = False, progress: bool | None = None, name: str = "mesh",
+                         mask=None):
     """Regularize per-vertex values intrinsically on the surface of a closed mesh.
 
     Parameters
@@ -174,6 +185,9 @@ def smooth_vertex_values(vertices, faces, values, flow, time: float | None = Non
         Progress bars for the flow (default: the package logger's level).
     name : str
         Used in messages.
+    mask : (V,) bool array, optional
+        The region the flow runs on (see :mod:`cortexflow.mesh.masks`): values outside it are
+        returned as they are and nothing diffuses across its border.
 
     Returns
     -------
@@ -207,6 +221,8 @@ def smooth_vertex_values(vertices, faces, values, flow, time: float | None = Non
     start = _time.perf_counter()
     mesh = Mesh(*validate_arrays(vertices, faces, name), unit=unit, source=name)
     ls = surface_level_set(mesh, spacing, half_width=half_width, allow_self_intersections=allow_self_intersections)
+    if mask is not None:
+        ls = ls.with_mask(mask)
     seconds_ls = _time.perf_counter() - start
     regularized, results = regularize_vertices(ls, frames, flow_obj, time, progress=progress)
     info = {"spacing": ls.spacing, "half_width": ls.half_width, "band_size": ls.band_size, "unit": unit,

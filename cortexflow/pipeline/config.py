@@ -89,8 +89,21 @@ SCHEMA = {
         "unit": Key(str, ""),
         "name": Key(str, "input", help="name of the map in the output"),
     },
+    "mask": {
+        "path": Key((str, list), required=True, path=True,
+                    help="the region the flows run on (values outside are kept): a FreeSurfer .label or .annot "
+                         "(FILE.annot:name,name), a GIFTI label file, a per-vertex 0/1 array, one file per part, "
+                         "or fsaverage5:cortex[_<hemi>] (fsaverage5 without the medial wall)"),
+    },
     "sensors": {
-        "montage": Key(str, required=True, help="an MNE montage name (e.g. fsaverage_1005) or an electrodes file"),
+        "montage": Key(str, "", help="an MNE montage name (e.g. fsaverage_1005), an electrodes file, or a "
+                                                "recording with digitized positions (FIF); empty: the [signals] "
+                                                "file's own digitization"),
+        "trans": Key(str, "", path=True, help="head -> MRI transform of the montage: an MNE -trans.fif or a 4x4 "
+                                              "text file (metres)"),
+        "scalp": Key(str, "", path=True, help="the head surface the sensors sit on, for the coregistration check "
+                                              "(-head.fif, or a mesh in the mesh's unit); fsaverage5 meshes use "
+                                              "MNE's fsaverage head"),
         "unit": Key(str, None, choices=LENGTH_UNITS.names, help="unit of the positions in a montage table"),
         "bads": Key(list, [], help="channels to exclude"),
         "channels": Key((list, str), [], help="channels to keep: a list of names, or an MNE montage name "
@@ -154,7 +167,11 @@ def _check_value(where, key, spec, value):
 
 
 def _resolve(base, value):
-    """A path relative to the configuration file's directory (built-in names stay as they are)."""
+    """A path relative to the configuration file's directory (built-in names stay as they are; an
+    annotation's region names, ``FILE.annot:name,name``, stay after the resolved file)."""
+    head, _, names = value.rpartition(":")
+    if head and Path(head).suffix.lower() in (".annot", ".gii"):
+        return f"{_resolve(base, head)}:{names}"
     return value if ":" in value else str((Path(base) / value).resolve())
 
 
@@ -196,6 +213,8 @@ def validate_config(raw: dict, *, source="configuration", base=None) -> dict:
                           f"[sensors] (EEG), got {inputs or 'neither'}")
     if "sensors" in raw and not ({"signals", "synthetic"} & set(raw)):
         raise ConfigError(f"{source}: [sensors] needs [signals] (a recording) or [synthetic] (simulated EEG)")
+    if "synthetic" in raw and not raw.get("sensors", {}).get("montage"):
+        raise ConfigError(f"{source}: sensors.montage: missing; simulated EEG needs a montage (e.g. fsaverage_1005)")
     if "signals" in raw and "synthetic" in raw:
         raise ConfigError(f"{source}: give either [signals] or [synthetic], not both")
     for section, table in raw.items():

@@ -22,6 +22,8 @@ from .._version import __version__
 from ..io import OutputExistsError, partial_path
 from . import steps
 from ..mesh.recording import is_linear, joint_flow, regularize_operator, regularize_recording, subspace
+from ..sensors.coregistration import SCALP_MEDIAN_MAX, SCALP_SENSOR_MAX
+from ..sensors.interpolation import EEG_MAP_MEANING
 from ..utils import logger, use_log_level
 from .cache import Cache, hash_key
 from .config import validate_config
@@ -82,7 +84,8 @@ class _Stages:
 
 
 # configuration keys that may name input files (hashed into the run key, listed with SHA-256)
-_FILE_KEYS = (("mesh", "path"), ("values", "path"), ("signals", "path"), ("sensors", "montage"))
+_FILE_KEYS = (("mesh", "path"), ("values", "path"), ("signals", "path"), ("sensors", "montage"),
+              ("sensors", "trans"), ("sensors", "scalp"), ("mask", "path"))
 
 
 def _input_files(config) -> dict:
@@ -92,6 +95,8 @@ def _input_files(config) -> dict:
     for section, key in _FILE_KEYS:
         value = config.get(section, {}).get(key)
         for n, item in enumerate(value if isinstance(value, list) else [value]):
+            if section == "mask" and item and not Path(item).is_file():
+                item = str(item).rpartition(":")[0] or item  # an annotation with region names: FILE:name,name
             if item and not str(item).startswith(steps.BUILTIN_PREFIX) and Path(item).is_file():
                 out[(section, key, n)] = Path(item)
     return out
@@ -194,8 +199,14 @@ def _run(config, key, output, cache, quiet):
     logger.info("level sets: %d band nodes at spacing %g %s (%s)", levelset.band_size, levelset.spacing,
                 levelset.unit, ", ".join(levelset.names))
     warnings.extend(steps.fold_warnings(levelset))
+    if "mask" in config:
+        mask = steps.load_mask(config["mask"]["path"], mesh)
+        levelset = levelset.with_mask(mask)
+        logger.info("mask: the flows run on %d of %d vertices; the others keep their values", mask.sum(), len(mask))
     regularizer = steps.Regularizer(levelset, reg["flow"], time=reg["time"], fwhm=reg["fwhm"], beta=reg["beta"],
                                     p=reg["p"], epsilon=reg["epsilon"], constraint=reg["constraint"])
+    if "mask" in config:
+        regularizer.parameters["mask"] = config["mask"]["path"]
     if "values" in config:
         vcfg = config["values"]
         n_frames = data.shape[0]
@@ -209,7 +220,7 @@ def _run(config, key, output, cache, quiet):
         X = sig.data
         n_frames, times = X.shape[1], sig.times
         maps = [steps.StoredMap("interpolated", "V", "interpolate", {"method": config["interpolate"]["method"]},
-                                factors=(op, X))]
+                                factors=(op, X), attrs={"description": EEG_MAP_MEANING})]
         if truth is not None:
             maps.append(steps.StoredMap("truth", "V", "synthetic", {"model": config["synthetic"]["model"],
                                                                       **config["synthetic"]}, factors=truth))
@@ -219,7 +230,8 @@ def _run(config, key, output, cache, quiet):
         else:
             computed = steps.ComputedMap(reg["name"], "V", "regularize", {**regularizer.parameters,
                                                                           "coupling": "frame"},
-                                         regularizer, lambda i: (op @ X[:, i])[:, None])
+                                         regularizer, lambda i: (op @ X[:, i])[:, None],
+                                         attrs={"description": _REGULARIZED_MEANING})
     out = steps.OutputFile(output, key, config, mesh, n_frames, inputs, times, sensors, levelset, warnings,
                            dtype=run["dtype"], compress=run["compress"], overwrite=run["overwrite"])
     done = []
@@ -242,9 +254,12 @@ def _regularized_recording(cache, config, levelset, regularizer, op, X):
     reg = config["regularize"]
     T = X.shape[1]
     linear = is_linear(regularizer.flow)
-    key = hash_key("recording", __version__, reg, levelset.vertices, levelset.faces, levelset.spacing, op, X)
+    key = hash_key("recording", __version__, reg, config.get("mask"), levelset.vertices, levelset.faces,
+                   levelset.spacing, op, X)
 
     def compute():
+        logger.info("regularizing the recording (%s flow, %s): %d sensor columns on %d band nodes", reg["flow"],
+                    "the operator" if linear else "the sensor subspace", op.shape[1], levelset.band_size)
         if linear:
             R, results = regularize_operator(levelset, op, regularizer.flow, regularizer.time)
             return {"spatial": R, "temporal": X, **_energies(results)}
@@ -257,7 +272,7 @@ def _regularized_recording(cache, config, levelset, regularizer, op, X):
     if hit:
         logger.info("regularized recording: from the cache")
     factors = (a["spatial"], a["temporal"]) + ((a["singular_values"],) if "singular_values" in a else ())
-    attrs = {"coupling": "operator" if linear else "joint"}
+    attrs = {"coupling": "operator" if linear else "joint", "description": _REGULARIZED_MEANING}
     if not linear:
         attrs.update(rank=int(len(a["singular_values"])), rank_tolerance=float(reg["rank_tolerance"]),
                      discarded=float(a["discarded"]))
@@ -265,6 +280,10 @@ def _regularized_recording(cache, config, levelset, regularizer, op, X):
     diagnostics = {k: a[k] for k in ("energy", "energy_time")}
     return steps.StoredMap(reg["name"], "V", "regularize", params, factors=factors, attrs=attrs,
                            diagnostics=diagnostics)
+
+
+_REGULARIZED_MEANING = "The interpolated map regularized along the cortex (still a scalp potential). " \
+                       + EEG_MAP_MEANING
 
 
 def _energies(results):
@@ -281,21 +300,28 @@ def _energies(results):
 
 def _eeg_inputs(config, mesh, warnings):
     """Signals (recorded or simulated), ground truth factors at the vertices if simulated, montage, sensors."""
-    from ..sensors import align, check_coregistration
+    from ..sensors import align, check_coregistration, read_transform
 
     scfg = config["sensors"]
-    montage = steps.load_montage(scfg["montage"], unit=scfg["unit"], bads=scfg["bads"] or None)
+    # no montage named: the positions digitized in the recording itself
+    montage = steps.load_montage(scfg["montage"] or config["signals"]["path"], unit=scfg["unit"],
+                                 bads=scfg["bads"] or None)
     if scfg["channels"]:
         keep = scfg["channels"]
         montage = montage.pick(steps.load_montage(keep).names if isinstance(keep, str) else keep)
-    truth = None
     if "signals" in config:
         g = config["signals"]
         sig = steps.load_signals(g["path"], layout=g["layout"], sfreq=g["sfreq"], unit=g["unit"],
                                  channels=g["channels"], tmin=g["tmin"], tmax=g["tmax"],
                                  average_reference=g["average_reference"])
         montage, sig = align(montage, sig)
-    else:
+    report = check_coregistration(montage, mesh.vertices, mesh.faces, surface_unit=mesh.unit,
+                                  transform=read_transform(scfg["trans"]) if scfg["trans"] else None,
+                                  scalp=_scalp(scfg, mesh))
+    warnings.extend(report.warnings)
+    montage = report.montage  # in the surface's frame
+    truth = None
+    if "signals" not in config:
         from ..synthetic import simulate_eeg
 
         y = config["synthetic"]
@@ -303,19 +329,35 @@ def _eeg_inputs(config, mesh, warnings):
                            noise=y["noise"] * 1e-6, model=y["model"], seed=y["seed"])
         sig = eeg.signals
         truth = eeg.potential_factors(mesh.vertices, unit=mesh.unit)
-    report = check_coregistration(montage, mesh.vertices, mesh.faces, surface_unit=mesh.unit)
-    warnings.extend(report.warnings)
     sensors = {"names": list(montage.names), "positions": montage.positions, "data": sig.data.T,
-               "sfreq": sig.sfreq}
+               "sfreq": sig.sfreq, "distance_to_surface": report.distances}
+    if report.scalp_distances is not None:
+        sensors["distance_to_scalp"] = report.scalp_distances
+        sensors["attrs"] = {"scalp_median_max": SCALP_MEDIAN_MAX, "scalp_sensor_max": SCALP_SENSOR_MAX}
     return sig, truth, montage, sensors
+
+
+def _scalp(scfg, mesh):
+    """The head surface for the coregistration check: the configured one, MNE's fsaverage head for the
+    built-in fsaverage5 surfaces, else none."""
+    from ..sensors import fsaverage_scalp, read_scalp
+
+    if scfg["scalp"]:
+        return read_scalp(scfg["scalp"], unit=mesh.unit)
+    return fsaverage_scalp() if str(mesh.source).startswith(steps.BUILTIN_PREFIX) else None
 
 
 def _cached_operator(cache, config, montage, mesh):
     key = hash_key("operator", __version__, config["interpolate"], list(montage.names), montage.positions,
                    mesh.vertices, mesh.faces, mesh.unit)
-    arrays, _ = cache.get_or_compute(
-        "operator", key,
-        lambda: {"matrix": steps.sensor_operator(montage, mesh, method=config["interpolate"]["method"])})
+    def compute():
+        logger.info("sensor operator: %s interpolation of %d channels onto %d vertices",
+                    config["interpolate"]["method"], len(montage.names), len(mesh.vertices))
+        return {"matrix": steps.sensor_operator(montage, mesh, method=config["interpolate"]["method"])}
+
+    arrays, hit = cache.get_or_compute("operator", key, compute)
+    if hit:
+        logger.info("sensor operator: from the cache")
     return arrays["matrix"]
 
 

@@ -20,7 +20,14 @@ from .signals import Signals
 from .splines import fit_sphere, spline_operator
 
 __all__ = ["SensorOperator", "interpolation_operator", "project_to_surface", "apply_operator", "leave_one_out",
-           "METHODS"]
+           "METHODS", "EEG_MAP_MEANING"]
+
+#: what an EEG map on the cortex is (stated in the maps' HDF5 attributes, the report and ``map --help``)
+EEG_MAP_MEANING = ("An EEG map on the cortex is the scalp potential carried onto the cortex: each vertex gets the "
+                   "potential of the interpolated scalp field above it (spherical splines: at the vertex's radial "
+                   "projection onto the sensors' sphere; surface methods: interpolated along the surface between "
+                   "the sensors' projections). It is not a source estimate: no head model or inverse solution is "
+                   "involved, and the values are volts at the scalp, not source amplitudes.")
 
 #: the sensor interpolation methods (``interpolation_operator(method=...)``)
 METHODS = Registry("method", [
@@ -354,5 +361,5 @@ def leave_one_out(montage, values, method="spline", *, vertices=None, faces=None
         keep = np.arange(len(montage)) != i
         op = interpolation_operator(montage.exclude([name]), montage.positions[i:i + 1], None, method,
                                     surface_unit="m", **params)
-        predicted[i] = op.matrix @ values[keep]
+        predicted[i] = (op.matrix @ values[keep])[0]  # the one target's row: a value, or (K,) for (C, K)
     return predicted
