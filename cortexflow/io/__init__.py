@@ -15,6 +15,7 @@ from .hdf5 import (
     read,
     sha256,
 )
+from .safety import OutputBusyError, StorageError
 
 __all__ = [
     "FORMAT",
@@ -22,7 +23,9 @@ __all__ = [
     "FormatError",
     "MapData",
     "OutputExistsError",
+    "OutputBusyError",
     "PartialMismatchError",
+    "StorageError",
     "Result",
     "Writer",
     "describe",

@@ -13,10 +13,13 @@ first); only then does ``OUT.h5`` exist. The layout is documented in
 """
 from __future__ import annotations
 
+import contextlib
 import datetime
+import errno
 import hashlib
 import json
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -24,6 +27,7 @@ import h5py
 import numpy as np
 
 from .._version import __version__
+from .safety import output_lock, storage_error
 
 __all__ = [
     "FORMAT",
@@ -182,25 +186,34 @@ class Writer:
         self.compress = bool(compress)
         if not self.path.parent.is_dir():
             raise FileNotFoundError(f"{self.path}: output directory {self.path.parent} does not exist")
-        if self.path.exists() and not overwrite:
-            raise OutputExistsError(f"{self.path}: output exists; pass overwrite (--overwrite) to replace it")
-        self.resumed = False
-        if self.partial.exists():
-            found = _partial_key(self.partial)
-            if found == self.key:
-                self.resumed = True
-            elif not overwrite and found is not None:
-                raise PartialMismatchError(
-                    f"{self.partial}: an interrupted run with a different configuration left this file; "
-                    "pass overwrite (--overwrite) to discard it and start again"
-                )
-            else:  # unreadable, or set up only half-way, or overwrite asked: start afresh
-                self.partial.unlink()
-        if self.resumed:
-            self._file = h5py.File(self.partial, "r+", track_order=True)
-        else:
-            self._file = h5py.File(self.partial, "w", track_order=True)
-            self._write_root(config, inputs or {})
+        # held from here to the final rename: no other run writes this output or its partial file
+        self._lock = output_lock(self.path).__enter__()
+        try:
+            if self.partial.exists() and self.path.exists() and os.path.samefile(self.partial, self.path):
+                self.partial.unlink()  # killed between publishing (a hard link) and removing the partial name
+            self._target = _replaceable_target(self.path, overwrite)
+            self.resumed = False
+            if self.partial.exists():
+                found = _partial_key(self.partial)
+                if found == self.key:
+                    self.resumed = True
+                elif not overwrite and found is not None:
+                    raise PartialMismatchError(
+                        f"{self.partial}: an interrupted run with a different configuration left this file; "
+                        "pass overwrite (--overwrite) to discard it and start again"
+                    )
+                else:  # damaged, or set up only half-way, or overwrite asked: start afresh
+                    self.partial.unlink()
+            try:
+                self._file = _unbuffered(self.partial, create=not self.resumed)
+            except OSError as err:
+                raise storage_error(self.partial, err) from None
+            self.ready = self.resumed
+            if not self.resumed:
+                self._write_root(config, inputs or {})
+        except BaseException:
+            self._release()
+            raise
 
     # -- static content ---------------------------------------------------
     def _write_root(self, config, inputs):
@@ -215,6 +228,7 @@ class Writer:
         )
         attrs["run_key"] = self.key
         attrs["ready"] = False
+        attrs["complete"] = False  # set true in place when publishing (no new metadata on a full disk)
 
     def write_surface(self, vertices, faces, unit="mm", parts=None):
         """``/surface/vertices`` (V, 3) float64 and ``/surface/faces`` (F, 3) int64, with ``unit``.
@@ -314,6 +328,20 @@ class Writer:
         """Declare the static content complete; frames may follow (and be resumed)."""
         self._file.attrs["ready"] = True
         self._file.flush()
+        self.ready = True
+
+    def storage_needed(self) -> int:
+        """Bytes the declared maps and diagnostics still need on disk (their storage is allocated but
+        sparse: a block takes space when first written), plus a compressed copy's when publishing repacks."""
+        total = 0
+
+        def add(name, obj):
+            nonlocal total
+            if isinstance(obj, h5py.Dataset):
+                total += obj.id.get_storage_size()
+        self._file.visititems(add)
+        held = os.stat(self.partial).st_blocks * 512
+        return max(0, total - held) + (total if self.compress else 0)
 
     # -- frames -----------------------------------------------------------
     def done(self, name) -> np.ndarray:
@@ -376,54 +404,193 @@ class Writer:
                 raise RuntimeError(f"{self.path}: map {name!r} has {int((~mask).sum())} unfinished frames")
         self._file.attrs["complete"] = True
         self._file.flush()
+        self._file.close()
         if not self.compress:
-            self._file.close()
-            os.replace(self.partial, self.path)
-            return self.path
-        tmp = _tmp_path(self.path)
-        try:
-            with h5py.File(tmp, "w", track_order=True) as out:
-                _repack(self._file, out)
-            self._file.close()
-            os.replace(tmp, self.path)
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
-        self.partial.unlink()
+            self._publish(self.partial)
+        else:
+            tmp = _tmp_path(self.path)
+            try:
+                with h5py.File(self.partial, "r") as src, _unbuffered(tmp, create=True) as out:
+                    _repack(src, out)
+                self._publish(tmp)
+            except BaseException as err:
+                tmp.unlink(missing_ok=True)
+                if _os_errno(err) is not None:
+                    raise storage_error(tmp, err) from None
+                raise
+            self.partial.unlink()
+        self._release()
         return self.path
+
+    def _publish(self, src):
+        """Rename ``src`` to the output, never over a file that was not there (or not the same) at the start."""
+        appeared = OutputExistsError(
+            f"{self.path}: a file appeared there while this run was writing; it is not replaced. The finished "
+            f"result is kept in {self.partial}: remove or move the file and run the same command again "
+            f"(nothing is recomputed)")
+        try:
+            if self._target is None:
+                try:  # a hard link never replaces: it fails if the target exists
+                    os.link(src, self.path)
+                except FileExistsError:
+                    raise appeared from None
+                except OSError as err:
+                    if err.errno not in (errno.EPERM, errno.EOPNOTSUPP, errno.EMLINK):
+                        raise
+                    if self.path.exists():  # no hard links on this file system: check, then rename
+                        raise appeared from None
+                    os.replace(src, self.path)
+                else:
+                    os.unlink(src)
+                return
+            try:
+                now = os.stat(self.path, follow_symlinks=False)
+            except FileNotFoundError:
+                now = None
+            if now is not None and not os.path.samestat(now, self._target):
+                raise appeared
+            os.replace(src, self.path)
+        except FileExistsError:
+            raise
+        except OSError as err:
+            raise storage_error(self.path, err) from None
 
     def close(self):
         """Close without publishing (the partial file stays, to be resumed)."""
-        if self._file.id.valid:
-            self._file.close()
+        try:
+            if self._file.id.valid:
+                self._file.close()
+        finally:
+            self._release()
 
     def discard(self):
-        """Close and delete everything this writer wrote."""
-        self.close()
+        """Close and delete everything this writer wrote (before letting another run have the output)."""
+        try:
+            if self._file.id.valid:
+                self._file.close()
+        except (OSError, RuntimeError):  # a file that cannot be closed cleanly is removed all the same
+            pass
         self.partial.unlink(missing_ok=True)
         _tmp_path(self.path).unlink(missing_ok=True)
+        self._release()
+
+    def _release(self):
+        if self._lock is not None:
+            self._lock.__exit__(None, None, None)
+            self._lock = None
 
     def __enter__(self):
         return self
 
     def __exit__(self, exc_type, exc, tb):
-        # an error inside the block removes the half-written file; Ctrl-C keeps it for resume
-        if exc_type is not None and not issubclass(exc_type, KeyboardInterrupt):
-            self.discard()
-        else:
+        # Ctrl-C keeps the partial file for resume; so does a failure of the operating system (disk full,
+        # size limit, ...) once the file is ready, since every frame marked done is intact: the same
+        # command resumes once the cause is gone. So does a target that appeared meanwhile (the
+        # finished result stays in the partial file). Any other error removes everything written.
+        code = _os_errno(exc)
+        if exc_type is None or issubclass(exc_type, (KeyboardInterrupt, OutputExistsError)):
             self.close()
+            return False
+        if code is not None and self.ready:
+            try:
+                if self._file.id.valid:
+                    done = [self.done(name) for name in self._file.get("maps", {})]
+                    self._file.close()
+                    n_done, total = sum(int(d.sum()) for d in done), sum(len(d) for d in done)
+                    note = f"{n_done} of {total} frames done"
+                else:
+                    n_done, note = 1, "every frame done"
+            except (OSError, RuntimeError):
+                n_done = 0
+            if n_done:  # finished frames are worth keeping; a file set up but empty is not
+                self._release()
+                kept = f" (the file is kept: {note}, which the same command resumes)"
+                raise storage_error(self.partial, exc, kept) from exc
+        self.discard()
+        if code is not None:
+            raise storage_error(self.partial, exc) from exc
         return False
 
 
-def _partial_key(path):
-    """The run key of a usable partial file, or None if it is unreadable or was never made ready."""
+def _unbuffered(path, create):
+    """An HDF5 file opened for writing without a chunk cache or a sieve buffer: every write of data reaches
+    the file at once, so a failure (disk full, size limit) is raised by that write and leaves nothing dirty
+    for HDF5 to flush at close (a failing flush at close crashes the process)."""
+    fapl = h5py.h5p.create(h5py.h5p.FILE_ACCESS)
+    fapl.set_libver_bounds(h5py.h5f.LIBVER_EARLIEST, h5py.h5f.LIBVER_LATEST)
+    mdc, slots, _, w0 = fapl.get_cache()
+    fapl.set_cache(mdc, slots, 0, w0)
+    fapl.set_sieve_buf_size(0)
+    name = os.fsencode(path)
+    if not create:
+        return h5py.File(h5py.h5f.open(name, h5py.h5f.ACC_RDWR, fapl=fapl))
+    fcpl = h5py.h5p.create(h5py.h5p.FILE_CREATE)
+    order = h5py.h5p.CRT_ORDER_TRACKED | h5py.h5p.CRT_ORDER_INDEXED
+    fcpl.set_link_creation_order(order)
+    fcpl.set_attr_creation_order(order)
+    fcpl.set_obj_track_times(False)
+    return h5py.File(h5py.h5f.create(name, h5py.h5f.ACC_TRUNC, fcpl=fcpl, fapl=fapl))
+
+
+def _os_errno(exc):
+    """The system's errno behind an exception (h5py reports some write failures as RuntimeError with
+    ``errno = N`` in the text), or None if it is no failure of the operating system."""
+    if isinstance(exc, OSError) and not isinstance(exc, (FileExistsError, FileNotFoundError)):
+        return exc.errno or _h5_errno(exc)
+    if isinstance(exc, RuntimeError):
+        return _h5_errno(exc)
+    return None
+
+
+def _h5_errno(exc):
+    found = re.search(r"errno = (\d+)", str(exc))
+    return int(found.group(1)) if found else None
+
+
+def _is_cortexflow(path) -> bool:
     try:
-        with h5py.File(path, "r") as f:
-            if f.attrs.get("format") != FORMAT or not bool(f.attrs.get("ready", False)):
-                return None
-            return str(f.attrs["run_key"])
-    except (OSError, KeyError):
+        with h5py.File(path, "r", locking=False) as f:
+            return f.attrs.get("format") == FORMAT
+    except OSError:
+        return False
+
+
+def _replaceable_target(path, overwrite):
+    """The ``os.stat`` of an output that may be replaced (None if there is none); refuses a file that is
+    not a cortexflow file, always, and any file without ``overwrite``."""
+    if not os.path.lexists(path):
         return None
+    if not (path.is_file() and not path.is_symlink() and _is_cortexflow(path)):
+        raise OutputExistsError(f"{path}: exists and is not a cortexflow file; cortexflow never replaces it, "
+                                f"with or without --overwrite (move it away or choose another output)")
+    if not overwrite:
+        raise OutputExistsError(f"{path}: output exists; pass overwrite (--overwrite) to replace it")
+    return os.stat(path, follow_symlinks=False)
+
+
+def _partial_key(path):
+    """The run key of a usable partial file, or None if it is damaged or was never made ready (resumable
+    garbage: removed). A file that is not one of ours (another HDF5 file, not HDF5 at all) is refused."""
+    try:
+        with h5py.File(path, "r", locking=False) as f:
+            fmt, ready, key = f.attrs.get("format"), bool(f.attrs.get("ready", False)), f.attrs.get("run_key")
+    except (OSError, KeyError, RuntimeError, ValueError):  # what h5py raises for a file cut short
+        with open(path, "rb") as handle:
+            head = handle.read(8)
+        if head and head != _HDF5_SIGNATURE:
+            raise _foreign_partial(path) from None
+        return None
+    if fmt is not None and fmt != FORMAT:
+        raise _foreign_partial(path)
+    return str(key) if fmt is not None and ready and key is not None else None
+
+
+_HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+
+
+def _foreign_partial(path):
+    return OutputExistsError(f"{path}: exists and is not a partial file of cortexflow; cortexflow never removes it "
+                             f"(move it away to write {Path(path).name[:-len('.partial')]})")
 
 
 def _repack(src, dst):
@@ -529,20 +696,73 @@ def _open(path) -> h5py.File:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such file")
     try:
-        f = h5py.File(path, "r")
+        f = h5py.File(path, "r", locking=False)
     except OSError as err:
-        raise FormatError(f"{path}: not an HDF5 file ({err})") from None
-    attrs = f.attrs
-    if attrs.get("format") != FORMAT:
+        raise FormatError(f"{path}: not an HDF5 file ({str(err).splitlines()[0]})") from None
+    try:
+        attrs = f.attrs
+        if attrs.get("format") != FORMAT:
+            raise FormatError(f"{path}: not a cortexflow file (root attribute 'format' is "
+                              f"{attrs.get('format')!r}, expected {FORMAT!r})")
+        version = str(attrs.get("format_version", ""))
+        if version.split(".")[0] != FORMAT_VERSION.split(".")[0]:
+            raise FormatError(f"{path}: format_version {version!r} is not readable by this reader "
+                              f"(knows {FORMAT_VERSION})")
+        _refuse_other_files(f, path)
+    except BaseException as err:
         f.close()
-        raise FormatError(f"{path}: not a cortexflow file (root attribute 'format' is "
-                          f"{attrs.get('format')!r}, expected {FORMAT!r})")
-    version = str(attrs.get("format_version", ""))
-    if version.split(".")[0] != FORMAT_VERSION.split(".")[0]:
-        f.close()
-        raise FormatError(f"{path}: format_version {version!r} is not readable by this reader "
-                          f"(knows {FORMAT_VERSION})")
+        if isinstance(err, (FormatError, KeyboardInterrupt)):
+            raise
+        raise _damaged(path, err) from None
     return f
+
+
+def _refuse_other_files(f, path):
+    """A cortexflow file is self-contained: external links, virtual datasets and external storage, which
+    would make the reader open other files, are refused."""
+    found = []  # (h5py turns an exception raised inside its visit into a SystemError: collect, then raise)
+
+    def check(name, link):
+        if isinstance(link, h5py.ExternalLink):
+            found.append(f"/{name} is an external link (to {link.filename}:{link.path})")
+        elif isinstance(link, h5py.HardLink):
+            obj = f[name]
+            if isinstance(obj, h5py.Dataset) and (obj.is_virtual or obj.external):
+                found.append(f"/{name} keeps its data in other files (a virtual dataset or external storage)")
+    f.visititems_links(check)
+    if found:
+        raise FormatError(f"{path}: {found[0]}; a cortexflow file is self-contained and the reader does not "
+                          f"open other files")
+
+
+def _damaged(path, err):
+    first = str(err).splitlines()[0] if str(err) else ""
+    return FormatError(f"{path}: damaged or incomplete cortexflow file ({type(err).__name__}"
+                       f"{': ' + first if first else ''})")
+
+
+@contextlib.contextmanager
+def _reading(path):
+    """The open file; any failure while reading it (a missing dataset, a damaged chunk, bad JSON, ...)
+    becomes one :class:`FormatError` naming the file."""
+    f = _open(path)
+    try:
+        yield f
+    except (KeyError, ValueError, TypeError, OSError, IndexError, AttributeError, RuntimeError) as err:
+        if isinstance(err, FormatError):
+            raise
+        raise _damaged(path, err) from None
+    finally:
+        f.close()
+
+
+def _check_selection(sel, n, what, path):
+    """Refuse frames or vertices outside the file's range (the caller's mistake, not damage)."""
+    if sel is None or isinstance(sel, slice):
+        return
+    idx = np.atleast_1d(np.asarray(sel))
+    if idx.size and (not np.issubdtype(idx.dtype, np.integer) or idx.min() < -n or idx.max() >= n):
+        raise IndexError(f"{path}: {what} {np.asarray(sel).tolist()} outside the file's {n} {what}")
 
 
 def _levelset_arrays(group):
@@ -571,7 +791,12 @@ def read(path, *, maps=None, frames=None, vertices=None) -> Result:
     Raises
     ------
     FormatError
-        The file is not HDF5, is not a cortexflow file, or has an unknown major version.
+        The file is not HDF5, is not a cortexflow file, has an unknown major version, is
+        damaged (anything missing or unreadable), or links to other files.
+    KeyError
+        A map asked for is not in the file.
+    IndexError
+        Frames or vertices asked for are outside the file's.
     """
     path = Path(path)
 
@@ -579,7 +804,15 @@ def read(path, *, maps=None, frames=None, vertices=None) -> Result:
         return slice(None) if sel is None else ([sel] if isinstance(sel, (int, np.integer)) else sel)
 
     tsel, vsel = selection(frames), selection(vertices)
-    with _open(path) as f:
+    with _reading(path) as f:
+        for g in f.get("maps", {}).values():
+            T, V = g["data"].shape[:2]
+            break
+        else:
+            T = V = 0
+    _check_selection(frames, T, "frames", path)
+    _check_selection(vertices, V, "vertices", path)
+    with _reading(path) as f:
         attrs = f.attrs
         res = Result(
             path=path,
@@ -637,14 +870,16 @@ def read(path, *, maps=None, frames=None, vertices=None) -> Result:
                 attrs={k: (v.item() if isinstance(v, np.generic) else v) for k, v in g.attrs.items()
                        if k not in ("unit", "step", "parameters")},
             )
-        if wanted is not None and wanted - set(res.maps):
-            raise KeyError(f"{path}: no map named {sorted(wanted - set(res.maps))}; has {sorted(res.maps)}")
+    if wanted is not None and wanted - set(res.maps):
+        raise KeyError(f"{path}: no map named {sorted(wanted - set(res.maps))}; has {sorted(res.maps)}")
     return res
 
 
 def frame_rms(path, name, block=128) -> np.ndarray:
     """Root-mean-square of every frame of map ``name`` (T,), read ``block`` frames at a time."""
-    with _open(path) as f:
+    with _reading(path) as f:
+        if name not in f.get("maps", {}):
+            raise FormatError(f"{path}: no map named {name!r}; has {sorted(f.get('maps', {}))}")
         data = f["maps"][name]["data"]
         out = np.empty(data.shape[0])
         for start in range(0, data.shape[0], block):
@@ -662,7 +897,7 @@ def describe(path) -> str:
 
     Reads attributes, shapes and the small per-frame arrays only, never map data.
     """
-    with _open(path) as f:
+    with _reading(path) as f:
         a = f.attrs
         lines = [f"{path}: cortexflow file, format {a.get('format_version', '')}, written by cortexflow "
                  f"{a.get('cortexflow_version', '')} on {a.get('created', '')} (UTC)"]
