@@ -53,7 +53,9 @@ class Integrator:
 
 
 def _steps_to(time, step):
-    return max(1, int(np.ceil(time / step - 1e-9))) if time > 0 else 0
+    # an absurd time (1e300) over a small step overflows to inf: count it as the largest float
+    ratio = min(time / step, np.finfo(float).max) if time > 0 else 0.0
+    return max(1, int(np.ceil(ratio - 1e-9))) if time > 0 else 0
 
 
 class Euler(Integrator):

@@ -19,7 +19,11 @@ from .integrators import EULER_SAFETY, INTEGRATORS, RKL2, Integrator, Schedule
 from .models import Flow
 from .operator import ClosestPointOperator
 
-__all__ = ["regularize", "FlowResult"]
+__all__ = ["regularize", "FlowResult", "MAX_STEPS"]
+
+#: default bound on the time steps of one run (``regularize(max_steps=...)``, ``--max-steps``): a run
+#: beyond it is refused before it starts, not left running until killed
+MAX_STEPS = 100_000
 
 
 @dataclass
@@ -75,6 +79,10 @@ def _initial_state(domain, u0):
     return u
 
 
+def _parameters(flow):
+    return ", ".join(f"{k} = {v:g}" for k, v in flow.parameters().items() if isinstance(v, float))
+
+
 def _integrator(scheme, max_stages) -> Integrator:
     if isinstance(scheme, Integrator):
         return scheme
@@ -85,7 +93,7 @@ def _integrator(scheme, max_stages) -> Integrator:
 def regularize(domain: Domain, u0, flow: Flow, time: float, *, scheme="rkl2", dt: float | None = None,
                max_stages: int = 12, min_steps: int = 10, record_energy: bool = True,
                steady_tol: float | None = None, callback=None, progress: bool | None = None,
-               constraint=None) -> FlowResult:
+               constraint=None, max_steps: int = MAX_STEPS) -> FlowResult:
     """Run a flow on domain data for a physical time.
 
     Parameters
@@ -126,6 +134,8 @@ def regularize(domain: Domain, u0, flow: Flow, time: float, *, scheme="rkl2", dt
         A value constraint (:mod:`cortexflow.flows.constraints`): every velocity
         is projected onto the constraint's tangent space and every step ends with
         a Newton reprojection onto the target; residuals are recorded.
+    max_steps : int
+        Refuse (ValueError, before any work) a run that needs more steps than this.
 
     Returns
     -------
@@ -138,10 +148,19 @@ def regularize(domain: Domain, u0, flow: Flow, time: float, *, scheme="rkl2", dt
     check_number("min_steps", min_steps, minimum=1, integer=True, where="regularize")
     if dt is not None:
         dt = check_number("dt", dt, minimum=0.0, exclusive_minimum=True, where="regularize")
+    max_steps = check_number("max_steps", max_steps, minimum=1, integer=True, where="regularize")
     integrator = _integrator(scheme, max_stages)
     op = ClosestPointOperator(domain, flow, u.shape[1], constraint)
     dt_euler = EULER_SAFETY * 2.0 / op.spectral_radius()
+    if not (np.isfinite(dt_euler) and dt_euler > 0):
+        raise ValueError(f"regularize: the {flow.name} flow with {_parameters(flow)} has no finite stable time step "
+                         f"(stability limit {dt_euler:.3g}): the parameters are out of floating-point range")
     plan = integrator.schedule(time, dt, dt_euler, min_steps)
+    if plan.steps > max_steps:
+        with_parameters = f" with {_parameters(flow)}" if _parameters(flow) else ""
+        raise ValueError(f"regularize: time {time:.6g} needs {plan.steps:.3g} steps of {plan.dt:.3g} (the {flow.name} "
+                         f"flow's stable step on this domain{with_parameters}), more than max_steps = {max_steps}; "
+                         f"shorten the time, coarsen the grid or raise max_steps (--max-steps)")
     return _run(op, integrator, plan, u, time, dt_euler, record_energy, steady_tol, callback, progress)
 
 
@@ -154,6 +173,14 @@ def _run(op, integrator: Integrator, plan: Schedule, u, time, dt_euler, record_e
     u = domain.extend(u)
     if constraint is not None:
         residuals.append(constraint.reproject(domain, u))  # and removes the extension's interpolation error
+    velocity = np.empty_like(u)
+    with np.errstate(over="ignore", invalid="ignore"):
+        op(u, velocity)
+    if not np.all(np.isfinite(velocity)):  # before any step: the parameters overflow, no dt would help
+        raise ValueError(f"regularize: the {flow.name} flow's velocity of the initial data is not finite with "
+                         f"{_parameters(flow) or 'its parameters'}: they are out of floating-point range for these "
+                         f"data (e.g. beta^2 |grad u|^2 overflows); choose parameters of the data's scale")
+    del velocity
     times = [0.0]
     energies = [op.energy(u)] if record_energy else []
     integrator.prepare(u)

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..flows import Beltrami, Flow, Heat, PHarmonic
+from ..flows.stepping import MAX_STEPS
 from ..utils import Registry, check_number, logger
 from .smoothing import regularize_vertices
 
@@ -46,7 +47,7 @@ def is_linear(flow: Flow) -> bool:
     return isinstance(flow, Heat) or (isinstance(flow, PHarmonic) and flow.p == 2.0)
 
 
-def regularize_operator(levelset, operator, flow: Flow, time: float, *, progress=None):
+def regularize_operator(levelset, operator, flow: Flow, time: float, *, progress=None, max_steps=MAX_STEPS):
     """The regularized operator ``R`` (V x C): the linear flow applied to every column of ``operator``.
 
     Parameters
@@ -71,7 +72,7 @@ def regularize_operator(levelset, operator, flow: Flow, time: float, *, progress
     op = np.asarray(operator, dtype=float)
     if op.ndim != 2:
         raise ValueError(f"regularize_operator: operator must be (V, C), got shape {op.shape}")
-    out, results = regularize_vertices(levelset, op[None], flow, time, progress=progress)
+    out, results = regularize_vertices(levelset, op[None], flow, time, progress=progress, max_steps=max_steps)
     return out[0], results
 
 
@@ -159,7 +160,7 @@ def subspace(data, rank_tolerance: float = 0.0, name: str = "signals"):
 
 
 def regularize_recording(levelset, operator, data, flow: Flow, time: float, *, rank_tolerance: float = 0.0,
-                         progress=None, name: str = "signals") -> RecordingFactors:
+                         progress=None, name: str = "signals", max_steps: int = MAX_STEPS) -> RecordingFactors:
     """Regularize every frame of a recording with one flow that couples them (or a linear flow).
 
     The coupled flow runs on the r columns ``operator @ U S`` of the data's sensor subspace
@@ -192,5 +193,6 @@ def regularize_recording(levelset, operator, data, flow: Flow, time: float, *, r
     logger.info("%s: %d frames in a subspace of rank %d (%.2g of the data's norm left out)", name, Vt.shape[1],
                 len(S), discarded)
     columns = op @ (U * S)
-    spatial, results = regularize_vertices(levelset, columns[None], flow, time, progress=progress)
+    spatial, results = regularize_vertices(levelset, columns[None], flow, time, progress=progress,
+                                           max_steps=max_steps)
     return RecordingFactors(spatial[0], Vt, S, len(S), discarded, results)

@@ -13,13 +13,15 @@ import time as _time
 import numpy as np
 
 from ..flows import Flow, Heat, PHarmonic, flow_from_name, regularize
-from ..utils import check_number
+from ..flows.stepping import MAX_STEPS
+from ..utils import Registry, check_number
 from .checks import validate_arrays
 from .io import Mesh
 from .parts import SurfaceLevelSet, surface_level_set
 from .transfer import band_to_vertices, vertex_to_band
 
-__all__ = ["smooth_vertex_values", "regularize_vertices", "flow_and_time", "fwhm_to_time", "as_frames"]
+__all__ = ["smooth_vertex_values", "regularize_vertices", "flow_and_time", "fwhm_to_time", "as_frames",
+           "VALUE_LAYOUTS"]
 
 
 def fwhm_to_time(fwhm: float) -> float:
@@ -33,18 +35,50 @@ def fwhm_to_time(fwhm: float) -> float:
     fwhm = float(fwhm)
     if not np.isfinite(fwhm) or fwhm <= 0:
         raise ValueError(f"fwhm must be a finite number > 0, got {fwhm}")
-    return fwhm**2 / (16.0 * np.log(2.0))
+    with np.errstate(over="ignore"):
+        time = float(np.float64(fwhm) ** 2 / (16.0 * np.log(2.0)))
+    if not np.isfinite(time):
+        raise ValueError(f"fwhm {fwhm:g} is out of floating-point range (its diffusion time fwhm^2 / (16 ln 2) "
+                         f"overflows)")
+    return time
 
 
-def as_frames(values, n_vertices: int, name: str = "values") -> np.ndarray:
+#: axes of a 2-D array of per-vertex values (``as_frames(layout=...)``, ``[values] layout``, ``--values-layout``)
+VALUE_LAYOUTS = Registry("values layout", [
+    ("vertices x channels", None, "one frame: a row per vertex, a column per channel (e.g. a vector field)"),
+    ("vertices x time", None, "a row per vertex, a column per frame"),
+    ("time x vertices", None, "a row per frame, a column per vertex (as GIFTI time series)"),
+])
+
+
+def as_frames(values, n_vertices: int, name: str = "values", layout: str | None = None) -> np.ndarray:
     """Per-vertex data as a (T, V, m) float array.
 
     (V,) -> (1, V, 1); (V, m) -> (1, V, m); (T, V) with T != V -> (T, V, 1) (one
     scalar map per time point, as GIFTI time series store them); (T, V, m) as is.
+    A (V, V) array says nothing about its axes: it needs ``layout`` (one of
+    :data:`VALUE_LAYOUTS`), which also overrides the rules above for any 2-D array.
     """
-    arr = np.asarray(values, dtype=float)
+    arr = np.asarray(values)
+    if np.iscomplexobj(arr):
+        raise ValueError(f"{name}: complex values (dtype {arr.dtype}); regularize the real and imaginary parts "
+                         f"(or the magnitude) as separate maps")
+    arr = np.asarray(arr, dtype=float)
     V = int(n_vertices)
-    if arr.ndim == 1 and arr.shape[0] == V:
+    if layout is not None:
+        VALUE_LAYOUTS.get(layout, f"{name}: layout")
+        if arr.ndim != 2:
+            raise ValueError(f"{name}: layout {layout!r} is for 2-D arrays, got shape {arr.shape}")
+        axis = 1 if layout == "time x vertices" else 0
+        if arr.shape[axis] != V:
+            raise ValueError(f"{name}: layout {layout!r} puts the vertices on axis {axis}, of length "
+                             f"{arr.shape[axis]}, not the mesh's {V} vertices (shape {arr.shape})")
+        arr = {"vertices x channels": arr[None], "vertices x time": arr.T[:, :, None],
+               "time x vertices": arr[:, :, None]}[layout]
+    elif arr.ndim == 2 and arr.shape == (V, V):
+        raise ValueError(f"{name}: shape {arr.shape} does not say which axis is the vertices' and what the other "
+                         f"is; pass layout ({', '.join(map(repr, VALUE_LAYOUTS.names))})")
+    elif arr.ndim == 1 and arr.shape[0] == V:
         arr = arr[None, :, None]
     elif arr.ndim == 2 and arr.shape[0] == V:
         arr = arr[None]
@@ -83,7 +117,8 @@ def _separable(flow, constraint):
     return constraint is None and isinstance(flow, (Heat, PHarmonic))
 
 
-def regularize_vertices(levelset, frames, flow, time: float, *, constraint=None, progress=None):
+def regularize_vertices(levelset, frames, flow, time: float, *, constraint=None, progress=None,
+                        max_steps: int = MAX_STEPS):
     """Regularize frames of vertex values on a mesh's level set.
 
     Parameters
@@ -99,6 +134,8 @@ def regularize_vertices(levelset, frames, flow, time: float, *, constraint=None,
         Value constraint (:mod:`cortexflow.flows.constraints`), evaluated per frame.
     progress : bool, optional
         Progress bars (default: the package logger's level).
+    max_steps : int
+        Refuse a flow that needs more time steps (see :func:`cortexflow.regularize`).
 
     Returns
     -------
@@ -112,7 +149,8 @@ def regularize_vertices(levelset, frames, flow, time: float, *, constraint=None,
         results = []
         for part, ls in zip(levelset.parts, levelset.levelsets):
             out[:, part.vertices], part_results = regularize_vertices(ls, frames[:, part.vertices], flow, time,
-                                                                      constraint=constraint, progress=progress)
+                                                                      constraint=constraint, progress=progress,
+                                                                      max_steps=max_steps)
             results.extend(part_results)
         return out, results
     T, V, m = frames.shape
@@ -121,13 +159,13 @@ def regularize_vertices(levelset, frames, flow, time: float, *, constraint=None,
                          f"{len(levelset.vertices)}")
     if _separable(flow, constraint):  # every frame's channels in one run
         result = regularize(levelset.manifold, vertex_to_band(levelset, frames.transpose(1, 0, 2).reshape(V, T * m)),
-                            flow, time, progress=progress)
+                            flow, time, progress=progress, max_steps=max_steps)
         regularized = band_to_vertices(levelset, result.u).reshape(V, T, m).transpose(1, 0, 2)
         return np.ascontiguousarray(regularized), [result]
     out, results = [], []
     for frame in frames:
         result = regularize(levelset.manifold, vertex_to_band(levelset, frame), flow, time, constraint=constraint,
-                            progress=progress)
+                            progress=progress, max_steps=max_steps)
         out.append(band_to_vertices(levelset, result.u))
         results.append(result)
     regularized = np.stack(out)
