@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..utils import logger
 from ..utils.units import LENGTH_UNITS, convert_length, length_factor
 from .checks import MeshError, check_units, unique_rows, validate_arrays
 
@@ -95,7 +96,8 @@ def read_mesh(path, unit: str = "mm", check_size: bool | None = None) -> Mesh:
     check_size : bool, optional
         Refuse coordinates whose extent is implausible for an anatomical surface in
         ``unit`` (between 1 cm and 1 m across). Default: on for GIFTI and
-        FreeSurfer files, off for generic mesh formats.
+        FreeSurfer files; generic mesh formats get a logged warning with the unit
+        that would make them anatomical.
 
     Returns
     -------
@@ -134,6 +136,11 @@ def read_mesh(path, unit: str = "mm", check_size: bool | None = None) -> Mesh:
         check_size = kind in ("gifti", "freesurfer")
     if check_size:
         check_units(vertices, unit, name=str(path))
+    else:  # generic formats hold anything, but a cortex in metres read as mm deserves a word
+        try:
+            check_units(vertices, unit, name=str(path))
+        except MeshError as err:
+            logger.warning("%s (fine for a surface that is not anatomical)", err)
     return Mesh(vertices, faces, unit, str(path))
 
 
@@ -262,6 +269,9 @@ def read_vertex_values(path, n_vertices: int | None = None) -> np.ndarray:
     except Exception as exc:
         raise MeshError(f"{path}: could not be read as {kind} vertex data ({exc})") from exc
     values = np.asarray(values)
+    if np.iscomplexobj(values):
+        raise MeshError(f"{path}: values: complex numbers (dtype {values.dtype}); regularize the real and imaginary "
+                        f"parts (or the magnitude) as separate maps")
     if not np.issubdtype(values.dtype, np.number) or values.ndim not in (1, 2, 3):
         raise MeshError(f"{path}: values: expected a numeric (V,), (V, m) or (T, V, m) array, "
                         f"got dtype {values.dtype} shape {values.shape}")

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .budget import memory_estimate
 from .checks import MeshError, components
 from .io import Mesh
 from .levelset import MeshLevelSet, default_spacing, mesh_level_set, surface_gaps
@@ -145,7 +146,8 @@ class SurfaceLevelSet:
                    float(arrays["spacing"]))
 
 
-def surface_level_set(mesh: Mesh, spacing: float | None = None, **options) -> SurfaceLevelSet:
+def surface_level_set(mesh: Mesh, spacing: float | None = None, *, max_memory=None, channels: int = 1,
+                      extra_bytes: float = 0, **options) -> SurfaceLevelSet:
     """One narrow-band level set per closed part of ``mesh`` (see :func:`mesh_parts`).
 
     Parameters
@@ -154,6 +156,12 @@ def surface_level_set(mesh: Mesh, spacing: float | None = None, **options) -> Su
     spacing : float, optional
         Grid spacing in mesh units, shared by the parts; default: the finest of the
         parts' :func:`~cortexflow.mesh.default_spacing` (what resolves the tightest folds).
+    max_memory : float, optional
+        Refuse (:class:`~cortexflow.mesh.budget.MemoryLimitError`, before anything is built) if
+        the estimated memory of the level set and of a flow of ``channels`` channels, plus
+        ``extra_bytes``, exceeds this many bytes; default: the memory available now.
+    channels : int
+    extra_bytes : float
     **options
         Passed on to :func:`~cortexflow.mesh.mesh_level_set` for every part.
 
@@ -163,10 +171,18 @@ def surface_level_set(mesh: Mesh, spacing: float | None = None, **options) -> Su
         A part that is open, non-manifold or intersects itself, or whose repair would
         change its vertices (per-vertex data would no longer match).
     """
+    def budget(h):
+        memory_estimate(mesh.vertices, mesh.faces, h, unit=mesh.unit, channels=channels, extra_bytes=extra_bytes,
+                        half_width=options.get("half_width")).check(max_memory, name=mesh.source or "mesh",
+                                                                    vertices=mesh.vertices)
+
+    if spacing is not None:
+        budget(spacing)
     parts = mesh_parts(mesh)
     gaps = [surface_gaps(p.mesh.vertices, p.mesh.faces) for p in parts]
     if spacing is None:
         spacing = min(default_spacing(p.mesh.vertices, p.mesh.faces, g) for p, g in zip(parts, gaps))
+        budget(spacing)
     levelsets = []
     for part, part_gaps in zip(parts, gaps):
         ls = mesh_level_set(part.mesh.vertices, part.mesh.faces, spacing, unit=mesh.unit, name=part.mesh.source,
