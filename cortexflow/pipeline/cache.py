@@ -3,7 +3,10 @@
 A step's key is the SHA-256 of a canonical encoding of its name, its parameters
 and its inputs (arrays by their bytes, files by their content). Results are
 dictionaries of numpy arrays stored as ``.npz`` (loaded with ``allow_pickle=False``,
-so a cache never executes code) and published by an atomic rename.
+so a cache never executes code) with a SHA-256 of their content, and published by an
+atomic rename. An entry that does not read back, or whose checksum differs, is damaged:
+it is removed and recomputed. A cache that cannot be written (full disk, read-only
+directory) only costs the reuse: the run goes on.
 """
 from __future__ import annotations
 
@@ -15,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from ..io.hdf5 import sha256
+from ..utils import logger
 
 __all__ = ["hash_key", "Cache"]
 
@@ -34,6 +38,19 @@ def _canonical(value):
     if value is None or isinstance(value, (bool, int, float, str)):
         return value
     raise TypeError(f"hash_key: cannot hash a {type(value).__name__}; use dicts, lists, scalars, arrays or Paths")
+
+
+_CHECKSUM = "__sha256__"
+
+
+def _checksum(arrays) -> str:
+    """SHA-256 of named arrays: names, dtypes, shapes and bytes."""
+    digest = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        digest.update(f"{name}:{a.dtype.str}:{a.shape};".encode())
+        digest.update(a.tobytes())
+    return digest.hexdigest()
 
 
 def hash_key(*parts) -> str:
@@ -66,7 +83,7 @@ class Cache:
         return self.directory / f"{step}-{key[:32]}.npz"
 
     def load(self, step, key):
-        """The stored arrays of ``step`` under ``key``, or None."""
+        """The stored arrays of ``step`` under ``key``, or None (also for a damaged entry, which is removed)."""
         if self.directory is None:
             return None
         path = self._file(step, key)
@@ -74,20 +91,33 @@ class Cache:
             return None
         try:
             with np.load(path, allow_pickle=False) as npz:
-                return {k: npz[k] for k in npz.files}
-        except (OSError, ValueError):  # a damaged entry is recomputed, not trusted
-            return None
+                arrays = {k: npz[k] for k in npz.files}
+            stored = str(arrays.pop(_CHECKSUM))
+        except Exception as err:  # noqa: BLE001 - a damaged zip raises anything (BadZipFile, EOFError, zlib.error, ...)
+            problem = f"unreadable ({type(err).__name__}: {err})"
+        else:
+            if stored == _checksum(arrays):
+                return arrays
+            problem = "its checksum does not match its content"
+        logger.warning("%s: damaged cache entry, %s; removed, recomputing", path, problem)
+        path.unlink(missing_ok=True)
+        return None
 
     def store(self, step, key, arrays):
-        """Store a dict of arrays atomically."""
+        """Store a dict of arrays atomically, with their checksum; a failure to write only loses the reuse."""
         if self.directory is None:
             return
-        self.directory.mkdir(parents=True, exist_ok=True)
         path = self._file(step, key)
         tmp = path.with_name(path.name + ".tmp")
-        with open(tmp, "wb") as handle:
-            np.savez(handle, **{k: np.asarray(v) for k, v in arrays.items()})
-        os.replace(tmp, path)
+        arrays = {k: np.asarray(v) for k, v in arrays.items()}
+        try:
+            self.directory.mkdir(parents=True, exist_ok=True)
+            with open(tmp, "wb") as handle:
+                np.savez(handle, **arrays, **{_CHECKSUM: np.array(_checksum(arrays))})
+            os.replace(tmp, path)
+        except OSError as err:
+            tmp.unlink(missing_ok=True)
+            logger.warning("%s: not cached (%s); the run goes on without it", path, err.strerror or err)
 
     def get_or_compute(self, step, key, compute):
         """``load(step, key)`` or else ``compute()`` (a dict of arrays), stored; returns (arrays, hit)."""
