@@ -9,8 +9,13 @@ are in flight, so memory stays bounded however long the recording.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import ctypes
 import multiprocessing
 import os
+import signal
+import sys
+import threading
+import time
 from collections import deque
 
 from ..utils import Registry, check_option, progress_bar
@@ -89,11 +94,35 @@ def run_frames(func, get_frame, todo, on_result, *, backend="serial", workers=No
 
 # -- local processes ---------------------------------------------------------
 _WORKER_FUNC = None
+_WATCH_SECONDS = 0.2
 
 
-def _install(func):
+def _install(func, parent):
     global _WORKER_FUNC
     _WORKER_FUNC = func
+    _die_with(parent)
+
+
+def _die_with(parent):
+    """End this worker when process ``parent`` ends, however it ends (SIGKILL included): its pipes stay
+    open in the other workers, so no read ever fails to tell it. Linux: the kernel's parent-death
+    signal; elsewhere (and for a parent gone before that was set) a thread watching the parent's pid."""
+    if sys.platform.startswith("linux"):
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+    if os.getppid() != parent:
+        os._exit(1)
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(_WATCH_SECONDS)
+        os._exit(1)
+
+    if not sys.platform.startswith("linux"):
+        threading.Thread(target=watch, name="cortexflow-parent-watch", daemon=True).start()
+
+
+_PR_SET_PDEATHSIG = 1
 
 
 def _call_installed(frame):
@@ -105,7 +134,7 @@ def _run_processes(func, get_frame, todo, on_result, workers, window, bar):
     # the function is sent once per worker, not once per frame
     ctx = multiprocessing.get_context("spawn")
     with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_install,
-                                initargs=(func,)) as pool:
+                                initargs=(func, os.getpid())) as pool:
         _drain(lambda frame: pool.submit(_call_installed, frame), get_frame, todo, on_result, window, bar,
                wait=lambda fs: cf.wait(fs, return_when=cf.FIRST_COMPLETED)[0])
 
