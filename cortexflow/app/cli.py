@@ -21,11 +21,15 @@ from pathlib import Path
 from ..flows.constraints import CONSTRAINTS
 from ..flows.models import FLOWS
 from ..io.hdf5 import DTYPES
+from ..flows.stepping import MAX_STEPS
 from ..mesh.recording import COUPLINGS
+from ..mesh.smoothing import VALUE_LAYOUTS
 from ..pipeline.backends import BACKENDS
+from ..pipeline.config import SCHEDULER_ENV
 from ..sensors.interpolation import METHODS
 from ..sensors.signals import LAYOUTS
 from ..utils import LENGTH_UNITS, VOLTAGE_UNITS, use_log_level, warnings_to_log
+from ..utils.budget import parse_bytes
 
 __all__ = ["main", "EXIT_OK", "EXIT_INTERNAL", "EXIT_BAD_INPUT", "EXIT_EXISTS", "EXIT_INTERRUPTED"]
 
@@ -50,16 +54,30 @@ def _number(kind, minimum=None, exclusive=True, maximum=None):
     return parse
 
 
+def _size(text):
+    try:
+        parse_bytes(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+    return text
+
+
 def _add_execution(p):
     g = p.add_argument_group("execution")
     g.add_argument("--overwrite", action="store_true", help="replace an existing output file")
     g.add_argument("--backend", choices=BACKENDS.names, help="where frames run (default: serial): " + BACKENDS.help())
     g.add_argument("--workers", type=_number(int, 0), help="worker processes (default: one per core)")
-    g.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler, e.g. tcp://10.0.0.5:8786 "
-                                                          "(implies --backend dask)")
+    g.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler, e.g. tls://10.0.0.5:8786 "
+                                                          "(implies --backend dask; default: $" + SCHEDULER_ENV +
+                                                          ", else a local cluster); see docs/user-guide.md before "
+                                                          "connecting to a cluster that is not your own")
     g.add_argument("--no-report", action="store_true", help="skip the HTML report and the PNG figures")
     g.add_argument("--dtype", choices=DTYPES, help="storage type of the maps (default float64; float32 halves "
                                                    "the file)")
+    g.add_argument("--max-memory", metavar="SIZE", type=_size, help="refuse a run whose estimated memory exceeds "
+                                                                    "this, e.g. 16GB (default: the memory available)")
+    g.add_argument("--max-steps", metavar="N", type=_number(int, 0), help="refuse a flow that needs more time "
+                                                                          f"steps than this (default {MAX_STEPS})")
     g.add_argument("--quiet", "-q", action="store_true", help="no progress bars, print only errors")
 
 
@@ -71,8 +89,8 @@ def _add_flow(p):
                                                                 "4 mm^2 on a cortex in mm")
     when.add_argument("--fwhm", type=_number(float, 0.0), help="heat flow only: width of the equivalent "
                                                                 "Gaussian kernel in mesh units")
-    g.add_argument("--beta", type=_number(float, 0.0), default=1.0, help="Beltrami beta (default 1)")
-    g.add_argument("--p", type=_number(float, 1.0, exclusive=False, maximum=2.0), default=1.5,
+    g.add_argument("--beta", type=_number(float, 0.0), help="Beltrami beta (default 1)")
+    g.add_argument("--p", type=_number(float, 1.0, exclusive=False, maximum=2.0),
                    help="p-harmonic exponent in [1, 2] (default 1.5)")
     g.add_argument("--epsilon", type=_number(float, 0.0), help="TV / p-harmonic regularization of |grad u|")
     g.add_argument("--constraint", choices=CONSTRAINTS.names, default="none",
@@ -99,6 +117,9 @@ def build_parser() -> argparse.ArgumentParser:
                                    "subject); all are checked before the first starts. A finished output with the "
                                    "same configuration is left as it is; an interrupted run is resumed.")
     p.add_argument("pipeline", metavar="PIPELINE.toml", nargs="+")
+    p.add_argument("--out", metavar="DIR", help="write the outputs (each under its own name, with its report, "
+                                                "figures and cache) into DIR; without it a pipeline writes only "
+                                                "under its own directory")
     _add_execution(p)
 
     p = sub.add_parser("smooth", help="regularize per-vertex data on a mesh",
@@ -112,6 +133,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--values", required=True, metavar="FILE",
                    help="per-vertex data (.npy, .csv, .gii, FreeSurfer morphometry) or fsaverage5:thickness_left")
     p.add_argument("--values-unit", default="", metavar="UNIT", help="unit of the values, e.g. mm (recorded)")
+    p.add_argument("--values-layout", choices=VALUE_LAYOUTS.names,
+                   help="axes of a 2-D values array whose shape does not say them ((V, k) or (V, V)): "
+                        + VALUE_LAYOUTS.help())
     p.add_argument("--out", required=True, metavar="OUT.h5")
     _add_flow(p)
     _add_execution(p)
@@ -136,7 +160,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="sensor interpolation (default spline): " + METHODS.help())
     p.add_argument("--coupling", choices=COUPLINGS.names, default="joint",
                    help="how frames are regularized (default joint): " + COUPLINGS.help())
-    p.add_argument("--rank-tolerance", type=_number(float, 0.0, exclusive=False, maximum=1.0), default=0.0,
+    p.add_argument("--rank-tolerance", type=_number(float, 0.0, exclusive=False, maximum=1.0),
                    help="joint coupling: drop the signals' singular values below this fraction of the largest "
                         "(default 0: keep the numerical rank)")
     p.add_argument("--out", required=True, metavar="OUT.h5")
@@ -162,27 +186,28 @@ def _execution(args, run):
     """Apply the execution options of the command line to a ``[run]`` table."""
     if args.overwrite:
         run["overwrite"] = True
-    if args.scheduler:
-        run["backend"], run["scheduler"] = "dask", args.scheduler
-    elif args.backend:
+    if args.backend:
         run["backend"] = args.backend
+    elif args.scheduler:
+        run["backend"] = "dask"
     if args.workers:
         run["workers"] = args.workers
     if args.no_report:
         run["report"] = run["figures"] = False
     if args.dtype:
         run["dtype"] = args.dtype
+    if args.max_memory:
+        run["max_memory"] = args.max_memory
+    if args.max_steps:
+        run["max_steps"] = args.max_steps
     return run
 
 
 def _regularize_section(args):
-    reg = {"flow": args.flow, "beta": args.beta, "p": args.p, "constraint": args.constraint}
-    if args.time is not None:
-        reg["time"] = args.time
-    if args.fwhm is not None:
-        reg["fwhm"] = args.fwhm
-    if args.epsilon is not None:
-        reg["epsilon"] = args.epsilon
+    reg = {"flow": args.flow, "constraint": args.constraint}
+    for key in ("time", "fwhm", "beta", "p", "epsilon"):  # only what was given: a setting the flow ignores is an error
+        if getattr(args, key) is not None:
+            reg[key] = getattr(args, key)
     return reg
 
 
@@ -203,6 +228,8 @@ def _abs(path):
 def _smooth_config(args):
     raw = _common(args)
     raw["values"] = {"path": _abs(args.values), "unit": args.values_unit}
+    if args.values_layout:
+        raw["values"]["layout"] = args.values_layout
     return raw
 
 
@@ -220,7 +247,9 @@ def _map_config(args):
         sig["channels"] = [c.strip() for c in args.channels.split(",") if c.strip()]
     raw["signals"] = sig
     raw["interpolate"] = {"method": args.method}
-    raw["regularize"].update(coupling=args.coupling, rank_tolerance=args.rank_tolerance)
+    raw["regularize"]["coupling"] = args.coupling
+    if args.rank_tolerance is not None:
+        raw["regularize"]["rank_tolerance"] = args.rank_tolerance
     return raw
 
 
@@ -237,9 +266,9 @@ def _run_config(raw_or_path, args, source):
     if isinstance(raw_or_path, dict):
         cfg = validate_config(raw_or_path, source=source)
     else:
-        cfg = load_config(raw_or_path)
+        cfg = load_config(raw_or_path, out_dir=args.out)
         _execution(args, cfg["run"])
-    result = run_pipeline(cfg, quiet=args.quiet, source=source)
+    result = run_pipeline(cfg, quiet=args.quiet, source=source, scheduler=args.scheduler)
     if result.status == "up to date":
         _say(args.quiet, f"{result.output}: up to date (same configuration and inputs); nothing to do")
         return EXIT_OK
@@ -255,8 +284,18 @@ def _bad_input_types():
     from ..io import FormatError, PartialMismatchError
     from ..pipeline import ConfigError
 
-    return (ConfigError, FormatError, PartialMismatchError, ValueError, FileNotFoundError, IsADirectoryError,
-            NotADirectoryError, PermissionError, KeyError)
+    # OSError: every failure of the operating system (no space, read-only, size limit, permission, a
+    # vanished directory) is one line naming the path and the cause
+    return (ConfigError, FormatError, PartialMismatchError, ValueError, OSError, KeyError)
+
+
+def _one_line(exc) -> str:
+    """The message of a bad-input error, on one line."""
+    if isinstance(exc, KeyError) and exc.args:
+        return str(exc.args[0])
+    if isinstance(exc, OSError) and type(exc).__str__ is OSError.__str__ and exc.strerror:
+        return f"{exc.filename}: {exc.strerror}" if exc.filename else exc.strerror
+    return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
 
 
 def _dispatch(args) -> int:
@@ -264,7 +303,7 @@ def _dispatch(args) -> int:
         from ..pipeline import load_config
 
         for path in args.pipeline:  # every file is checked before any work starts
-            load_config(path)
+            load_config(path, out_dir=args.out)
         for path in args.pipeline:
             _run_config(Path(path), args, path)
         return EXIT_OK
@@ -300,13 +339,11 @@ def main(argv=None) -> int:
     if args.command is None:
         parser.print_help()
         return EXIT_BAD_INPUT
-    from ..io import OutputExistsError
-
     # messages and progress at INFO; --quiet: errors only (warnings too go through the logger)
     try:
         with use_log_level("ERROR" if getattr(args, "quiet", False) else "INFO"), warnings_to_log():
             return _dispatch(args)
-    except OutputExistsError as exc:
+    except FileExistsError as exc:  # the output exists, or another run is writing it
         print(f"cortexflow: error: {exc}", file=sys.stderr)
         return EXIT_EXISTS
     except KeyboardInterrupt:
@@ -315,8 +352,7 @@ def main(argv=None) -> int:
     except _bad_input_types() as exc:
         if args.debug:
             traceback.print_exc()
-        message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
-        print(f"cortexflow: error: {message}", file=sys.stderr)
+        print(f"cortexflow: error: {_one_line(exc)}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except Exception:  # a bug, not bad input
         traceback.print_exc()

@@ -14,14 +14,19 @@ from pathlib import Path
 
 from ..flows.constraints import CONSTRAINTS
 from ..flows.models import FLOWS
+from ..flows.stepping import MAX_STEPS
 from ..io.hdf5 import DTYPES
 from ..mesh.recording import COUPLINGS
+from ..mesh.smoothing import VALUE_LAYOUTS
 from ..sensors.interpolation import METHODS
 from ..sensors.signals import LAYOUTS
 from ..synthetic.eeg import HEAD_MODELS
 from ..utils import LENGTH_UNITS, VOLTAGE_UNITS
 from ..utils.check import suggest
 from .backends import BACKENDS
+
+#: environment variable naming the Dask scheduler (the operator's choice, never a pipeline file's)
+SCHEDULER_ENV = "CORTEXFLOW_DASK_SCHEDULER"
 
 __all__ = ["ConfigError", "SCHEMA", "load_config", "validate_config"]
 
@@ -66,13 +71,15 @@ SCHEMA = {
         "output": Key(str, required=True, path=True, help="the HDF5 file to write"),
         "overwrite": Key(bool, False, help="replace an existing output"),
         "backend": Key(str, "serial", choices=BACKENDS.names),
-        "workers": Key(int, 0, minimum=0, help="0: one per core"),
-        "scheduler": Key(str, "", help="Dask scheduler address; empty: a LocalCluster"),
+        "workers": Key(int, 0, minimum=0, help="0: one per core (processes and dask backends)"),
         "cache": Key(bool, True, help="reuse finished steps from <output>.cache/"),
         "report": Key(bool, True, help="write <output>.html with figures"),
         "figures": Key(bool, True, help="write PNG figures next to the output"),
         "dtype": Key(str, "float64", choices=DTYPES, help="storage type of the maps (float32 halves the file)"),
         "compress": Key(bool, False, help="gzip the maps (EEG maps shrink little; publishing takes longer)"),
+        "max_memory": Key(str, "", help="refuse a run whose estimated memory exceeds this (e.g. \"8 GB\"); "
+                                        "empty: the memory available now"),
+        "max_steps": Key(int, MAX_STEPS, minimum=1, help="refuse a flow that needs more time steps than this"),
     },
     "mesh": {
         "path": Key((str, list), required=True, path=True,
@@ -88,6 +95,8 @@ SCHEMA = {
                     help="per-vertex data (NPY, CSV, GIFTI, FreeSurfer morphometry) or fsaverage5:<map>_<hemi>"),
         "unit": Key(str, ""),
         "name": Key(str, "input", help="name of the map in the output"),
+        "layout": Key(str, None, choices=VALUE_LAYOUTS.names,
+                      help="axes of a 2-D array whose shape does not say it ((V, k) or (V, V))"),
     },
     "sensors": {
         "montage": Key(str, required=True, help="an MNE montage name (e.g. fsaverage_1005) or an electrodes file"),
@@ -155,7 +164,11 @@ def _check_value(where, key, spec, value):
 
 def _resolve(base, value):
     """A path relative to the configuration file's directory (built-in names stay as they are)."""
-    return value if ":" in value else str((Path(base) / value).resolve())
+    return value if value.startswith("fsaverage5:") else str((Path(base) / value).resolve())
+
+
+# settings that only some choices use: given for another, they would be ignored, so they are errors
+_USED_BY = {"beta": ("flow", ("beltrami",)), "p": ("flow", ("pharmonic",)), "epsilon": ("flow", ("tv", "pharmonic"))}
 
 
 def validate_config(raw: dict, *, source="configuration", base=None) -> dict:
@@ -184,6 +197,11 @@ def validate_config(raw: dict, *, source="configuration", base=None) -> dict:
         if not isinstance(table, dict):
             raise ConfigError(f"{source}: [{section}] must be a table, got {table!r}")
         for key in table:
+            if section == "run" and key == "scheduler":
+                raise ConfigError(f"{source}: [run] scheduler: a pipeline file cannot name a Dask scheduler "
+                                  f"(connecting hands the run, and the results it unpickles, to that cluster); "
+                                  f"the operator gives it on the command line (--scheduler ADDRESS) or in the "
+                                  f"environment ({SCHEDULER_ENV})")
             if key not in SCHEMA[section]:
                 raise ConfigError(f"{source}: [{section}] has unknown key {key!r}{suggest(key, SCHEMA[section])}; "
                                   f"known keys: {', '.join(SCHEMA[section])}")
@@ -222,11 +240,20 @@ def validate_config(raw: dict, *, source="configuration", base=None) -> dict:
                           f"or 'fwhm' (heat flow, mesh units)")
     if reg["fwhm"] is not None and reg["flow"] != "heat":
         raise ConfigError(f"{source}: regularize.fwhm: only meaningful for flow = 'heat', got flow = {reg['flow']!r}")
+    for key, (by, users) in _USED_BY.items():
+        if key in raw["regularize"] and reg[by] not in users:
+            raise ConfigError(f"{source}: regularize.{key}: used only by {by} = {' or '.join(map(repr, users))}, "
+                              f"got {by} = {reg[by]!r} (it would be ignored); remove it")
     if reg["coupling"] is None:
         reg["coupling"] = "joint" if "sensors" in out else "frame"
     elif reg["coupling"] == "joint" and "values" in out:
         raise ConfigError(f"{source}: regularize.coupling: 'joint' regularizes a recording in its sensor subspace "
                           "and needs [sensors]; per-vertex [values] run frame by frame (coupling = 'frame')")
+    if "rank_tolerance" in raw["regularize"] and reg["coupling"] != "joint":
+        raise ConfigError(f"{source}: regularize.rank_tolerance: used only by coupling = 'joint', got coupling = "
+                          f"{reg['coupling']!r} (it would be ignored); remove it")
+    if "max_memory" in raw["run"]:
+        _check_size(f"{source}: run.max_memory", out["run"]["max_memory"])
     if reg["coupling"] == "joint" and reg["constraint"] != "none":
         raise ConfigError(f"{source}: regularize.constraint: a value constraint acts on every frame alone and "
                           "breaks the joint flow's equivalence in the sensor subspace; use coupling = 'frame' "
@@ -234,13 +261,31 @@ def validate_config(raw: dict, *, source="configuration", base=None) -> dict:
     return out
 
 
-def load_config(path) -> dict:
+def _check_size(where, text):
+    from ..utils.budget import parse_bytes
+
+    try:
+        parse_bytes(text)
+    except ValueError as err:
+        raise ConfigError(f"{where}: {err}") from None
+
+
+def load_config(path, *, out_dir=None) -> dict:
     """Read and validate a pipeline TOML file.
+
+    Parameters
+    ----------
+    path : path-like
+    out_dir : path-like, optional
+        Where the outputs go (the command line's ``--out DIR``): the output file keeps its
+        name and moves into ``out_dir``, and its report, figures and cache with it. Without
+        it, the output must lie under the pipeline file's directory.
 
     Raises
     ------
     ConfigError
-        If the file is missing, is not valid TOML or does not match :data:`SCHEMA`.
+        If the file is missing, is not valid TOML or does not match :data:`SCHEMA`, or if
+        its output leaves the pipeline file's directory.
     """
     path = Path(path)
     if not path.is_file():
@@ -252,4 +297,13 @@ def load_config(path) -> dict:
         raise ConfigError(f"{path}: not valid TOML: {err}") from None
     except UnicodeDecodeError:
         raise ConfigError(f"{path}: not valid TOML: the file is not UTF-8 text") from None
-    return validate_config(raw, source=str(path), base=path.parent)
+    config = validate_config(raw, source=str(path), base=path.parent)
+    run = config["run"]
+    output = Path(run["output"])
+    if out_dir is not None:
+        run["output"] = str(Path(out_dir).resolve() / output.name)
+    elif not output.is_relative_to(path.parent.resolve()):
+        raise ConfigError(f"{path}: run.output: {raw['run']['output']!r} is outside the pipeline file's directory "
+                          f"{path.parent.resolve()}; a pipeline writes only beside itself unless the command line "
+                          f"says where (cortexflow run {path.name} --out DIR)")
+    return config

@@ -9,6 +9,7 @@ it is, and a partial output of an interrupted run is resumed.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,17 +19,20 @@ import numpy as np
 
 from .._version import __version__
 from ..io import OutputExistsError, partial_path
+from ..io.safety import output_lock
 from . import steps
 from ..mesh.recording import is_linear, joint_flow, regularize_operator, regularize_recording
 from ..utils import logger, use_log_level
 from .cache import Cache, hash_key
-from .config import validate_config
+from ..utils.budget import parse_bytes
+from .config import SCHEDULER_ENV, ConfigError, validate_config
 
 __all__ = ["RunResult", "run_pipeline", "run_key", "EXECUTION_KEYS"]
 
 # keys of [run] that change how, not what, is computed: left out of the run key so that a
 # run interrupted on one backend can be resumed on another
-EXECUTION_KEYS = ("overwrite", "backend", "workers", "scheduler", "cache", "report", "figures", "compress")
+EXECUTION_KEYS = ("overwrite", "backend", "workers", "cache", "report", "figures", "compress", "max_memory",
+                  "max_steps")
 
 
 @dataclass
@@ -97,8 +101,11 @@ def run_pipeline(config, *, overwrite=None, backend=None, workers=None, schedule
     config : dict
         A configuration as :func:`cortexflow.pipeline.load_config` returns (or a raw
         dict, validated here).
-    overwrite, backend, workers, scheduler : optional
+    overwrite, backend, workers : optional
         Override the ``[run]`` values.
+    scheduler : str or distributed.Client, optional
+        The Dask scheduler of the ``dask`` backend (a pipeline file cannot name one);
+        default: the environment variable ``CORTEXFLOW_DASK_SCHEDULER``, else a local cluster.
     quiet : bool
         No progress bars and no messages but errors (the same as ``verbose="ERROR"``).
     source : str
@@ -113,39 +120,67 @@ def run_pipeline(config, *, overwrite=None, backend=None, workers=None, schedule
 
     Raises
     ------
-    ConfigError, OutputExistsError, PartialMismatchError, MeshError, ValueError, FileNotFoundError
-        On bad input; nothing is left behind.
+    ConfigError, OutputExistsError, OutputBusyError, PartialMismatchError, MeshError, ValueError, OSError
+        On bad input (nothing is left behind) or a failure of the operating system.
     """
     if "run" not in config or not isinstance(config["run"].get("backend"), str):
         config = validate_config(config, source=source)
     config = json.loads(json.dumps(config))  # a private, JSON-clean copy
     run = config["run"]
-    for name, value in (("overwrite", overwrite), ("backend", backend), ("workers", workers),
-                        ("scheduler", scheduler)):
+    for name, value in (("overwrite", overwrite), ("backend", backend), ("workers", workers)):
         if value is not None:
             run[name] = value
+    if scheduler is not None and run["backend"] != "dask":
+        raise ConfigError(f"{source}: a Dask scheduler was given for the {run['backend']!r} backend, which would "
+                          f"ignore it; use backend 'dask' (--backend dask) or give no scheduler")
+    if run["backend"] == "dask" and scheduler is None:
+        scheduler = os.environ.get(SCHEDULER_ENV) or None
+    if run["workers"] and run["backend"] == "serial":
+        raise ConfigError(f"{source}: run.workers: the serial backend runs every frame in this process (workers "
+                          f"= {run['workers']} would be ignored); use backend 'processes' or 'dask'")
     output = Path(run["output"])
     if not output.parent.is_dir():
         raise FileNotFoundError(f"{source}: run.output: directory {output.parent} does not exist")
+    _refuse_inputs_as_outputs(config, output, source)
     key = run_key(config)
-    if output.exists() and not run["overwrite"]:
-        if _existing_key(output) == key:
-            return RunResult(output, "up to date", 0, 0)
-        raise OutputExistsError(f"{output}: output exists (made by another configuration); "
-                                "pass --overwrite (or run.overwrite = true) to replace it")
-    cache_dir = output.with_name(output.name + ".cache") if run["cache"] else None
-    fresh_cache = cache_dir is not None and not cache_dir.exists()
-    try:
-        with use_log_level("ERROR" if quiet else verbose):
-            return _run(config, key, output, Cache(cache_dir), quiet)
-    except Exception:
-        # bad input or a failed step: leave nothing behind (an interrupt keeps the cache, for resuming)
-        if fresh_cache and cache_dir.exists():
-            shutil.rmtree(cache_dir)
-        raise
+    with output_lock(output):  # held from the first write (the cache) to the last (the report)
+        if output.exists() and not run["overwrite"]:
+            if _existing_key(output) == key:
+                return RunResult(output, "up to date", 0, 0)
+            raise OutputExistsError(f"{output}: output exists (made by another configuration); "
+                                    "pass --overwrite (or run.overwrite = true) to replace it")
+        cache_dir = output.with_name(output.name + ".cache") if run["cache"] else None
+        fresh_cache = cache_dir is not None and not cache_dir.exists()
+        try:
+            with use_log_level("ERROR" if quiet else verbose):
+                return _run(config, key, output, Cache(cache_dir), quiet, scheduler)
+        except Exception:
+            # bad input or a failed step: leave nothing behind (an interrupt keeps the cache, for resuming)
+            if fresh_cache and cache_dir.exists():
+                shutil.rmtree(cache_dir, ignore_errors=True)
+            raise
 
 
-def _run(config, key, output, cache, quiet):
+def _written_beside(output):
+    """What a run writes next to its output: its partial, temporary and lock files, cache, report, figures."""
+    names = [output.name + s for s in (".partial", ".tmp", ".lock", ".cache")] + [output.stem + ".html"]
+    return [output] + [output.with_name(n) for n in names]
+
+
+def _refuse_inputs_as_outputs(config, output, source):
+    """An input file that the run would write over (the output, or a file beside it) is refused."""
+    outputs = _written_beside(output)
+    for (section, key, _), path in _input_files(config).items():
+        for out in outputs:
+            hit = out.exists() and os.path.samefile(path, out)
+            figure = path.parent.resolve() == output.parent.resolve() and path.name.startswith(output.stem + "_") \
+                and path.suffix == ".png"
+            if hit or figure:
+                raise ConfigError(f"{source}: {section}.{key}: the input {path} is a file this run writes "
+                                  f"({out.name if hit else 'a figure of ' + output.name}); choose another output")
+
+
+def _run(config, key, output, cache, quiet, scheduler):
     run = config["run"]
     resumed = partial_path(output).exists()
 
@@ -153,24 +188,32 @@ def _run(config, key, output, cache, quiet):
     logger.info("mesh %s: %d vertices, %d faces (%s)", mesh.source, len(mesh.vertices), len(mesh.faces), mesh.unit)
     inputs = {s + (f" {n + 1}" if n else ""): path for (s, _, n), path in _input_files(config).items()}
     warnings = []
-    levelset = _cached_levelset(cache, mesh, config["levelset"]["spacing"] or None)
+    reg = config["regularize"]
+    if "values" in config:
+        vcfg = config["values"]
+        data = steps.load_values(vcfg["path"], mesh, layout=vcfg["layout"])
+        channels, held = data.shape[2], data.nbytes
+    else:
+        sig, truth, montage, sensors = _eeg_inputs(config, mesh, warnings)
+        channels, held = len(montage.names), sig.data.nbytes + len(mesh.vertices) * len(montage.names) * 8
+    budget = {"max_memory": parse_bytes(run["max_memory"]) if run["max_memory"] else None, "channels": channels,
+              "extra_bytes": held}
+    levelset = _cached_levelset(cache, mesh, config["levelset"]["spacing"] or None, budget)
     logger.info("level sets: %d band nodes at spacing %g %s (%s)", levelset.band_size, levelset.spacing,
                 levelset.unit, ", ".join(levelset.names))
     warnings.extend(steps.fold_warnings(levelset))
-    reg = config["regularize"]
     regularizer = steps.Regularizer(levelset, reg["flow"], time=reg["time"], fwhm=reg["fwhm"], beta=reg["beta"],
-                                    p=reg["p"], epsilon=reg["epsilon"], constraint=reg["constraint"])
-    sensors = times = computed = None
+                                    p=reg["p"], epsilon=reg["epsilon"], constraint=reg["constraint"],
+                                    max_steps=run["max_steps"])
+    times = computed = None
     if "values" in config:
-        vcfg = config["values"]
-        data = steps.load_values(vcfg["path"], mesh)
+        sensors = None
         n_frames = data.shape[0]
         maps = [steps.StoredMap(vcfg["name"], vcfg["unit"], "load_values", {"path": Path(vcfg["path"]).name},
                                 data.shape[2], block=lambda a, b: data[a:b])]
         computed = steps.ComputedMap(reg["name"], vcfg["unit"], "regularize", regularizer.parameters, regularizer,
                                      lambda i: data[i])
     else:
-        sig, truth, montage, sensors = _eeg_inputs(config, mesh, warnings)
         op = _cached_operator(cache, config, montage, mesh)
         X = sig.data
         n_frames, times = X.shape[1], sig.times
@@ -189,7 +232,7 @@ def _run(config, key, output, cache, quiet):
                            dtype=run["dtype"], compress=run["compress"], overwrite=run["overwrite"])
     done = []
     path = steps.write_maps(out, maps, computed, backend=run["backend"], workers=run["workers"] or None,
-                            scheduler=run["scheduler"] or None, quiet=quiet, on_frame=done.append)
+                            scheduler=scheduler, quiet=quiet, on_frame=done.append)
     made = steps.render(path, report=run["report"], figures=run["figures"])
     status = "resumed" if resumed else "computed"
     frames_computed = len(done) if computed is not None else (0 if resumed else n_frames)
@@ -206,10 +249,12 @@ def _regularized_recording(cache, config, levelset, regularizer, op, X):
 
     def compute():
         if linear:
-            R, results = regularize_operator(levelset, op, regularizer.flow, regularizer.time)
+            R, results = regularize_operator(levelset, op, regularizer.flow, regularizer.time,
+                                             max_steps=regularizer.max_steps)
             return {"spatial": R, "temporal": X, **_energies(results)}
         flow, time = joint_flow(regularizer.flow, regularizer.time, T)
-        f = regularize_recording(levelset, op, X, flow, time, rank_tolerance=reg["rank_tolerance"])
+        f = regularize_recording(levelset, op, X, flow, time, rank_tolerance=reg["rank_tolerance"],
+                                 max_steps=regularizer.max_steps)
         return {"spatial": f.spatial, "temporal": f.temporal, "singular_values": f.singular_values,
                 "discarded": np.float64(f.discarded), **_energies(f.results)}
 
@@ -279,8 +324,9 @@ def _cached_operator(cache, config, montage, mesh):
     return arrays["matrix"]
 
 
-def _cached_levelset(cache, mesh, spacing):
-    """The mesh parts' level sets, from the cache when the same mesh and spacing were banded before."""
+def _cached_levelset(cache, mesh, spacing, budget):
+    """The mesh parts' level sets, from the cache when the same mesh and spacing were banded before
+    (else built, after the memory check of ``budget``: see :func:`steps.build_levelset`)."""
     from ..mesh import SurfaceLevelSet
 
     key = hash_key("levelset", __version__, mesh.vertices, mesh.faces, mesh.unit, mesh.part_names,
@@ -290,6 +336,6 @@ def _cached_levelset(cache, mesh, spacing):
         logger.info("level sets: from the cache")
         return SurfaceLevelSet.from_arrays(found)
     logger.info("building the level sets of %s", mesh.source or "the mesh")
-    ls = steps.build_levelset(mesh, spacing=spacing)
+    ls = steps.build_levelset(mesh, spacing=spacing, **budget)
     cache.store("levelset", key, ls.to_arrays())
     return ls

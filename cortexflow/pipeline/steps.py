@@ -27,7 +27,9 @@ from typing import Callable
 import numpy as np
 
 from ..flows import constraints as _constraints
+from ..flows.stepping import MAX_STEPS
 from ..io import Writer
+from ..io.safety import check_free_space, storage_error
 from ..utils import check_option
 from .backends import run_frames
 
@@ -126,7 +128,7 @@ def load_mesh(path, *, unit="mm"):
     return read_mesh(path, unit=unit)
 
 
-def load_values(path, mesh):
+def load_values(path, mesh, *, layout=None):
     """Per-vertex data for ``mesh`` as (T, V, m).
 
     Parameters
@@ -136,6 +138,10 @@ def load_values(path, mesh):
         :func:`cortexflow.mesh.read_vertex_values`), or a built-in fsaverage5 map
         ``fsaverage5:<thickness|sulc|curv|area>[_<left|right>]`` (both hemispheres without one).
     mesh : Mesh
+    layout : str, optional
+        Axes of a 2-D array (:data:`cortexflow.mesh.smoothing.VALUE_LAYOUTS`); required where
+        the shape does not say them: (V, k) with k > 1 (k channels of one frame, or k frames?)
+        and (V, V).
     """
     from ..mesh import read_vertex_values
     from ..mesh.smoothing import as_frames
@@ -149,7 +155,12 @@ def load_values(path, mesh):
         values = np.concatenate([np.asarray(data.parts[h], dtype=float) for h in hemis])
     else:
         values = read_vertex_values(path, n_vertices=len(mesh.vertices))
-    return as_frames(values, len(mesh.vertices), name=path)
+    V = len(mesh.vertices)
+    if layout is None and values.ndim == 2 and values.shape[0] == V and 1 < values.shape[1] != V:
+        raise ValueError(f"{path}: values of shape {values.shape} are {values.shape[1]} channels of one frame, or "
+                         f"{values.shape[1]} frames; say which with layout ('vertices x channels' or "
+                         f"'vertices x time'; --values-layout, [values] layout)")
+    return as_frames(values, V, name=path, layout=layout)
 
 
 def load_montage(source, *, unit=None, bads=None):
@@ -180,7 +191,7 @@ def sensor_operator(montage, mesh, *, method="spline"):
     return np.asarray(matrix.toarray() if hasattr(matrix, "toarray") else matrix, dtype=float)
 
 
-def build_levelset(mesh, *, spacing=None):
+def build_levelset(mesh, *, spacing=None, max_memory=None, channels=1, extra_bytes=0):
     """The narrow-band level sets of a closed mesh's parts (see :func:`cortexflow.mesh.surface_level_set`).
 
     Parameters
@@ -190,6 +201,10 @@ def build_levelset(mesh, *, spacing=None):
     spacing : float, optional
         Grid spacing in mesh units (default: chosen from the mesh's edges and folds);
         at most a tenth of the mesh's smallest extent.
+    max_memory, channels, extra_bytes : optional
+        The memory check before building (see :func:`cortexflow.mesh.surface_level_set`):
+        refused if the estimate for a flow of ``channels`` channels plus ``extra_bytes``
+        exceeds ``max_memory`` bytes (default: the memory available now).
 
     Returns
     -------
@@ -203,7 +218,7 @@ def build_levelset(mesh, *, spacing=None):
         raise ValueError(f"{name}: spacing {spacing:g} {mesh.unit} is too coarse for a surface {extent:.3g} "
                          f"{mesh.unit} across (at most {extent / 10:.3g}: ten grid points across); "
                          f"omit it to have one chosen from the mesh")
-    return surface_level_set(mesh, spacing)
+    return surface_level_set(mesh, spacing, max_memory=max_memory, channels=channels, extra_bytes=extra_bytes)
 
 
 def fold_warnings(levelset, threshold=0.01):
@@ -256,6 +271,8 @@ class Regularizer:
     constraint : {'none', 'tangent', 'unit'}
         Constraint on the values (:mod:`cortexflow.flows.constraints`): vectors tangent
         to the surface (m = 3), or unit vectors.
+    max_steps : int
+        Refuse a frame whose flow needs more time steps (see :func:`cortexflow.regularize`).
 
     Examples
     --------
@@ -263,12 +280,14 @@ class Regularizer:
     >>> smoothed, diagnostics = reg(frame)                             # doctest: +SKIP
     """
 
-    def __init__(self, levelset, flow, *, time=None, fwhm=None, beta=None, p=None, epsilon=None, constraint="none"):
+    def __init__(self, levelset, flow, *, time=None, fwhm=None, beta=None, p=None, epsilon=None, constraint="none",
+                 max_steps=MAX_STEPS):
         from ..mesh.smoothing import flow_and_time
 
         self.flow, self.time = flow_and_time(flow, time, fwhm, beta=beta, p=p, epsilon=epsilon, where="Regularizer")
         check_option("constraint", constraint, _constraints.CONSTRAINTS.names, "Regularizer")
         self.constraint = constraint
+        self.max_steps = int(max_steps)
         self.levelset = levelset
         self.parameters = {"flow": flow, "time": self.time, "fwhm": fwhm, "constraint": constraint,
                            "spacing": levelset.spacing,
@@ -279,7 +298,8 @@ class Regularizer:
         from ..mesh.smoothing import regularize_vertices
 
         values, (res,) = regularize_vertices(self.levelset, np.asarray(frame, dtype=float)[None], self.flow,
-                                             self.time, constraint=_constraints.constraint_from_names(self.constraint))
+                                             self.time, constraint=_constraints.constraint_from_names(self.constraint),
+                                             max_steps=self.max_steps)
         energies = np.asarray(res.energies, dtype=float)
         residuals = np.asarray(res.residuals, dtype=float)
         diag = {"energy_initial": energies[0] if energies.size else np.nan,
@@ -431,6 +451,8 @@ def write_maps(out: OutputFile, maps=(), computed: ComputedMap | None = None, *,
                 dtype=out.dtype, compress=out.compress) as w:
         if not w.resumed:
             _write_static(w, out, maps, computed)
+        # the maps' storage is allocated but sparse: refuse now rather than fail at a later frame
+        check_free_space(w.path.parent, w.storage_needed(), str(w.path))
         for m in maps:
             done = w.done(m.name)
             for start in range(0, out.n_frames, block):
@@ -462,11 +484,18 @@ def render(h5_path, *, report=True, figures=True, warnings=None, summary=None, t
 
     h5_path = Path(h5_path)
     made = {"report": None, "figures": []}
-    if figures:
-        stem = h5_path.with_suffix("")
-        for name, fig in result_figures(h5_path).items():
-            made["figures"].append(save(fig, f"{stem}_{name}.png"))
-    if report:
-        made["report"] = write_report(h5_path, warnings=warnings, summary=summary, title=title)
+    writing = None
+    try:
+        if figures:
+            stem = h5_path.with_suffix("")
+            for name, fig in result_figures(h5_path).items():
+                writing = Path(f"{stem}_{name}.png")
+                made["figures"].append(save(fig, writing))
+        if report:
+            writing = h5_path.with_suffix(".html")
+            made["report"] = write_report(h5_path, warnings=warnings, summary=summary, title=title)
+    except OSError as err:  # a full disk or a read-only directory: no half-written figure or report stays
+        if writing is not None:
+            writing.unlink(missing_ok=True)
+        raise storage_error(writing, err, f" (the results are complete in {h5_path})") from None
     return made
-

@@ -136,7 +136,7 @@ def _read_hdf5(path, dataset):
         names = attrs.get("ch_names")
         if names is not None:
             names = [n.decode() if isinstance(n, bytes) else str(n) for n in np.atleast_1d(names)]
-        return np.asarray(dset[()], dtype=np.float64), names, attrs
+        return _real(dset[()], f"{path}: {dataset}"), names, attrs
 
 
 def _from_mne(inst, source, epochs):
@@ -290,6 +290,11 @@ def read_signals(
         signals, from_mne = _read_array(source, sfreq, unit, layout, ch_names, dataset), False
     if from_mne and unit not in (None, "V"):
         raise ValueError(f"{signals.source}: MNE data are in volts; got unit={unit!r}")
+    given = [k for k, v in (("sfreq", sfreq), ("layout", layout), ("ch_names", ch_names), ("dataset", dataset))
+             if v is not None]
+    if from_mne and given:
+        raise ValueError(f"{signals.source}: {', '.join(given)} describe array files; this file carries its own "
+                         f"sampling rate, orientation and channel names (the setting would be ignored): remove it")
     if bads:
         signals = Signals(signals.data, signals.sfreq, signals.ch_names, signals.tmin,
                           tuple(signals.bads) + tuple(b for b in bads if b not in signals.bads), signals.source)
@@ -306,6 +311,13 @@ def read_signals(
 _ARRAY_SUFFIXES = (".npy", ".csv", ".tsv", ".h5", ".hdf5")
 
 
+def _real(data, where):
+    data = np.asarray(data)
+    if np.iscomplexobj(data):
+        raise ValueError(f"{where}: complex values (dtype {data.dtype}); EEG potentials are real")
+    return data.astype(np.float64)
+
+
 def _read_array(source, sfreq, unit, layout, ch_names, dataset):
     """Signals from an array or an array file (NPY, CSV/TSV, HDF5), with what the caller says of it.
 
@@ -315,7 +327,7 @@ def _read_array(source, sfreq, unit, layout, ch_names, dataset):
     lower = path.lower()
     names, attrs = None, {}
     if isinstance(source, np.ndarray):
-        data = np.asarray(source, dtype=np.float64)
+        data = _real(source, path)
     elif not os.path.exists(path):
         raise FileNotFoundError(f"signal file not found: {path}")
     if lower.endswith((".h5", ".hdf5")):
@@ -330,7 +342,7 @@ def _read_array(source, sfreq, unit, layout, ch_names, dataset):
         raise ValueError(f"{where}: sampling frequency unknown; pass sfreq (Hz)")
     factor = voltage_factor(unit, f"{where}: unit")
     if lower.endswith(".npy"):
-        data = np.load(path, allow_pickle=False).astype(np.float64)
+        data = _real(np.load(path, allow_pickle=False), where)
     elif lower.endswith((".csv", ".tsv")):
         data, names = _read_csv(path, layout)
     if data.ndim != 2:
