@@ -28,6 +28,26 @@ def inputs(tmp_path_factory):
     with h5py.File(d / "other.h5", "w") as h:
         h["x"] = np.arange(3)
     np.save(d / "eeg.npy", np.zeros((3, 10)))
+    y = real_spherical_harmonic(1, 0, v / 50.0)
+    np.save(d / "vec.npy", np.stack([y, 2 * y, 3 * y], axis=1))  # (V, 3): 3 channels, or 3 frames?
+    np.save(d / "square.npy", np.outer(y, y))  # (V, V)
+    np.save(d / "complex.npy", y * (1 + 1j))
+    np.save(d / "metres.npy", y)
+    write_mesh(d / "metres.obj", v / 1000.0, f)  # the sphere in metres, to be read as mm
+    from cortexflow.io import Writer
+
+    w = Writer(d / "good.h5", key="k", config={})
+    w.create_map("m", 2, 162, 1)
+    w.mark_ready()
+    for i in range(2):
+        w.write_frame("m", i, np.zeros((162, 1)))
+    w.finish()
+    data = (d / "good.h5").read_bytes()
+    (d / "truncated.h5").write_bytes(data[: len(data) // 2])
+    with h5py.File(d / "linked.h5", "w") as h:
+        h.attrs["format"], h.attrs["format_version"] = "cortexflow", "1.1"
+        h["maps"] = h5py.ExternalLink(str(d / "good.h5"), "/maps")
+    (d / "good.h5").unlink()
     return d
 
 
@@ -103,6 +123,33 @@ CASES = [
     ("inspect not HDF5", ["inspect", "{in}/not.h5"], 2, "not an HDF5 file"),
     ("inspect not cortexflow", ["inspect", "{in}/other.h5"], 2, "not a cortexflow file"),
     ("inspect missing", ["inspect", "{in}/nope.h5"], 2, "no such file"),
+    ("inspect damaged file", ["inspect", "{in}/truncated.h5"], 2, "truncated.h5: "),
+    ("inspect external link", ["inspect", "{in}/linked.h5"], 2, "/maps is an external link"),
+    ("time absurd", _smooth(time="1e300"), 2, "needs 1.9e+297 steps"),
+    ("steps over the bound", _smooth() + ["--max-steps", "5"], 2, "more than max_steps = 5"),
+    ("beta overflows", _smooth(flow="beltrami") + ["--beta", "1e300"], 2, "out of floating-point range"),
+    ("epsilon underflows", _smooth(flow="tv") + ["--epsilon", "1e-300"], 2, "more than max_steps = 100000"),
+    ("fwhm absurd", _smooth(time=None) + ["--fwhm", "1e300"], 2, "fwhm 1e+300 is out of floating-point range"),
+    ("spacing too fine", _smooth(spacing="1e-3"), 2, "band nodes and the run would need about"),
+    ("memory over the limit", _smooth(spacing="2") + ["--max-memory", "10MB"], 2, "more than the limit of 10 MB"),
+    ("mesh in metres read as mm", [a.replace("sphere.obj", "metres.obj").replace("values.npy", "metres.npy")
+                                   for a in _smooth(spacing="1e-5")], 2, "if the coordinates are in m, pass unit='m'"),
+    ("setting the flow ignores", _smooth() + ["--beta", "2"], 2, "regularize.beta: used only by flow = 'beltrami'"),
+    ("workers on the serial backend", _smooth() + ["--workers", "2"], 2, "the serial backend runs every frame"),
+    ("scheduler without dask", _smooth() + ["--backend", "processes", "--scheduler", "tcp://127.0.0.1:1"], 2,
+     "would ignore it"),
+    ("values (V, 3) without a layout", [a.replace("values.npy", "vec.npy") for a in SMOOTH], 2,
+     "3 channels of one frame, or 3 frames"),
+    ("values (V, V) without a layout", [a.replace("values.npy", "square.npy") for a in SMOOTH], 2,
+     "does not say which axis is the vertices'"),
+    ("values complex", [a.replace("values.npy", "complex.npy") for a in SMOOTH], 2, "complex numbers"),
+    ("pipeline names a scheduler", ("toml", TOML.replace("report = false", 'report = false\nbackend = "dask"\n'
+                                                         'scheduler = "tcp://203.0.113.9:8786"')), 2,
+     "a pipeline file cannot name a Dask scheduler"),
+    ("pipeline output elsewhere", ("toml", TOML.replace('output = "{out}/r.h5"', 'output = "/etc/passwd"')), 2,
+     "outside the pipeline file's directory"),
+    ("pipeline output up the tree", ("toml", TOML.replace('output = "{out}/r.h5"', 'output = "../r.h5"')), 2,
+     "outside the pipeline file's directory"),
 ]
 
 

@@ -102,3 +102,25 @@ def test_points_with_no_node_of_their_own_sheet_are_refused(bm):
     np.testing.assert_allclose(tagged.sample(u, points, point_tags=points), 1.0)
     with pytest.raises(StencilError, match="tagged sphere: 2 sample points have no node of their own sheet"):
         tagged.sample(u, points, point_tags=-points)
+
+
+def test_too_many_steps_are_refused_before_any_work(bm):
+    """A time far beyond the step bound fails at once, counting the steps; the bound is a parameter."""
+    import time
+
+    u = bm.extend_function(lambda x: x[:, 2])
+    start = time.perf_counter()
+    with pytest.raises(ValueError, match=r"needs .* steps .* more than max_steps = 100000"):
+        cf.regularize(bm, u, cf.Heat(), 1e300)
+    assert time.perf_counter() - start < 5
+    few = cf.regularize(bm, u, cf.Heat(), 0.05)
+    with pytest.raises(ValueError, match=f"more than max_steps = {few.steps - 1}"):
+        cf.regularize(bm, u, cf.Heat(), 0.05, max_steps=few.steps - 1)
+    assert cf.regularize(bm, u, cf.Heat(), 0.05, max_steps=few.steps).steps == few.steps
+
+
+@pytest.mark.parametrize("flow", [cf.Beltrami(1e300), cf.Beltrami(1e160)])
+def test_parameters_out_of_floating_point_range_are_bad_input(bm, flow):
+    u = bm.extend_function(lambda x: x[:, 2])
+    with pytest.raises(ValueError, match="out of floating-point range"):
+        cf.regularize(bm, u, flow, 0.1)

@@ -4,6 +4,7 @@ from pathlib import Path
 import pytest
 
 from cortexflow.flows import CONSTRAINTS, FLOWS, INTEGRATORS
+from cortexflow.mesh.smoothing import VALUE_LAYOUTS
 from cortexflow.pipeline.backends import BACKENDS
 from cortexflow.pipeline.config import SCHEMA
 from cortexflow.sensors.interpolation import METHODS
@@ -12,7 +13,8 @@ from cortexflow.synthetic.eeg import HEAD_MODELS
 from cortexflow.utils import LENGTH_UNITS, VOLTAGE_UNITS
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
-REGISTRIES = [FLOWS, CONSTRAINTS, INTEGRATORS, METHODS, BACKENDS, LENGTH_UNITS, VOLTAGE_UNITS, LAYOUTS, HEAD_MODELS]
+REGISTRIES = [FLOWS, CONSTRAINTS, INTEGRATORS, METHODS, BACKENDS, LENGTH_UNITS, VOLTAGE_UNITS, LAYOUTS, HEAD_MODELS,
+              VALUE_LAYOUTS]
 
 
 @pytest.mark.parametrize("registry", REGISTRIES, ids=lambda r: r.concept)
@@ -25,7 +27,8 @@ def test_docs_table_is_the_registry(registry):
                                                     ("interpolate", "method", METHODS),
                                                     ("run", "backend", BACKENDS), ("mesh", "unit", LENGTH_UNITS),
                                                     ("signals", "unit", VOLTAGE_UNITS),
-                                                    ("signals", "layout", LAYOUTS), ("synthetic", "model", HEAD_MODELS)])
+                                                    ("signals", "layout", LAYOUTS), ("synthetic", "model", HEAD_MODELS),
+                                                    ("values", "layout", VALUE_LAYOUTS)])
 def test_pipeline_schema_choices_are_the_registry(section, key, registry):
     assert SCHEMA[section][key].choices == registry.names
 

@@ -248,3 +248,80 @@ def test_blocks_factors_parts_dtype_and_time_courses(tmp_path, dtype, compress):
 def test_unknown_dtype_refused(tmp_path):
     with pytest.raises(ValueError, match="dtype must be one of 'float64', 'float32'"):
         cio.Writer(tmp_path / "x.h5", key="k", config={}, dtype="float16")
+
+
+def _damaged_copies(tmp_path):
+    """A good file and copies damaged in the ways a disk, a copy or a hand can damage them."""
+    good = tmp_path / "good.h5"
+    _write(good)
+    data = good.read_bytes()
+    out = {"truncated": data[: len(data) // 2], "zeroed tail": data[: len(data) - 2000] + bytes(2000)}
+    for name, content in out.items():
+        (tmp_path / f"{name}.h5").write_bytes(content)
+    edits = {"no surface faces": lambda f: f["surface"].__delitem__("faces"),
+             "config not JSON": lambda f: f.attrs.__setitem__("config", "{not json"),
+             "no done mask": lambda f: f["maps/regularized"].__delitem__("done")}
+    for name, edit in edits.items():
+        path = tmp_path / f"{name}.h5"
+        path.write_bytes(data)
+        with h5py.File(path, "r+") as f:
+            edit(f)
+    return list(out) + list(edits)
+
+
+def test_damaged_files_raise_one_format_error(tmp_path):
+    for name in _damaged_copies(tmp_path):
+        path = tmp_path / f"{name}.h5"
+        for reader in (cio.read, cio.describe, lambda p: cio.frame_rms(p, "regularized")):
+            try:
+                reader(path)
+            except cio.FormatError as err:
+                assert str(err).startswith(f"{path}: "), err
+            except Exception as err:  # noqa: BLE001 - the point: nothing but FormatError
+                pytest.fail(f"{name}: {type(err).__name__}: {err}")
+    with pytest.raises(cio.FormatError, match="damaged or incomplete"):
+        cio.read(tmp_path / "no surface faces.h5")
+
+
+def test_links_to_other_files_are_refused(tmp_path):
+    good = tmp_path / "good.h5"
+    _write(good)
+    secret = tmp_path / "secret.h5"
+    with h5py.File(secret, "w") as f:
+        f["data"] = np.arange(10.0)
+    linked = tmp_path / "linked.h5"
+    linked.write_bytes(good.read_bytes())
+    with h5py.File(linked, "r+") as f:
+        f["extra"] = h5py.ExternalLink(str(secret), "/data")
+    with pytest.raises(cio.FormatError, match="/extra is an external link"):
+        cio.read(linked)
+    virtual = tmp_path / "virtual.h5"
+    virtual.write_bytes(good.read_bytes())
+    with h5py.File(virtual, "r+") as f:
+        layout = h5py.VirtualLayout(shape=(10,), dtype=float)
+        layout[:] = h5py.VirtualSource(str(secret), "data", shape=(10,))
+        f.create_virtual_dataset("times2", layout)
+    with pytest.raises(cio.FormatError, match="keeps its data in other files"):
+        cio.describe(virtual)
+
+
+def test_describe_reads_no_map_data(tmp_path, monkeypatch):
+    path = tmp_path / "out.h5"
+    _write(path)
+    read = []
+    original = h5py.Dataset.__getitem__
+
+    def spy(self, key):
+        read.append(self.name)
+        return original(self, key)
+
+    monkeypatch.setattr(h5py.Dataset, "__getitem__", spy)
+    cio.describe(path)
+    assert read and not [n for n in read if n.endswith("/data") and n.startswith("/maps/")], read
+
+
+def test_selection_outside_the_file_is_the_callers_mistake(tmp_path):
+    path = tmp_path / "out.h5"
+    _write(path)
+    with pytest.raises(IndexError, match="frames \\[7\\] outside the file's 4 frames"):
+        cio.read(path, frames=[7])

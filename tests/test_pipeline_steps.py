@@ -86,3 +86,22 @@ def test_tangent_and_unit_constraints_together_by_name(sphere_levelset):
     # zeros a unit tangent field on a sphere must have (the hairy-ball theorem)
     assert np.quantile(np.abs(np.linalg.norm(out, axis=1) - 1), 0.95) < 0.05
     assert np.quantile(np.abs(np.sum(out * n, axis=1)), 0.95) < 0.05
+
+
+def test_values_whose_shape_does_not_say_their_axes_need_a_layout(tmp_path):
+    v, f = icosphere(1)
+    mesh = Mesh(v, f, "mm", "ico")
+    V = len(v)
+    rows = np.arange(V * 3, dtype=float).reshape(V, 3)
+    np.save(tmp_path / "vk.npy", rows)
+    with pytest.raises(ValueError, match="3 channels of one frame, or 3 frames"):
+        load_values(tmp_path / "vk.npy", mesh)
+    assert load_values(tmp_path / "vk.npy", mesh, layout="vertices x channels").shape == (1, V, 3)
+    frames = load_values(tmp_path / "vk.npy", mesh, layout="vertices x time")
+    assert frames.shape == (3, V, 1) and frames[2, 5, 0] == rows[5, 2]
+    np.save(tmp_path / "vv.npy", np.ones((V, V)))
+    with pytest.raises(ValueError, match="does not say which axis"):
+        load_values(tmp_path / "vv.npy", mesh)
+    assert load_values(tmp_path / "vv.npy", mesh, layout="time x vertices").shape == (V, V, 1)
+    with pytest.raises(ValueError, match="puts the vertices on axis 1"):
+        load_values(tmp_path / "vk.npy", mesh, layout="time x vertices")

@@ -151,3 +151,18 @@ def test_edf_through_mne(tmp_path, data_uv):
     s = read_signals(tmp_path / "x.edf")
     assert s.sfreq == 50.0 and [n.split()[-1] for n in s.ch_names] == NAMES
     np.testing.assert_allclose(s.data, held * 1e-6, atol=1e-9)
+
+
+def test_settings_a_file_would_ignore_are_errors(tmp_path, data_uv):
+    pytest.importorskip("mne")
+    raw = _raw(data_uv)
+    raw.save(tmp_path / "x_raw.fif", verbose="error")
+    for setting in ({"sfreq": 250.0}, {"layout": "channels x time"}, {"ch_names": NAMES}):
+        with pytest.raises(ValueError, match=f"{next(iter(setting))} describe array files"):
+            read_signals(tmp_path / "x_raw.fif", **setting)
+
+
+def test_complex_signals_are_refused(tmp_path, data_uv):
+    np.save(tmp_path / "c.npy", data_uv * (1 + 1j))
+    with pytest.raises(ValueError, match="complex values"):
+        read_signals(tmp_path / "c.npy", 100.0, "uV", "channels x time", ch_names=NAMES)
