@@ -345,7 +345,7 @@ def test_disk_filling_during_the_run_fails_cleanly_and_resumes(small_disk, compr
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 2, err
     assert "No space left on device" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
-    assert "the file is kept" in err
+    assert "r.h5.partial is kept" in err
     assert sorted(p.name for p in small_disk.iterdir()) == ["filler", "r.h5.partial"]
     done = _frames_done(cio.partial_path(out))
     assert done == (n if compress else 100)
@@ -401,20 +401,15 @@ def test_permission_denied(tmp_path):
 @pytest.mark.parametrize("limit", [20_000, 200_000])
 def test_file_size_limit(tmp_path, limit):
     """RLIMIT_FSIZE with SIGXFSZ ignored: the write that crosses the limit fails with EFBIG; one line,
-    exit 2, no crash. Below the partial file's first frames (20 kB) nothing is kept; above them the
-    partial file keeps its finished frames."""
+    exit 2, no crash, nothing left. (The partial file's storage is allocated, sparse, when it is set up,
+    so any limit below the output's size (about 330 kB here) is met then, before the first frame.)"""
     out = tmp_path / "r.h5"
     proc = _stand_in(out, 400, fsize=limit)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 2, err
-    assert "File too large (the file-size limit of this process" in err and "Traceback" not in err, err
-    names = sorted(p.name for p in tmp_path.iterdir())
-    assert names in ([], ["r.h5.partial"]), names
-    if names:
-        kept = cio.read(cio.partial_path(out), maps=["out"]).maps["out"]
-        np.testing.assert_array_equal(kept.data[kept.done, 0, 0], _expected(400)[kept.done])
-        run(out, 400)
-        _check_complete(out, 400)
+    assert "r.h5.partial: cannot write: File too large (the file-size limit of this process" in err, err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_output_directory_removed_while_writing(tmp_path):

@@ -504,7 +504,7 @@ class Writer:
                 n_done = 0
             if n_done:  # finished frames are worth keeping; a file set up but empty is not
                 self._release()
-                kept = f" (the file is kept: {note}, which the same command resumes)"
+                kept = f" ({self.partial.name} is kept: {note}, which the same command resumes)"
                 raise storage_error(self.partial, exc, kept) from exc
         self.discard()
         if code is not None:
@@ -698,7 +698,7 @@ def _open(path) -> h5py.File:
     try:
         f = h5py.File(path, "r", locking=False)
     except OSError as err:
-        raise FormatError(f"{path}: not an HDF5 file ({str(err).splitlines()[0]})") from None
+        raise FormatError(f"{path}: not an HDF5 file, or a damaged one ({str(err).splitlines()[0]})") from None
     try:
         attrs = f.attrs
         if attrs.get("format") != FORMAT:
