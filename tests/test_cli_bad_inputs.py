@@ -173,12 +173,17 @@ def test_bad_input(name, argv, code, message, inputs, tmp_path, capsys):
 
 
 def test_existing_output_is_not_overwritten(inputs, tmp_path, capsys):
+    from cortexflow.io import Writer
+
     target = tmp_path / "r.h5"
-    target.write_bytes(b"precious")
+    w = Writer(target, key="another-configuration", config={})
+    w.mark_ready()
+    w.finish()
+    before = target.read_bytes()
     argv = [a.replace("{in}", str(inputs)).replace("{out}", str(tmp_path)) for a in SMOOTH]
     assert cli.main(argv) == cli.EXIT_EXISTS
-    assert "output exists" in capsys.readouterr().err
-    assert target.read_bytes() == b"precious"
+    assert "output exists (made by another configuration)" in capsys.readouterr().err
+    assert target.read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r.h5"]
 
 

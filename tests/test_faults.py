@@ -105,10 +105,14 @@ def main(argv):
         sys.exit(2)
 
 
+# subprocesses import this checkout's package, whatever the working directory
+ENV = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])}
+
+
 def _stand_in(output, n_frames, **options):
     args = [f"{k}={v}" for k, v in options.items()]
     return subprocess.Popen([sys.executable, "-c", STAND_IN, str(HERE), str(output), str(n_frames), *args],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
 
 
 def _expected(n_frames):
@@ -180,6 +184,20 @@ def test_second_run_on_a_live_output_refuses_at_once(tmp_path, sphere, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r.h5"]
 
 
+def test_another_thread_is_refused_like_another_process(tmp_path):
+    import threading
+
+    out = tmp_path / "r.h5"
+    w = cio.Writer(out, key="k", config={})
+    errors = []
+    thread = threading.Thread(target=lambda: errors.append(pytest.raises(cio.OutputBusyError, run, out, 2)))
+    thread.start()
+    thread.join()
+    assert errors and errors[0].type is cio.OutputBusyError
+    w.discard()
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_a_killed_run_does_not_block_the_next(tmp_path):
     """SIGKILL leaves the lock file; the kernel has released the lock, so the next run takes it."""
     out = tmp_path / "r.h5"
@@ -221,7 +239,7 @@ def test_kill_at_every_stage_then_resume(tmp_path, stage):
     frames is tests/test_pipeline_resume.py's and test_a_killed_run_does_not_block_the_next)."""
     out = tmp_path / "r.h5"
     proc = subprocess.run([sys.executable, "-c", _KILL_IN, str(HERE), str(out), stage], capture_output=True,
-                          text=True, timeout=120)
+                          text=True, timeout=120, env=ENV)
     assert proc.returncode == -signal.SIGKILL, proc.stderr
     if stage == "publish":
         assert out.exists() and os.path.samefile(out, cio.partial_path(out))  # published, not yet tidied
@@ -295,6 +313,11 @@ def test_files_beside_the_output_that_are_not_ours_are_kept(tmp_path):
             run(out, 2)
         assert path.read_bytes() == b"not ours"
         path.unlink()
+    elsewhere = tmp_path / "elsewhere"
+    cio.partial_path(out).symlink_to(elsewhere)  # dangling: writing through it would create elsewhere
+    with pytest.raises(FileExistsError, match="is a symbolic link"):
+        run(out, 2)
+    assert not elsewhere.exists()
 
 
 @pytest.mark.parametrize("which", ["values", "mesh"])
@@ -392,8 +415,7 @@ def test_permission_denied(tmp_path):
         if subprocess.run(["setpriv", "--help"], capture_output=True).returncode != 0:
             pytest.skip("running as root without setpriv: cannot drop the override of file permissions")
         command = ["setpriv", "--inh-caps=-dac_override", "--bounding-set=-dac_override", *command]
-    proc = subprocess.run(command, capture_output=True, text=True, timeout=60,
-                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+    proc = subprocess.run(command, capture_output=True, text=True, timeout=60, env=ENV)
     assert f"{locked / 'r.h5.lock'}: cannot write: Permission denied" in proc.stdout, proc.stderr
     assert list(locked.iterdir()) == []
 

@@ -163,14 +163,20 @@ class Writer:
 
     Raises
     ------
+    OutputBusyError
+        Another run (process or thread) is writing ``path``: its lock is held.
     OutputExistsError
-        ``path`` exists and ``overwrite`` is false.
+        ``path`` exists and ``overwrite`` is false, or it (or a partial file there) is not a
+        cortexflow file, which is never replaced.
     PartialMismatchError
         A partial file with a different key exists and ``overwrite`` is false.
+    StorageError
+        The operating system refused a write (one line: the path and the cause).
 
     Notes
     -----
-    Use :attr:`resumed` to know whether the static content (surface, sensors,
+    The writer holds the output's lock (``OUT.h5.lock``) from its creation until it is
+    published, closed or discarded. Use :attr:`resumed` to know whether the static content (surface, sensors,
     times, level set, map declarations) is already there; otherwise write it and
     call :meth:`mark_ready` before the first frame. :meth:`finish` publishes the
     file; :meth:`discard` removes everything written.
@@ -189,8 +195,11 @@ class Writer:
         # held from here to the final rename: no other run writes this output or its partial file
         self._lock = output_lock(self.path).__enter__()
         try:
-            if self.partial.exists() and self.path.exists() and os.path.samefile(self.partial, self.path):
-                self.partial.unlink()  # killed between publishing (a hard link) and removing the partial name
+            for own in (self.partial, _tmp_path(self.path)):
+                if own.is_symlink():  # writing through it would create or truncate a file elsewhere
+                    raise OutputExistsError(f"{own}: is a symbolic link; cortexflow writes its own files only "
+                                            f"(remove it to write {self.path.name})")
+            drop_published_partial(self.path)
             self._target = _replaceable_target(self.path, overwrite)
             self.resumed = False
             if self.partial.exists():
@@ -510,6 +519,14 @@ class Writer:
         if code is not None:
             raise storage_error(self.partial, exc) from exc
         return False
+
+
+def drop_published_partial(path):
+    """Remove ``path``'s partial name if it is the published file itself (a run killed between publishing,
+    a hard link, and removing the partial name)."""
+    partial = partial_path(path)
+    if partial.is_file() and Path(path).is_file() and os.path.samefile(partial, path):
+        partial.unlink()
 
 
 def _unbuffered(path, create):

@@ -5,7 +5,7 @@ The lock is ``fcntl.flock`` on ``OUT.h5.lock`` (POSIX): the kernel drops it when
 process ends, however it ends (even SIGKILL), so a stale lock file never blocks a later
 run; the file is removed when the lock is released. A process may take the lock of a
 path it already holds (a run holds it from its first write to its last, and the writer
-inside takes it again).
+inside takes it again); another thread of the same process is refused like another process.
 """
 from __future__ import annotations
 
@@ -72,7 +72,7 @@ def check_free_space(directory, needed, what):
                                          f"the output elsewhere")
 
 
-_held = {}  # resolved lock path -> [fd, count]: the locks this process holds
+_held = {}  # absolute lock path -> [fd, count, thread]: the locks this process holds
 _held_guard = threading.Lock()
 
 
@@ -91,14 +91,20 @@ class output_lock:
         self._key = None
 
     def __enter__(self):
-        key = str(Path(os.path.abspath(self.file)))
+        key = os.path.abspath(self.file)
         with _held_guard:
-            if key in _held:
+            if key not in _held:
+                _held[key] = [self._acquire(), 1, threading.get_ident()]
+            elif _held[key][2] == threading.get_ident():
                 _held[key][1] += 1
             else:
-                _held[key] = [self._acquire(), 1]
+                raise self._busy(os.getpid())
         self._key = key
         return self
+
+    def _busy(self, pid):
+        return OutputBusyError(f"{self.path}: another cortexflow run (process {pid}) is writing this output; "
+                               f"wait for it to finish, or choose another output")
 
     def _acquire(self):
         while True:
@@ -111,9 +117,7 @@ class output_lock:
             except BlockingIOError:
                 holder = os.pread(fd, 200, 0).decode(errors="replace").strip()
                 os.close(fd)
-                pid = holder.rsplit(" ", 1)[-1] if holder.startswith(_LOCK_TAG) else "?"
-                raise OutputBusyError(f"{self.path}: another cortexflow run (process {pid}) is writing this output; "
-                                      f"wait for it to finish, or choose another output") from None
+                raise self._busy(holder.rsplit(" ", 1)[-1] if holder.startswith(_LOCK_TAG) else "?") from None
             # the holder before us may have removed the file after we opened it: lock the file that is there
             try:
                 same = os.path.samestat(os.fstat(fd), os.stat(self.file, follow_symlinks=False))

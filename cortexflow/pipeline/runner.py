@@ -18,7 +18,8 @@ import h5py
 import numpy as np
 
 from .._version import __version__
-from ..io import OutputExistsError, partial_path
+from ..io import FORMAT, OutputExistsError, partial_path
+from ..io.hdf5 import drop_published_partial
 from ..io.safety import output_lock
 from . import steps
 from ..mesh.recording import is_linear, joint_flow, regularize_operator, regularize_recording
@@ -85,11 +86,12 @@ def run_key(config: dict) -> str:
 
 
 def _existing_key(path):
+    """The run key of a cortexflow file, or None for any other file."""
     try:
-        with h5py.File(path, "r") as f:
-            return str(f.attrs.get("run_key", ""))
+        with h5py.File(path, "r", locking=False) as f:
+            return str(f.attrs.get("run_key", "")) if f.attrs.get("format") == FORMAT else None
     except OSError:
-        return ""
+        return None
 
 
 def run_pipeline(config, *, overwrite=None, backend=None, workers=None, scheduler=None, quiet=False,
@@ -144,9 +146,14 @@ def run_pipeline(config, *, overwrite=None, backend=None, workers=None, schedule
     _refuse_inputs_as_outputs(config, output, source)
     key = run_key(config)
     with output_lock(output):  # held from the first write (the cache) to the last (the report)
+        drop_published_partial(output)
         if output.exists() and not run["overwrite"]:
-            if _existing_key(output) == key:
+            found = _existing_key(output)
+            if found == key:
                 return RunResult(output, "up to date", 0, 0)
+            if found is None:
+                raise OutputExistsError(f"{output}: exists and is not a cortexflow file; cortexflow never replaces "
+                                        f"it, with or without --overwrite (move it away or choose another output)")
             raise OutputExistsError(f"{output}: output exists (made by another configuration); "
                                     "pass --overwrite (or run.overwrite = true) to replace it")
         cache_dir = output.with_name(output.name + ".cache") if run["cache"] else None
