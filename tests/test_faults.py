@@ -434,6 +434,29 @@ def test_file_size_limit(tmp_path, limit):
     assert list(tmp_path.iterdir()) == []
 
 
+def test_disk_full_while_rendering_leaves_no_half_figure(tmp_path, sphere, capsys, monkeypatch):
+    """The results are published; a figure that cannot be written is removed, and the message says where
+    the results are."""
+    from cortexflow.viz import figures
+
+    def full(fig, path):
+        Path(path).write_bytes(b"\x89PNG half")
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    monkeypatch.setattr(figures, "save", full)
+    out = tmp_path / "r.h5"
+    argv = [a for a in _smooth(sphere, out) if a != "--no-report"]
+    assert cli.main(argv) == cli.EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert f"{tmp_path / 'r_maps.png'}: cannot write: No space left on device" in err, err
+    assert f"(the results are complete in {out})" in err and "Traceback" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.h5", "r.h5.cache"]
+    assert cio.read(out).complete
+    monkeypatch.undo()
+    assert cli.main(argv) == 0  # up to date: only the figures and report are made
+    assert {"r_maps.png", "r.html"} <= {p.name for p in tmp_path.iterdir()}
+
+
 def test_output_directory_removed_while_writing(tmp_path):
     d = tmp_path / "d"
     d.mkdir()

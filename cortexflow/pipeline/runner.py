@@ -22,7 +22,7 @@ import numpy as np
 from .._version import __version__
 from ..io import FORMAT, OutputExistsError, partial_path
 from ..io.hdf5 import drop_published_partial
-from ..io.safety import output_lock
+from ..io.safety import StorageError, output_lock
 from . import steps
 from ..mesh.recording import is_linear, joint_flow, regularize_operator, regularize_recording, subspace
 from ..utils import logger, use_log_level
@@ -172,23 +172,30 @@ def run_pipeline(config, *, overwrite=None, backend=None, workers=None, schedule
     key = run_key(config)
     with output_lock(output):  # held from the first write (the cache) to the last (the report)
         drop_published_partial(output)
-        if output.exists() and not run["overwrite"]:
+        if output.exists():
             found = _existing_key(output)
-            if found == key:
-                return RunResult(output, "up to date", 0, 0)
-            if found is None:
+            if found is None:  # refused before any work, --overwrite or not
                 raise OutputExistsError(f"{output}: exists and is not a cortexflow file; cortexflow never replaces "
                                         f"it, with or without --overwrite (move it away or choose another output)")
-            raise OutputExistsError(f"{output}: output exists (made by another configuration); "
-                                    "pass --overwrite (or run.overwrite = true) to replace it")
+            if found == key and not run["overwrite"]:
+                report = output.with_suffix(".html")
+                if run["report"] and not report.exists():  # a run stopped while rendering (e.g. a full disk)
+                    made = steps.render(output, report=True, figures=run["figures"])
+                    return RunResult(output, "up to date", 0, 0, made["report"], made["figures"])
+                return RunResult(output, "up to date", 0, 0)
+            if not run["overwrite"]:
+                raise OutputExistsError(f"{output}: output exists (made by another configuration); "
+                                        "pass --overwrite (or run.overwrite = true) to replace it")
         cache_dir = output.with_name(output.name + ".cache") if run["cache"] else None
         fresh_cache = cache_dir is not None and not cache_dir.exists()
         try:
             with use_log_level("ERROR" if quiet else verbose):
                 return _run(config, key, output, Cache(cache_dir), quiet, scheduler)
-        except Exception:
-            # bad input or a failed step: leave nothing behind (an interrupt keeps the cache, for resuming)
-            if fresh_cache and cache_dir.exists():
+        except Exception as err:
+            # bad input or a failed step: leave nothing behind (an interrupt, or a failure of the operating
+            # system that kept the partial file or came after publishing, keeps the cache too)
+            kept = isinstance(err, StorageError) and (partial_path(output).exists() or output.exists())
+            if fresh_cache and cache_dir.exists() and not kept:
                 shutil.rmtree(cache_dir, ignore_errors=True)
             raise
 
