@@ -16,6 +16,7 @@ from .hdf5 import (
     read,
     sha256,
 )
+from .safety import OutputBusyError, StorageError
 
 __all__ = [
     "EXPORT_FORMATS",
@@ -27,7 +28,9 @@ __all__ = [
     "FormatError",
     "MapData",
     "OutputExistsError",
+    "OutputBusyError",
     "PartialMismatchError",
+    "StorageError",
     "Result",
     "Writer",
     "describe",
