@@ -102,17 +102,23 @@ def test_band_contains_exactly_the_nodes_within_the_half_width():
     assert np.array_equal(bm.band.flat, expected)
 
 
-@pytest.mark.parametrize("m", [1, 3])
-def test_unrolled_3d_interpolation_equals_the_generic_kernel(m):
-    from cortexflow.kernels.interpolation import cubic_interpolate, cubic_interpolate_3d
+@pytest.mark.parametrize("m", [1, 3, 20])
+def test_unrolled_3d_extension_equals_the_generic_kernel_and_is_channel_count_independent(m):
+    from cortexflow.kernels.extension import extend, extend_3d
 
     bm = cf.BandedManifold.from_implicit(cf.ImplicitManifold.sphere(), 0.1, [-1] * 3, [1] * 3, hops=1)
     values = np.random.default_rng(m).standard_normal((len(bm), m))
     plan = bm.plan
+    no_rows, no_weights = np.zeros(0, dtype=np.int32), np.zeros((0, 0))
     a, b = np.empty_like(values), np.empty_like(values)
-    cubic_interpolate(values, plan.line_start, plan.frac, a)
-    cubic_interpolate_3d(values, plan.line_start, plan.frac, b)
+    extend(values, plan.line_start, plan.frac, no_rows, no_weights, a)
+    extend_3d(values, plan.line_start, plan.frac, no_rows, no_weights, b)
     assert np.max(np.abs(a - b)) < 1e-13
+    # One channel at a time (the scalar loop) gives the same bits as all together (the channel loop).
+    for j in range(m):
+        single = np.empty((len(bm), 1))
+        extend_3d(np.ascontiguousarray(values[:, j:j + 1]), plan.line_start, plan.frac, no_rows, no_weights, single)
+        assert np.array_equal(single[:, 0], b[:, j])
 
 
 def _two_sheet_box(n):
@@ -165,3 +171,22 @@ def test_tag_fallback_is_third_order_for_smooth_data():
         f = lambda p: np.sin(2 * p[:, 0] + p[:, 1]) * np.cos(3 * p[:, 2])
         errors.append(np.max(np.abs(plan.apply(f(band.points), fallback=fallback) - f(targets))))
     assert np.log2(errors[0] / errors[1]) > 2.7
+
+
+@pytest.mark.parametrize("n", [2, 3])
+def test_labels_separate_sheets_like_tags(n):
+    """Labels alone (no tags) cut a box in two: the fallback rows equal those of the same cut made by tags."""
+    band, tags = _two_sheet_box(n)
+    labels = np.where(tags[:, 0] > 0, 3, 7).astype(np.int32)
+    rng = np.random.default_rng(n)
+    targets = rng.uniform(-0.6, 0.6, (100, n))
+    targets[:, 0] = rng.uniform(-0.1, 0.04, 100)
+    plan = InterpolationPlan.build(band, targets)
+    by_tags = plan.tag_fallback(tags, np.tile(np.eye(n)[0], (100, 1)), 0.5)
+    by_labels = plan.tag_fallback(np.zeros((len(band), 0)), np.zeros((100, 0)), 0.5, labels, np.full(100, 3))
+    assert np.array_equal(by_labels.targets, by_tags.targets) and len(by_tags.targets) == 100
+    assert np.array_equal(by_labels.weights, by_tags.weights)
+    f = band.points[:, 0] + band.points[:, -1] ** 2
+    assert np.array_equal(plan.apply(f, fallback=by_labels), plan.apply(f, fallback=by_tags))
+    with pytest.raises(ValueError, match="labels for both"):
+        plan.tag_fallback(tags, np.tile(np.eye(n)[0], (100, 1)), 0.5, labels, None)

@@ -1,7 +1,8 @@
 """A manifold on a narrow band of grid nodes: what the flows run on.
 
 :class:`BandedManifold` holds, per band node, the closest point on M, the
-level-set gradients and optional tags (which sheet a node belongs to), and the
+level-set gradients, optional tags (which sheet a node belongs to) and labels
+(which region), and the
 cubic closest-point extension that keeps data constant along the normal space.
 It implements the :class:`cortexflow.core.domain.Domain` contract.
 """
@@ -41,6 +42,10 @@ class BandedManifold(Domain):
         degrees apart face each other, as the banks of a sulcus do, and belong to
         different sheets; the far side of a tight crown, where the normals turn
         by less, stays in the stencils).
+    labels : (N,) int array, optional
+        Nodes with different labels are never mixed either (regions that must not
+        exchange values, such as a mask): the same cut faces, one-sided gradients and
+        least-squares extension as for tags that disagree.
 
     Notes
     -----
@@ -55,6 +60,7 @@ class BandedManifold(Domain):
     tags: np.ndarray | None = None
     name: str = "banded manifold"
     tag_min_dot: float = TAG_MIN_DOT
+    labels: np.ndarray | None = None
     _plan: InterpolationPlan = field(init=False, repr=False)
 
     def __post_init__(self):
@@ -77,6 +83,14 @@ class BandedManifold(Domain):
             self.tags = np.ascontiguousarray(self.tags, dtype=float)
             if self.tags.ndim != 2 or self.tags.shape[0] != N:
                 raise ValueError(f"BandedManifold: tags must be ({N}, q), got {self.tags.shape}")
+        if self.labels is not None:
+            labels = np.asarray(self.labels)
+            if labels.shape != (N,) or not np.issubdtype(labels.dtype, np.integer):
+                raise ValueError(f"BandedManifold: labels must be an integer array of shape ({N},), "
+                                 f"got {labels.dtype} {labels.shape}")
+            if labels.size and (labels.min() < np.iinfo(np.int32).min or labels.max() > np.iinfo(np.int32).max):
+                raise ValueError("BandedManifold: labels must fit in 32-bit integers")
+            self.labels = np.ascontiguousarray(labels, dtype=np.int32)
         if not (-1.0 <= self.tag_min_dot <= 1.0):
             raise ValueError(f"BandedManifold: tag_min_dot must be in [-1, 1], got {self.tag_min_dot}")
         self._plan = InterpolationPlan.build(self.band, self.closest, "closest points of the band")
@@ -91,6 +105,8 @@ class BandedManifold(Domain):
                "tag_min_dot": np.float64(self.tag_min_dot)}
         if self.tags is not None:
             out["tags"] = self.tags
+        if self.labels is not None:
+            out["labels"] = self.labels
         return out
 
     @classmethod
@@ -98,7 +114,8 @@ class BandedManifold(Domain):
         """The banded manifold :meth:`to_arrays` saved (arrays from a dict or an ``.npz``)."""
         band = Band(Grid(arrays["origin"], arrays["spacing"], arrays["shape"]), arrays["flat"])
         return cls(band, arrays["closest"], arrays["normals"], arrays["tags"] if "tags" in arrays else None,
-                   str(arrays["name"]), float(arrays["tag_min_dot"]))
+                   str(arrays["name"]), float(arrays["tag_min_dot"]),
+                   arrays["labels"] if "labels" in arrays else None)
 
     # --- construction -------------------------------------------------------------
     @classmethod
@@ -164,16 +181,21 @@ class BandedManifold(Domain):
 
     def _extension_fallback(self) -> "TagFallback | None":
         """The extension's least-squares rows (cached per threshold: they depend on the geometry alone)."""
-        if self.tags is None:
+        if self.tags is None and self.labels is None:
             return None
         key = ("tag fallback", self.tag_min_dot)
         if key not in self._cache:
-            self._cache[key] = self._tag_fallback(self._plan, self.tags, self.closest, "closest points of the band")
+            self._cache[key] = self._tag_fallback(self._plan, self._node_tags(), self.labels, self.closest,
+                                                  "closest points of the band")
         return self._cache[key]
 
-    def _tag_fallback(self, plan: InterpolationPlan, target_tags, points, what: str) -> "TagFallback":
+    def _node_tags(self) -> np.ndarray:
+        """The tags, or (N, 0) where there are none (the kernels' "no tags")."""
+        return self.tags if self.tags is not None else np.zeros((len(self), 0))
+
+    def _tag_fallback(self, plan: InterpolationPlan, target_tags, target_labels, points, what: str) -> "TagFallback":
         """The plan's least-squares rows; refuses targets with no stencil node on their own sheet."""
-        fallback = plan.tag_fallback(self.tags, target_tags, self.tag_min_dot)
+        fallback = plan.tag_fallback(self._node_tags(), target_tags, self.tag_min_dot, self.labels, target_labels)
         empty = np.flatnonzero(~np.any(fallback.weights != 0, axis=1))
         if len(empty):
             first = np.asarray(points)[fallback.targets[empty[0]]]
@@ -183,12 +205,21 @@ class BandedManifold(Domain):
                 "the grid is too coarse for the folds there; use a finer spacing")
         return fallback
 
-    def sample(self, u: np.ndarray, points, point_tags=None) -> np.ndarray:
-        """Cubic interpolation of band data at points on or near M (e.g. mesh vertices)."""
+    def sample(self, u: np.ndarray, points, point_tags=None, point_labels=None) -> np.ndarray:
+        """Cubic interpolation of band data at points on or near M (e.g. mesh vertices).
+
+        With tags (labels) on the band, the points' own tags (labels) say which sheet each
+        point is on.
+        """
         plan = InterpolationPlan.build(self.band, points, "sample points")
         if self.tags is not None and point_tags is None:
             raise ValueError("sample: this band has tags; pass point_tags (P, q) for the sample points")
-        fallback = None if self.tags is None else self._tag_fallback(plan, point_tags, points, "sample points")
+        if self.labels is not None and point_labels is None:
+            raise ValueError("sample: this band has labels; pass point_labels (P,) for the sample points")
+        if self.tags is None and self.labels is None:
+            return plan.apply(u, None, None)
+        tags = point_tags if self.tags is not None else np.zeros((len(plan.line_start), 0))
+        fallback = self._tag_fallback(plan, tags, point_labels, points, "sample points")
         return plan.apply(u, None, fallback)
 
     def active(self, hops: int) -> np.ndarray:

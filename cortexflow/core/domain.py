@@ -42,6 +42,9 @@ class Domain(abc.ABC):
     tags : (N, q) array or None
         Which sheet a node belongs to: nodes whose tags have a dot product below
         ``tag_min_dot`` are never mixed by stencils or the extension.
+    labels : (N,) int32 array or None
+        Which region a node belongs to: nodes with different labels are never mixed
+        either (a mask's inside and outside).
     closest_point_laplacian : bool
         Whether the (2d+1)-point Laplacian of extended data is the Laplace-Beltrami
         operator on M (implicit bands: yes; parametrised graphs: no), i.e. whether
@@ -54,6 +57,7 @@ class Domain(abc.ABC):
 
     name = "domain"
     tags = None
+    labels = None
     tag_min_dot = TAG_MIN_DOT
     closest_point_laplacian = True
 
@@ -106,4 +110,6 @@ class Domain(abc.ABC):
                              f"{np.shape(self.normals)}")
         if self.tags is not None and np.shape(self.tags)[0] != N:
             raise ValueError(f"{self.name}: tags must have {N} rows, got {np.shape(self.tags)}")
+        if self.labels is not None and np.shape(self.labels) != (N,):
+            raise ValueError(f"{self.name}: labels must have shape ({N},), got {np.shape(self.labels)}")
         return self

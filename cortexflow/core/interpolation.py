@@ -2,9 +2,10 @@
 
 An :class:`InterpolationPlan` stores, per target point, the band positions where the
 4^(n-1) grid lines of its 4^n-node stencil start and its fractional position in the
-central cell; the kernels compute the weights on the fly. Where node tags say that a
-stencil holds nodes of another sheet (the opposite bank of a thin fold), a
-:class:`TagFallback` holds least-squares rows that never read them.
+central cell; the kernels compute the weights on the fly. Where node tags or labels say
+that a stencil holds nodes of another sheet (the opposite bank of a thin fold, another
+region), a :class:`TagFallback` holds least-squares rows that never read them, and the
+extension kernel takes them in the same pass as the cubic.
 """
 from __future__ import annotations
 
@@ -12,13 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..kernels.interpolation import (
-    apply_rows,
-    cubic_interpolate,
-    cubic_interpolate_3d,
-    quadratic_fit_weights,
-    stencil_tags_agree,
-)
+from ..kernels.extension import extend, extend_3d
+from ..kernels.interpolation import quadratic_fit_weights, stencil_tags_agree
 from .grid import Band, StencilError, as_points
 
 __all__ = ["InterpolationPlan", "TagFallback", "TAG_MIN_DOT", "required_half_width"]
@@ -50,7 +46,7 @@ class InterpolationPlan:
     """Where the cubic stencils of a set of target points start in a band.
 
     line_start (Q, 4^(n-1)) int32 and frac (Q, n) float64 feed
-    :func:`cortexflow.kernels.interpolation.cubic_interpolate`; ``nodes`` (Q, 4^n)
+    :func:`cortexflow.kernels.extension.extend`; ``nodes`` (Q, 4^n)
     lists the band positions of every stencil node (used for closure checks).
     """
 
@@ -94,27 +90,41 @@ class InterpolationPlan:
         starts = self.line_start if targets is None else self.line_start[targets]
         return (starts[:, :, None] + np.arange(4, dtype=np.int32)).reshape(len(starts), 4 * starts.shape[1])
 
-    def tag_fallback(self, node_tags, target_tags, min_dot: float = TAG_MIN_DOT) -> "TagFallback":
+    def tag_fallback(self, node_tags, target_tags, min_dot: float = TAG_MIN_DOT, node_labels=None,
+                     target_labels=None) -> "TagFallback":
         """The targets whose stencil holds nodes of another sheet, and their least-squares rows.
 
         A node belongs to another sheet when its tag's dot product with the target's tag
-        is below ``min_dot``. Those targets take the weighted least-squares quadratic over
-        the stencil's other nodes
+        is below ``min_dot``, or when its label differs from the target's (labels: int
+        arrays, both given or both None; tags may then have zero columns). Those targets
+        take the weighted least-squares quadratic over the stencil's other nodes
         (:func:`cortexflow.kernels.interpolation.quadratic_fit_weights`): exact for quadratics,
         third order (the cubic is fourth), and no value crosses between sheets.
         """
+        n_targets = len(self.line_start)
         node_tags = np.ascontiguousarray(node_tags, dtype=float)
         target_tags = np.ascontiguousarray(target_tags, dtype=float)
-        if target_tags.shape != (len(self.line_start), node_tags.shape[1]):
-            raise ValueError(f"tag_fallback: target tags must be ({len(self.line_start)}, {node_tags.shape[1]}), "
+        if target_tags.shape != (n_targets, node_tags.shape[1]):
+            raise ValueError(f"tag_fallback: target tags must be ({n_targets}, {node_tags.shape[1]}), "
                              f"got {target_tags.shape}")
-        agree = np.empty(len(self.line_start), dtype=bool)
-        stencil_tags_agree(self.line_start, node_tags, target_tags, float(min_dot), agree)
+        if (node_labels is None) != (target_labels is None):
+            raise ValueError("tag_fallback: give labels for both the nodes and the targets, or for neither")
+        if node_labels is None:
+            node_labels = target_labels = np.zeros(0, dtype=np.int32)
+        else:
+            node_labels = np.ascontiguousarray(node_labels, dtype=np.int32)
+            target_labels = np.ascontiguousarray(target_labels, dtype=np.int32)
+            if target_labels.shape != (n_targets,):
+                raise ValueError(f"tag_fallback: target labels must be ({n_targets},), got {target_labels.shape}")
+        agree = np.empty(n_targets, dtype=bool)
+        stencil_tags_agree(self.line_start, node_tags, target_tags, node_labels, target_labels, float(min_dot), agree)
         targets = np.flatnonzero(~agree)
         weights = np.empty((len(targets), 4 * self.line_start.shape[1]))
-        quadratic_fit_weights(self.line_start, self.frac, targets, node_tags, target_tags, float(min_dot), FIT_WIDTH,
-                              weights)
-        return TagFallback(targets, self.nodes(targets), weights)
+        quadratic_fit_weights(self.line_start, self.frac, targets, node_tags, target_tags, node_labels, target_labels,
+                              float(min_dot), FIT_WIDTH, weights)
+        rows = np.full(n_targets, -1, dtype=np.int32)
+        rows[targets] = np.arange(len(targets), dtype=np.int32)
+        return TagFallback(targets, self.nodes(targets), weights, rows)
 
     def apply(self, values: np.ndarray, out: np.ndarray | None = None, fallback: "TagFallback | None" = None):
         """Interpolate band values (N,) or (N, m) at the targets; ``fallback`` rows replace the cubic where given."""
@@ -124,11 +134,16 @@ class InterpolationPlan:
             values = values[:, None]
         if out is None:
             out = np.empty((len(self.line_start), values.shape[1]))
-        kernel = cubic_interpolate_3d if self.frac.shape[1] == 3 else cubic_interpolate
-        kernel(values, self.line_start, self.frac, out)
+        kernel = extend_3d if self.frac.shape[1] == 3 else extend
         if fallback is not None and len(fallback.targets):
-            apply_rows(values, fallback.targets, fallback.nodes, fallback.weights, out)
+            kernel(values, self.line_start, self.frac, fallback.rows, fallback.weights, out)
+        else:
+            kernel(values, self.line_start, self.frac, _NO_ROWS, _NO_WEIGHTS, out)
         return out[:, 0] if squeeze else out
+
+
+_NO_ROWS = np.zeros(0, dtype=np.int32)
+_NO_WEIGHTS = np.zeros((0, 0))
 
 
 @dataclass
@@ -137,9 +152,11 @@ class TagFallback:
 
     targets (B,) int64 positions in the plan; nodes (B, 4^n) int32 band positions;
     weights (B, 4^n), zero on the nodes of other sheets (a row of zeros: no node agrees;
-    :class:`BandedManifold` refuses those, :meth:`InterpolationPlan.apply` gives NaN there).
+    :class:`BandedManifold` refuses those, :meth:`InterpolationPlan.apply` gives NaN there);
+    rows (Q,) int32: each plan target's row, -1 where it takes the cubic.
     """
 
     targets: np.ndarray
     nodes: np.ndarray
     weights: np.ndarray
+    rows: np.ndarray

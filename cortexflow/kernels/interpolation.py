@@ -1,22 +1,24 @@
-"""Tensor-product cubic interpolation of band values (the closest-point extension).
+"""Interpolation plans of the closest-point extension: cubic weights and least-squares rows.
 
 Each target point carries the band positions where the 4^(n-1) grid lines of its
 4^n-node stencil start (nodes along the last axis are consecutive in a band
 sorted by flat index) and its fractional position in the stencil's central cell.
-Weights are computed on the fly from that position, so the kernel moves
+Weights are computed on the fly from that position, so the kernels move
 4 * 4^(n-1) + 8 n bytes of plan per point instead of 12 * 4^n.
 
-Where tags say that some nodes of a stencil belong to another sheet (the opposite
-bank of a thin fold, or the far side of a sharp crown), the target instead takes a
-weighted least-squares quadratic over the nodes that agree: its weights depend on
-the geometry alone, so they are computed once (:func:`quadratic_fit_weights`) and
-applied as explicit rows (:func:`apply_rows`).
+Where tags or labels say that some nodes of a stencil belong to another sheet (the
+opposite bank of a thin fold, the far side of a sharp crown, another region), the target
+instead takes a weighted least-squares quadratic over the nodes of its own sheet: its
+weights depend on the geometry alone, so they are computed once
+(:func:`quadratic_fit_weights`) and applied as explicit rows by the extension kernels of
+:mod:`.extension`, which also evaluate the cubic.
 """
 import numba as nb
 import numpy as np
 
 from ._parallel import chunk_bounds
 from .pointwise import cholesky_solve_row
+from .sheets import same_sheet
 
 
 @nb.njit(inline="always", cache=True)
@@ -43,78 +45,11 @@ def _line_weights(frac, q, n, w, wl):
 
 
 @nb.njit(parallel=True, cache=True)
-def cubic_interpolate(values, line_start, frac, out):
-    """``out[q] = sum_nodes w(frac[q]) * values[node]`` for every target q.
+def stencil_tags_agree(line_start, node_tags, target_tags, node_labels, target_labels, min_dot, out):
+    """``out[q]``: every node of q's stencil is on q's sheet (:func:`.sheets.same_sheet`).
 
-    values : (N, m) float64, line_start : (Q, 4^(n-1)) int32, frac : (Q, n) float64,
-    out : (Q, m) float64 (written).
-    """
-    n_targets = line_start.shape[0]
-    n_lines = line_start.shape[1]
-    n = frac.shape[1]
-    m = values.shape[1]
-    n_chunks, size = chunk_bounds(n_targets)
-    for c in nb.prange(n_chunks):
-        w = np.empty((n, 4))
-        wl = np.empty(n_lines)
-        for q in range(c * size, min(n_targets, (c + 1) * size)):
-            _line_weights(frac, q, n, w, wl)
-            w0, w1, w2, w3 = w[n - 1, 0], w[n - 1, 1], w[n - 1, 2], w[n - 1, 3]
-            for j in range(m):
-                acc = 0.0
-                for line in range(n_lines):
-                    s = line_start[q, line]
-                    acc += wl[line] * (w0 * values[s, j] + w1 * values[s + 1, j]
-                                       + w2 * values[s + 2, j] + w3 * values[s + 3, j])
-                out[q, j] = acc
-
-
-# Fused multiply-adds only ('contract'): full fastmath (reassociation) made results differ in
-# the last bits between processes, which breaks the bit-identical backends
-# (tests/test_pipeline_backends.py on a cold numba cache).
-@nb.njit(parallel=True, cache=True, fastmath={"contract"})
-def cubic_interpolate_3d(values, line_start, frac, out):
-    """:func:`cubic_interpolate` unrolled for n = 3 (the cortex case): same result to rounding, about twice as fast."""
-    n_targets = line_start.shape[0]
-    m = values.shape[1]
-    n_chunks, size = chunk_bounds(n_targets)
-    for c in nb.prange(n_chunks):
-        w = np.empty((3, 4))
-        wab = np.empty(16)
-        for q in range(c * size, min(n_targets, (c + 1) * size)):
-            for d in range(3):
-                _cubic_weights(frac[q, d], w, d)
-            for a in range(4):
-                for b in range(4):
-                    wab[4 * a + b] = w[0, a] * w[1, b]
-            for j in range(m):
-                # four independent sums, one per node along the line, combined at the end:
-                # more parallel work per point without reassociating any sum
-                a0 = a1 = a2 = a3 = 0.0
-                for line in range(16):
-                    s = line_start[q, line]
-                    wl = wab[line]
-                    a0 += wl * values[s, j]
-                    a1 += wl * values[s + 1, j]
-                    a2 += wl * values[s + 2, j]
-                    a3 += wl * values[s + 3, j]
-                out[q, j] = w[2, 0] * a0 + w[2, 1] * a1 + w[2, 2] * a2 + w[2, 3] * a3
-
-
-@nb.njit(inline="always", cache=True)
-def _tag_dot(node_tags, node, target_tags, q):
-    """Dot product of a node's tag and a target's tag."""
-    dot = 0.0
-    for t in range(node_tags.shape[1]):
-        dot += node_tags[node, t] * target_tags[q, t]
-    return dot
-
-
-@nb.njit(parallel=True, cache=True)
-def stencil_tags_agree(line_start, node_tags, target_tags, min_dot, out):
-    """``out[q]``: every node of q's stencil has a tag whose dot product with q's tag is at least ``min_dot``.
-
-    line_start : (Q, 4^(n-1)) int32, node_tags : (N, t), target_tags : (Q, t), out : (Q,) bool (written).
+    line_start : (Q, 4^(n-1)) int32, node_tags : (N, t), target_tags : (Q, t), node_labels : (N,)
+    and target_labels : (Q,) int32, or both empty; out : (Q,) bool (written).
     """
     n_targets, n_lines = line_start.shape
     n_chunks, size = chunk_bounds(n_targets)
@@ -124,7 +59,7 @@ def stencil_tags_agree(line_start, node_tags, target_tags, min_dot, out):
             for line in range(n_lines):
                 s = line_start[q, line]
                 for k in range(4):
-                    if _tag_dot(node_tags, s + k, target_tags, q) < min_dot:
+                    if not same_sheet(node_tags, s + k, target_tags, q, node_labels, target_labels, min_dot):
                         agree = False
             out[q] = agree
 
@@ -144,19 +79,20 @@ def _quadratic_basis(off, phi):
 
 
 @nb.njit(parallel=True, cache=True)
-def quadratic_fit_weights(line_start, frac, targets, node_tags, target_tags, min_dot, width, weights):
+def quadratic_fit_weights(line_start, frac, targets, node_tags, target_tags, node_labels, target_labels, min_dot,
+                          width, weights):
     """Interpolation weights of a weighted least-squares quadratic over the agreeing nodes of a stencil.
 
-    For each listed target q = targets[b], the nodes of its 4^n stencil whose tags agree
-    with q's (dot >= min_dot) get the weights of the value at q of the quadratic that fits
-    them best under Gaussian weights exp(-|offset|^2 / width^2) (offsets in grid spacings);
-    the other nodes get zero. The fit reproduces quadratics exactly and uses no value from
-    a disagreeing node. Where the agreeing nodes do not determine a quadratic (two layers
-    of them, or one), a ridge makes the fit linear (or flat) in the undetermined
-    directions. ``weights[b]`` sums to 1 (all zero if no node agrees).
+    For each listed target q = targets[b], the nodes of its 4^n stencil on q's sheet
+    (:func:`.sheets.same_sheet`: tags with dot >= min_dot, equal labels) get the weights
+    of the value at q of the quadratic that fits them best under Gaussian weights
+    exp(-|offset|^2 / width^2) (offsets in grid spacings); the other nodes get zero. The fit
+    reproduces quadratics exactly and uses no value from a disagreeing node. Where the
+    agreeing nodes do not determine a quadratic (two layers of them, or one), a ridge makes
+    the fit linear (or flat) in the undetermined directions. ``weights[b]`` sums to 1 (all zero if no node agrees).
 
     targets : (B,) int64 positions in the plan, weights : (B, 4^n) float64 (written),
-    ordered like :meth:`cortexflow.manifold.InterpolationPlan.nodes`.
+    ordered like :meth:`cortexflow.core.interpolation.InterpolationPlan.nodes`.
     """
     n_fit = targets.size
     n_lines = line_start.shape[1]
@@ -186,12 +122,12 @@ def quadratic_fit_weights(line_start, frac, targets, node_tags, target_tags, min
                 for k in range(4):
                     digits[n - 1] = k
                     node = 4 * line + k
-                    dot = _tag_dot(node_tags, s + k, target_tags, q)
+                    agree = same_sheet(node_tags, s + k, target_tags, q, node_labels, target_labels, min_dot)
                     r2 = 0.0
                     for d in range(n):
                         off[d] = digits[d] - 1 - frac[q, d]
                         r2 += off[d] * off[d]
-                    fit_w[node] = np.exp(-r2 / (width * width)) if dot >= min_dot else 0.0
+                    fit_w[node] = np.exp(-r2 / (width * width)) if agree else 0.0
                     _quadratic_basis(off, phis[node])
                     wk = fit_w[node]
                     if wk > 0.0:
@@ -228,26 +164,3 @@ def quadratic_fit_weights(line_start, frac, targets, node_tags, target_tags, min
                     for i in range(P):
                         acc += coef[i] * phis[node, i]
                 weights[b, node] = fit_w[node] * acc
-
-
-@nb.njit(parallel=True, cache=True)
-def apply_rows(values, targets, nodes, weights, out):
-    """``out[targets[b]] = sum_k weights[b, k] * values[nodes[b, k]]``; NaN where a row is all zero.
-
-    values : (N, m), targets : (B,) int64, nodes : (B, K) int32, weights : (B, K), out : (Q, m).
-    """
-    n_rows, width = nodes.shape
-    m = values.shape[1]
-    n_chunks, size = chunk_bounds(n_rows)
-    for c in nb.prange(n_chunks):
-        for b in range(c * size, min(n_rows, (c + 1) * size)):
-            q = targets[b]
-            empty = True
-            for k in range(width):
-                if weights[b, k] != 0.0:
-                    empty = False
-            for j in range(m):
-                acc = 0.0
-                for k in range(width):
-                    acc += weights[b, k] * values[nodes[b, k], j]
-                out[q, j] = np.nan if empty else acc
