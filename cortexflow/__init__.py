@@ -11,6 +11,8 @@ The core entry points:
 - :class:`BandedManifold`: M on a band (closest points, normals), what flows run on;
 - :class:`GraphDomain`: a surface z = phi(x, y) computed on its parameter grid;
 - :class:`Heat`, :class:`Beltrami`, :class:`PHarmonic`, :class:`TotalVariation`: the flows;
+  :class:`JointBeltrami`, :class:`JointPHarmonic`, :class:`JointTotalVariation`: their forms
+  with one metric for all channels;
 - :func:`regularize`: run a flow for a physical time;
 - :func:`set_log_level`: messages and progress bars.
 
@@ -25,7 +27,8 @@ _LAZY = {
     "Band": "core", "BandedManifold": "core", "Domain": "core", "GraphDomain": "core", "Grid": "core",
     "ImplicitManifold": "core", "StencilError": "core",
     "Beltrami": "flows", "FlowResult": "flows", "Heat": "flows", "Isotropic": "flows", "PHarmonic": "flows",
-    "TotalVariation": "flows", "flow_from_name": "flows", "regularize": "flows",
+    "TotalVariation": "flows", "JointBeltrami": "flows", "JointPHarmonic": "flows", "JointTotalVariation": "flows",
+    "flow_from_name": "flows", "regularize": "flows",
     "set_log_level": "utils", "use_log_level": "utils",
 }
 

@@ -136,30 +136,94 @@ def test_three_channel_beltrami_keeps_common_edges_aligned(sphere_band):
     assert np.ptp(c_coupled) < 0.2, c_coupled  # all channels keep a similar share of their jump
 
 
-@pytest.mark.parametrize("kind_flow", [cf.Beltrami(2.0), cf.PHarmonic(1.3, 0.05), cf.Isotropic()],
-                         ids=["beltrami", "p=1.3", "isotropic"])
-@pytest.mark.parametrize("m", [1, 3])
-def test_codimension_one_fast_path_equals_the_general_kernel(sphere_band, kind_flow, m):
-    from cortexflow.kernels import stencils
-    from cortexflow.flows.operator import Workspace
+def _cut_sphere_band():
+    """The sphere band with two sheets (tags flip across the plane x = 0.3) and two regions (labels
+    split at z = -0.2): faces are cut along both, gradients go one-sided, the extension takes
+    least-squares rows there."""
+    bm = cf.BandedManifold.from_implicit(SPHERE, 0.1, [-1] * 3, [1] * 3)
+    x = bm.band.points
+    tags = np.where(x[:, :1] > 0.3, -1.0, 1.0) * bm.normals[:, :, 0]
+    labels = (x[:, 2] > -0.2).astype(np.int32)
+    return cf.BandedManifold(bm.band, bm.closest, bm.normals, tags=tags, labels=labels, name="cut sphere")
 
-    bm = sphere_band
-    rng = np.random.default_rng(7)
-    w = bm.extend(rng.standard_normal((len(bm), m)))
-    full = bm.active(1)
-    results = []
-    for kernel in (stencils.face_fluxes, stencils.face_fluxes_codim1):
-        work = Workspace(bm, m)
-        stencils.central_gradient(w, bm.band.neighbors, 0.5 / bm.band.grid.spacing, full, work.tags, 0.5, work.grad)
-        kind = stencils.BELTRAMI if isinstance(kind_flow, cf.Beltrami) else stencils.PHARMONIC
-        beta = getattr(kind_flow, "beta", 0.0)
-        p = getattr(kind_flow, "p", 2.0)
-        eps = getattr(kind_flow, "epsilon", 0.0)
-        kernel(w, work.grad, bm.band.neighbors, bm.normals, 1.0 / bm.band.grid.spacing, full, kind, beta, p, eps,
-               work.tags, 0.5, work.flux, work.sqrt_g, work.coef)
-        results.append((work.flux.copy(), work.sqrt_g.copy(), work.coef.copy()))
-    for general, fast in zip(*results):
-        assert np.max(np.abs(general - fast)) <= 1e-10 * max(1.0, np.max(np.abs(general)))
+
+DOMAINS = {
+    "sphere": lambda: cf.BandedManifold.from_implicit(SPHERE, 0.1, [-1] * 3, [1] * 3),
+    "cut sphere": _cut_sphere_band,
+    "circle (codim 2)": lambda: cf.BandedManifold.from_implicit(cf.ImplicitManifold.circle(), 0.1, [-1] * 3,
+                                                                [1] * 3),
+    "circle in the plane": lambda: cf.BandedManifold.from_implicit(cf.ImplicitManifold.sphere(ndim=2), 0.05,
+                                                                   [-1] * 2, [1] * 2),
+}
+FLOWS = [  # (flow, channels, reference kind, group)
+    (cf.Beltrami(2.0), 1, "beltrami", 1), (cf.Beltrami(2.0), 3, "beltrami", 3),
+    (cf.Beltrami(2.0, form="gram-schmidt"), 3, "beltrami", 3), (cf.Beltrami(3.0, group=1), 4, "beltrami", 1),
+    (cf.Beltrami(1.5, group=2), 4, "beltrami", 2), (cf.JointBeltrami(2.0), 5, "joint", 5),
+    (cf.PHarmonic(1.3, 0.05), 2, "pharmonic", 1), (cf.JointPHarmonic(1.3, 0.05), 3, "pharmonic", 3),
+    (cf.Isotropic(), 2, "pharmonic", 1),
+]
+
+
+@pytest.fixture(scope="module")
+def domains():
+    return {name: make() for name, make in DOMAINS.items()}
+
+
+@pytest.mark.parametrize("domain", list(DOMAINS))
+@pytest.mark.parametrize("flow,m,kind,group", FLOWS, ids=[f"{f}-m{m}" for f, m, _, _ in FLOWS])
+def test_fused_velocity_equals_the_numpy_statement_of_the_scheme(domains, domain, flow, m, kind, group):
+    """The fused kernels (the three-axis fast path on the spheres, the general one on the circles
+    and for the Gram-Schmidt form) against tests/flow_reference.py, to rounding."""
+    from flow_reference import velocity
+
+    bm = domains[domain]
+    u = np.random.default_rng(m).standard_normal((len(bm), m)) * np.array([1.0, 0.3, 2.0, 0.7, 1.1])[:m]
+    got = _velocity(bm, flow, u)
+    expected = velocity(bm, u, kind, group, getattr(flow, "beta", 0.0), getattr(flow, "p", 2.0),
+                        0.0 if getattr(flow, "p", 2.0) == 2.0 else getattr(flow, "epsilon", 0.0))
+    assert np.max(np.abs(got - expected)) <= 1e-11 * np.max(np.abs(expected))
+
+
+def test_three_axis_fast_path_equals_the_general_kernel_and_ignores_the_block_size(domains):
+    from cortexflow.flows.models import band_links
+    from cortexflow.kernels import fused, fused3
+
+    bm = domains["cut sphere"]
+    h = bm.band.grid.spacing
+    rng = np.random.default_rng(4)
+    for kind, group, m, p in ((fused.BELTRAMI, 1, 3, 2.0), (fused.BELTRAMI, 3, 3, 2.0), (fused.BELTRAMI, 2, 4, 2.0),
+                              (fused.BELTRAMI_JOINT, 20, 20, 2.0), (fused.PHARMONIC, 1, 2, 1.5),
+                              (fused.PHARMONIC, 20, 20, 1.0)):
+        u = rng.standard_normal((len(bm), m))
+        w = bm.extend(u)
+        results = []
+        shape = fused.scratch_shape(len(bm), m, 3, 3, 2)
+        # the default blocks, and blocks of a few dozen nodes: (nearly) every face between two blocks
+        for kernels, floats in ((fused, shape[1]), (fused3, shape[1]), (fused3, 60 * 9 * m + 8 * max(m, 16))):
+            out = np.empty_like(u)
+            kernels.velocity(u, w, bm.band.neighbors, band_links(bm), bm.normals, 1 / h, 0.5 / h, kind, group, 2.0, p,
+                             0.05, 600.0, np.empty((2, floats)), out)
+            density = np.empty(len(bm))
+            kernels.energy_density(w, bm.band.neighbors, band_links(bm), bm.normals, 0.5 / h, kind, group, 2.0, p,
+                                   0.05, density)
+            results.append((out, density))
+        (v_general, e_general), (v_fast, e_fast), (v_small, _) = results
+        assert np.max(np.abs(v_fast - v_general)) <= 1e-12 * np.max(np.abs(v_general)), (kind, group)
+        assert np.max(np.abs(e_fast - e_general)) <= 1e-12 * np.max(np.abs(e_general)), (kind, group)
+        assert np.array_equal(v_small, v_fast), (kind, group)
+
+
+def test_frames_batched_equal_frames_one_at_a_time(domains):
+    """Beltrami(beta, group=1) on B channels: every frame its own metric, as if run alone."""
+    bm = domains["cut sphere"]
+    rng = np.random.default_rng(8)
+    u0 = bm.extend((bm.closest[:, 2:3] > 0.1) + 0.2 * rng.standard_normal((len(bm), 6)))
+    batched = cf.regularize(bm, u0, cf.Beltrami(4.0, group=1), 0.01, record_energy=True)
+    for j in range(6):
+        single = cf.regularize(bm, u0[:, j], cf.Beltrami(4.0), 0.01, record_energy=True)
+        assert np.array_equal(single.u[:, 0], batched.u[:, j])
+    with pytest.raises(ValueError, match="groups of 4"):
+        cf.regularize(bm, u0, cf.Beltrami(4.0, group=4), 0.01)
 
 
 def test_default_steps_damp_grid_scale_noise_like_the_exact_flow(sphere_band):
@@ -181,3 +245,21 @@ def test_default_steps_damp_grid_scale_noise_like_the_exact_flow(sphere_band):
     err_single = np.sqrt(np.mean((single - reference) ** 2)) / size
     assert err_default < 0.05, err_default
     assert err_single > 4 * err_default, (err_single, err_default)
+
+
+def test_labels_never_mix_regions_and_cut_like_tags():
+    """A region label on the sphere (z > 0.2): data constant on each region stay constant under heat and
+    Beltrami (no value crosses), and the same cut made by tags gives the same bits."""
+    base = cf.BandedManifold.from_implicit(SPHERE, 0.1, [-1] * 3, [1] * 3)
+    region = base.closest[:, 2] > 0.2
+    by_labels = cf.BandedManifold(base.band, base.closest, base.normals, labels=region.astype(np.int32))
+    by_tags = cf.BandedManifold(base.band, base.closest, base.normals,
+                                tags=np.where(region, 1.0, -1.0)[:, None], tag_min_dot=0.0)
+    u0 = np.stack([np.where(region, 1.0, 0.0), np.where(region, -2.0, 5.0)], axis=1)
+    for flow in (cf.Heat(), cf.Beltrami(2.0), cf.JointBeltrami(2.0)):
+        res = cf.regularize(by_labels, u0, flow, 0.05, record_energy=False)
+        assert np.max(np.abs(res.u - u0)) < 1e-10, flow
+        assert np.array_equal(_velocity(by_labels, flow, u0 + 0.1 * base.closest[:, :2]),
+                              _velocity(by_tags, flow, u0 + 0.1 * base.closest[:, :2]))
+    # without the label the regions mix
+    assert np.max(np.abs(cf.regularize(base, u0, cf.Heat(), 0.05, record_energy=False).u - u0)) > 0.1

@@ -64,3 +64,82 @@ def test_scalar_beltrami_flux_is_du_over_sqrt_one_plus_beta2_du2():
     Du = X[:, :, 0] - np.sum(X[:, :, 0] * G[:, :, 0], axis=1, keepdims=True) * G[:, :, 0]
     expected = Du / np.sqrt(1 + beta ** 2 * np.sum(Du ** 2, axis=1, keepdims=True))
     assert np.allclose(flux[:, :, 0], expected, rtol=1e-12, atol=1e-14)
+
+
+def _exact_flux(G, X, beta, d):
+    """Row d of sqrt(g0 gamma) J (I + b^2 J^T J)^-1 with rational arithmetic (fractions), one final sqrt."""
+    from fractions import Fraction
+
+    n, k = G.shape
+    m = X.shape[1]
+    F = lambda a: [[Fraction(float(v)) for v in row] for row in a]
+    Gq, Xq, b2 = F(G), F(X), Fraction(float(beta)) ** 2
+
+    def mul(A, B):
+        return [[sum(A[i][t] * B[t][j] for t in range(len(B))) for j in range(len(B[0]))] for i in range(len(A))]
+
+    def T(A):
+        return [list(r) for r in zip(*A)]
+
+    def inv(A):  # Gauss-Jordan, exact
+        s = len(A)
+        M = [row[:] + [Fraction(int(i == j)) for j in range(s)] for i, row in enumerate(A)]
+        for c in range(s):
+            p = next(r for r in range(c, s) if M[r][c] != 0)
+            M[c], M[p] = M[p], M[c]
+            M[c] = [v / M[c][c] for v in M[c]]
+            for r in range(s):
+                if r != c:
+                    M[r] = [a - M[r][c] * b for a, b in zip(M[r], M[c])]
+        return [row[s:] for row in M]
+
+    def det(A):
+        M, total = [row[:] for row in A], Fraction(1)
+        for c in range(len(M)):
+            p = next(r for r in range(c, len(M)) if M[r][c] != 0)
+            if p != c:
+                M[c], M[p], total = M[p], M[c], -total
+            total *= M[c][c]
+            for r in range(c + 1, len(M)):
+                M[r] = [a - M[r][c] / M[c][c] * b for a, b in zip(M[r], M[c])]
+        return total
+
+    gtg = mul(T(Gq), Gq)
+    P = [[Fraction(int(i == j)) - v for j, v in enumerate(row)] for i, row in enumerate(mul(mul(Gq, inv(gtg)), T(Gq)))]
+    J = mul(P, Xq)
+    A = [[Fraction(int(i == j)) + b2 * v for j, v in enumerate(row)] for i, row in enumerate(mul(T(J), J))]
+    row = mul([J[d]], inv(A))[0]
+    return np.sqrt(float(det(gtg) * det(A))) * np.array([float(v) for v in row])
+
+
+def _former_adjugate_flux(G, X, beta, d):
+    """The closed form of the earlier three-channel kernel: the 3 x 3 adjugate of I + b^2 J^T J."""
+    g = G[:, 0]
+    J = X - np.outer(g, g @ X) / (g @ g)
+    M = np.eye(3) + beta ** 2 * J.T @ J
+    adj = np.array([[M[(i + 1) % 3, (j + 1) % 3] * M[(i + 2) % 3, (j + 2) % 3]
+                     - M[(i + 1) % 3, (j + 2) % 3] * M[(i + 2) % 3, (j + 1) % 3] for i in range(3)] for j in range(3)])
+    return np.sqrt((g @ g) / (M[0] @ adj[:, 0])) * (adj @ J[d])
+
+
+@pytest.mark.parametrize("beta", [1.0, 1e2, 1e4, 1e6])
+def test_tangent_form_of_the_group_flux_is_accurate_for_large_beta(beta):
+    """The velocity kernels' n x n (tangent) form against exact rational arithmetic, three channels on a
+    surface in R^3 (rank-deficient J^T J): relative error at rounding level for every beta. The former
+    3 x 3 adjugate closed form loses accuracy like beta^2 |J|^2 (checked here, so the test can tell them apart)."""
+    from cortexflow.kernels.fused import tangent_flux_batch
+
+    G, X = _random_case(3, 1, 3, points=20, seed=int(np.log10(beta)))
+    flux = np.empty_like(X)
+    tangent_flux_batch(G, X, beta, flux)
+    worst_tangent = worst_adjugate = 0.0
+    for q in range(len(G)):
+        for d in range(3):
+            exact = _exact_flux(G[q], X[q], beta, d)
+            scale = np.max(np.abs(exact))
+            worst_tangent = max(worst_tangent, np.max(np.abs(flux[q, d] - exact)) / scale)
+            worst_adjugate = max(worst_adjugate, np.max(np.abs(_former_adjugate_flux(G[q], X[q], beta, d) - exact))
+                                 / scale)
+    assert worst_tangent < 1e-13, worst_tangent
+    if beta >= 1e4:
+        assert worst_adjugate > 1e3 * worst_tangent, (worst_adjugate, worst_tangent)

@@ -12,11 +12,25 @@ from .constraints import (
                           constraint_from_names,
 )
 from .integrators import INTEGRATORS, RKL2, Euler, Integrator
-from .models import FLOWS, Beltrami, Flow, Heat, Isotropic, PHarmonic, TotalVariation, flow_from_name
+from .models import (
+    CHANNEL_COUPLINGS,
+    FLOWS,
+    Beltrami,
+    Flow,
+    Heat,
+    Isotropic,
+    JointBeltrami,
+    JointPHarmonic,
+    JointTotalVariation,
+    PHarmonic,
+    TotalVariation,
+    flow_from_name,
+)
 from .operator import ClosestPointOperator
 from .stepping import FlowResult, regularize
 
-__all__ = ["Beltrami", "Flow", "Heat", "Isotropic", "PHarmonic", "TotalVariation", "FLOWS", "flow_from_name",
+__all__ = ["Beltrami", "Flow", "Heat", "Isotropic", "PHarmonic", "TotalVariation", "JointBeltrami", "JointPHarmonic",
+           "JointTotalVariation", "FLOWS", "CHANNEL_COUPLINGS", "flow_from_name",
            "FlowResult", "regularize", "ClosestPointOperator", "Integrator", "Euler", "RKL2", "INTEGRATORS",
            "Combined", "Constraint", "ConstraintError", "Explicit", "Implicit", "Sphere", "Tangent", "UnitNorm",
            "CONSTRAINTS", "constraint_from_names"]

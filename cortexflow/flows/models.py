@@ -7,21 +7,33 @@ extended along the normals. The equations are in docs/math.md.
 """
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
-from ..kernels import stencils
+from ..core.grid import full_stencil_mask
+from ..kernels import fused, fused3, sheets
 from ..utils import Registry
 
-__all__ = ["Flow", "Heat", "Beltrami", "PHarmonic", "TotalVariation", "Isotropic", "FLOWS", "flow_from_name"]
+__all__ = ["Flow", "Heat", "Beltrami", "PHarmonic", "TotalVariation", "Isotropic", "JointBeltrami", "JointPHarmonic",
+           "JointTotalVariation", "FLOWS", "CHANNEL_COUPLINGS", "flow_from_name", "band_links"]
+
+#: how the channels of one run share a nonlinear flow's metric (see :func:`flow_from_name`)
+CHANNEL_COUPLINGS = ("coupled", "frame", "joint")
 
 
 class Flow:
-    """Base class; subclasses set ``hops`` and implement the kernels' calls."""
+    """Base class; subclasses set ``hops`` and implement the kernels' calls.
+
+    ``joint`` flows are equivariant under orthogonal mixing of their channels (and under
+    appending zero channels): what the subspace route of a recording needs.
+    """
 
     hops = 2
     name = "flow"
+    joint = False
 
     def stiffness(self) -> float:
         """Upper bound of the flow's diffusion coefficient (1 for heat and Beltrami)."""
@@ -30,16 +42,18 @@ class Flow:
     def parameters(self) -> dict:
         return {}
 
-    def velocity(self, bm, w, work, out):
-        """F(w) on the band, and the nodes' diffusion coefficients in ``work.coef``."""
+    def check_channels(self, m: int):
+        """Raise if the flow cannot run on m channels."""
+
+    def penalized_velocity(self, domain, u, w, work, penalty, out):
+        """F(w) - penalty c(x) (u - w): the stabilised closest-point velocity at state u, w = E u."""
         raise NotImplementedError
 
-    def penalized_velocity(self, bm, u, w, work, penalty, out):
-        """F(w) - penalty coef (u - w): the stabilised closest-point velocity at state u, w = E u."""
-        self.velocity(bm, w, work, work.fw)
-        stencils.penalized_velocity(work.fw, u, w, penalty, work.coef, out)
+    def velocity(self, domain, w, work, out):
+        """F(w) alone (no penalty)."""
+        return self.penalized_velocity(domain, w, w, work, 0.0, out)
 
-    def energy_density(self, bm, w, work) -> np.ndarray:
+    def energy_density(self, domain, w, work) -> np.ndarray:
         raise NotImplementedError
 
     def __repr__(self):
@@ -47,21 +61,68 @@ class Flow:
         return f"{type(self).__name__}({params})"
 
 
-def _face_fluxes(bm, w, work, full, kind, beta, p, eps, out):
-    """Face fluxes through the general kernel, or its codimension-1 closed-form fast path."""
-    spacing = bm.spacing
-    kernel = stencils.face_fluxes
-    if bm.codim == 1 and kind != stencils.BELTRAMI_GRAM_SCHMIDT:
-        kernel = stencils.face_fluxes_codim1
-    kernel(w, work.grad, bm.neighbors, bm.normals, 1.0 / spacing, full, kind, beta, p, eps,
-           work.tags, work.min_dot, work.flux, work.sqrt_g, work.coef)
-    stencils.divergence(work.flux, work.sqrt_g, bm.neighbors, 1.0 / spacing, bm.active(2), out)
+# Link bits per domain and tag threshold (they depend on the geometry alone).
+_LINKS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 
-def _central(bm, w, work):
-    full = bm.active(1)
-    stencils.central_gradient(w, bm.neighbors, 0.5 / bm.spacing, full, work.tags, work.min_dot, work.grad)
-    return full
+def band_links(domain) -> np.ndarray:
+    """Per-node link bits of a domain (:mod:`cortexflow.kernels.sheets`), cached per domain.
+
+    Built once from the neighbour table, the stencil masks and the one "same sheet" test
+    (tags and labels), so that no flow kernel repeats that test.
+    """
+    min_dot = float(domain.tag_min_dot)
+    memo = _LINKS.setdefault(domain, {})
+    if min_dot not in memo:
+        n_pts, n_axes = len(domain), len(domain.spacing)
+        if n_axes > sheets.MAX_AXES:
+            raise ValueError(f"{domain.name}: the flows support grids of at most {sheets.MAX_AXES} axes, got {n_axes}")
+        tags = domain.tags if domain.tags is not None else np.zeros((n_pts, 0))
+        labels = domain.labels if domain.labels is not None else np.zeros(0, dtype=np.int32)
+        # The second-neighbour mask without the closure check of active(2): a heat band is thinner.
+        interior = full_stencil_mask(domain.neighbors, 2)
+        out = np.empty(n_pts, dtype=np.uint32)
+        sheets.neighbour_links(domain.neighbors, domain.active(1), interior, tags, labels, min_dot, out)
+        memo[min_dot] = out
+    return memo[min_dot]
+
+
+def _scratch(work, domain, m):
+    """The fused kernels' per-thread block buffers, kept on the workspace across evaluations."""
+    shape = fused.scratch_shape(len(domain), m, domain.normals.shape[1], len(domain.spacing),
+                                numba.config.NUMBA_NUM_THREADS)
+    if work.scratch is None or work.scratch.shape != shape:
+        work.scratch = np.empty(shape)
+    return work.scratch
+
+
+class _Projected(Flow):
+    """Flows in the paper's projected divergence form, evaluated by the fused kernels."""
+
+    def _flux(self, m: int):
+        """(kind, group, beta, p, epsilon) for :mod:`cortexflow.kernels.fused`."""
+        raise NotImplementedError
+
+    @staticmethod
+    def _kernels(domain, kind):
+        if domain.normals.shape[1:] == (3, 1) and kind != fused.BELTRAMI_GRAM_SCHMIDT:
+            return fused3
+        return fused
+
+    def penalized_velocity(self, domain, u, w, work, penalty, out):
+        kind, group, beta, p, eps = self._flux(w.shape[1])
+        spacing = np.asarray(domain.spacing, dtype=float)
+        self._kernels(domain, kind).velocity(u, w, domain.neighbors, band_links(domain), domain.normals,
+                                             1.0 / spacing, 0.5 / spacing, kind, group, beta, p, eps,
+                                             float(penalty), _scratch(work, domain, w.shape[1]), out)
+        return out
+
+    def energy_density(self, domain, w, work):
+        kind, group, beta, p, eps = self._flux(w.shape[1])
+        spacing = np.asarray(domain.spacing, dtype=float)
+        self._kernels(domain, kind).energy_density(w, domain.neighbors, band_links(domain), domain.normals,
+                                                   0.5 / spacing, kind, group, beta, p, eps, work.density)
+        return work.density
 
 
 @dataclass(repr=False)
@@ -76,18 +137,17 @@ class Heat(Flow):
     hops = 1
     name = "heat"
 
-    def penalized_velocity(self, bm, u, w, work, penalty, out):
-        stencils.laplacian(w, u, bm.neighbors, 1.0 / bm.spacing ** 2, bm.active(1),
-                           work.tags, work.min_dot, penalty, out)
+    def penalized_velocity(self, domain, u, w, work, penalty, out):
+        fused.heat_velocity(u, w, domain.neighbors, band_links(domain),
+                            1.0 / np.asarray(domain.spacing, dtype=float) ** 2, float(penalty), out)
+        return out
 
-    def energy_density(self, bm, w, work):
-        full = _central(bm, w, work)
-        stencils.energy_density(work.grad, bm.normals, full, stencils.PHARMONIC, 0.0, 2.0, 0.0, work.density)
-        return work.density
+    def energy_density(self, domain, w, work):
+        return Isotropic().energy_density(domain, w, work)
 
 
 @dataclass(repr=False)
-class PHarmonic(Flow):
+class PHarmonic(_Projected):
     """v_t = g0^-1/2 div(g0^1/2 P grad v / |P grad v|_eps^(2-p)), channel by channel (paper eq. 14).
 
     Parameters
@@ -104,10 +164,11 @@ class PHarmonic(Flow):
     epsilon: float = 1e-2
 
     def __post_init__(self):
+        label = type(self).__name__
         if not np.isfinite(self.p) or not (1.0 <= self.p <= 2.0):
-            raise ValueError(f"PHarmonic: p must be in [1, 2], got {self.p}")
+            raise ValueError(f"{label}: p must be in [1, 2], got {self.p}")
         if not np.isfinite(self.epsilon) or self.epsilon <= 0:
-            raise ValueError(f"PHarmonic: epsilon must be > 0 (it regularizes |Du| near 0), got {self.epsilon}")
+            raise ValueError(f"{label}: epsilon must be > 0 (it regularizes |Du| near 0), got {self.epsilon}")
         self.name = "isotropic" if self.p == 2.0 else ("tv" if self.p == 1.0 else "pharmonic")
 
     def stiffness(self):
@@ -116,16 +177,9 @@ class PHarmonic(Flow):
     def parameters(self):
         return {"p": self.p, "epsilon": self.epsilon}
 
-    def velocity(self, bm, w, work, out):
-        full = _central(bm, w, work)
-        _face_fluxes(bm, w, work, full, stencils.PHARMONIC, 0.0, float(self.p), float(self.epsilon), out)
-
-    def energy_density(self, bm, w, work):
-        full = _central(bm, w, work)
+    def _flux(self, m):
         eps = 0.0 if self.p == 2.0 else float(self.epsilon)
-        stencils.energy_density(work.grad, bm.normals, full, stencils.PHARMONIC, 0.0, float(self.p), eps,
-                                work.density)
-        return work.density
+        return fused.PHARMONIC, 1, 0.0, float(self.p), eps
 
 
 class Isotropic(PHarmonic):
@@ -143,8 +197,35 @@ class TotalVariation(PHarmonic):
 
 
 @dataclass(repr=False)
-class Beltrami(Flow):
-    """The implicit Beltrami flow of m coupled channels (paper eqs. 7, 13, 17).
+class JointPHarmonic(PHarmonic):
+    """The vectorial p-harmonic flow: the norm of the whole Jacobian couples the channels.
+
+    v_t = g0^-1/2 div(g0^1/2 J_i / |J|_eps^(2-p)) for every channel i, with
+    |J|^2 = sum over all channels of |P grad v_j|^2 (p = 1: vectorial TV). Equivariant under
+    orthogonal mixing of the channels and under appending zero channels (docs/math.md).
+    """
+
+    joint = True
+
+    def __post_init__(self):
+        super().__post_init__()
+        self.name = "joint-" + self.name
+
+    def _flux(self, m):
+        kind, _, beta, p, eps = super()._flux(m)
+        return kind, m, beta, p, eps
+
+
+class JointTotalVariation(JointPHarmonic):
+    """Vectorial total variation (p = 1): one |J|_eps over all channels."""
+
+    def __init__(self, epsilon: float = 1e-2):
+        super().__init__(1.0, epsilon)
+
+
+@dataclass(repr=False)
+class Beltrami(_Projected):
+    """The implicit Beltrami flow of coupled channels (paper eqs. 7, 13, 17).
 
     u_t = (g0 gamma)^-1/2 div((g0 gamma)^1/2 P J (I + beta^2 A)^-1), with
     J = P grad u, A = J^T J, gamma = det(I + beta^2 A).
@@ -158,58 +239,119 @@ class Beltrami(Flow):
     form : {"closed", "gram-schmidt"}
         Evaluate the flux from the closed form, or through the paper's
         Gram-Schmidt construction (Lemma 1); both give the same velocity.
+    group : int, optional
+        Channels per metric: the m channels of a run are m / group independent
+        vectors of ``group`` coupled channels, each with its own metric (1: a batch
+        of scalar frames evaluated together; 3: colour frames). Default: all
+        channels share one metric.
     """
 
     beta: float = 1.0
     form: str = "closed"
+    group: int | None = None
 
     def __post_init__(self):
         if not np.isfinite(self.beta) or self.beta <= 0:
             raise ValueError(f"Beltrami: beta must be a finite number > 0, got {self.beta}")
         if self.form not in ("closed", "gram-schmidt"):
             raise ValueError(f"Beltrami: form must be 'closed' or 'gram-schmidt', got {self.form!r}")
+        if self.group is not None and (int(self.group) != self.group or self.group < 1):
+            raise ValueError(f"Beltrami: group must be a whole number >= 1 of channels per metric, got {self.group}")
         self.name = "beltrami"
 
     def parameters(self):
-        return {"beta": self.beta, "form": self.form}
+        params = {"beta": self.beta, "form": self.form}
+        if self.group is not None:
+            params["group"] = int(self.group)
+        return params
 
-    @property
-    def _kind(self):
-        return stencils.BELTRAMI if self.form == "closed" else stencils.BELTRAMI_GRAM_SCHMIDT
+    def check_channels(self, m):
+        if self.group is not None and m % int(self.group):
+            raise ValueError(f"Beltrami: {m} channels cannot be split into groups of {int(self.group)}")
 
-    def velocity(self, bm, w, work, out):
-        full = _central(bm, w, work)
-        _face_fluxes(bm, w, work, full, self._kind, float(self.beta), 2.0, 0.0, out)
-
-    def energy_density(self, bm, w, work):
-        full = _central(bm, w, work)
-        stencils.energy_density(work.grad, bm.normals, full, stencils.BELTRAMI, float(self.beta), 2.0, 0.0,
-                                work.density)
-        return work.density
+    def _flux(self, m):
+        self.check_channels(m)
+        kind = fused.BELTRAMI if self.form == "closed" else fused.BELTRAMI_GRAM_SCHMIDT
+        return kind, m if self.group is None else int(self.group), float(self.beta), 2.0, 0.0
 
 
-def _pharmonic(beta, p, epsilon):
+@dataclass(repr=False)
+class JointBeltrami(_Projected):
+    """The Beltrami flow of all channels with one shared metric, for many channels.
+
+    The flux is the coupled Beltrami flux, evaluated in its n x n (tangent-space)
+    form; the penalty's local coefficient is one scalar per node built from
+    invariants, 1 / ((1 + beta^2 |J|_F^2) sqrt(gamma)), so that the velocity is
+    equivariant under orthogonal mixing of the channels and under appending zero
+    channels (docs/math.md). With one channel it is ``Beltrami(beta)``.
+
+    Parameters
+    ----------
+    beta : float > 0
+        As for :class:`Beltrami`, applied to the metric of all channels together
+        (a recording's T frames: pass beta / sqrt(T) to keep beta's per-frame meaning,
+        as :func:`cortexflow.mesh.recording.joint_flow` does).
+    """
+
+    beta: float = 1.0
+    joint = True
+
+    def __post_init__(self):
+        if not np.isfinite(self.beta) or self.beta <= 0:
+            raise ValueError(f"JointBeltrami: beta must be a finite number > 0, got {self.beta}")
+        self.name = "joint-beltrami"
+
+    def parameters(self):
+        return {"beta": self.beta}
+
+    def _flux(self, m):
+        return fused.BELTRAMI_JOINT, m, float(self.beta), 2.0, 0.0
+
+
+def _beltrami(beta, p, epsilon, coupling):
+    b = 1.0 if beta is None else float(beta)
+    if coupling == "joint":
+        return JointBeltrami(b)
+    return Beltrami(b, group=1 if coupling == "frame" else None)
+
+
+def _tv(beta, p, epsilon, coupling):
+    eps = 1e-2 if epsilon is None else float(epsilon)
+    return JointTotalVariation(eps) if coupling == "joint" else TotalVariation(eps)
+
+
+def _pharmonic(beta, p, epsilon, coupling):
     if p is None:
         raise ValueError("flow 'pharmonic' needs p in [1, 2]")
-    return PHarmonic(float(p), 1e-2 if epsilon is None else float(epsilon))
+    eps = 1e-2 if epsilon is None else float(epsilon)
+    return (JointPHarmonic if coupling == "joint" else PHarmonic)(float(p), eps)
 
 
-#: the flows by name (configuration files and the command line); each target takes (beta, p, epsilon)
+#: the flows by name (configuration files and the command line); each target takes (beta, p, epsilon, coupling)
 FLOWS = Registry("flow", [
-    ("heat", lambda beta, p, epsilon: Heat(), "isotropic diffusion, the closest-point Laplacian (linear)"),
-    ("isotropic", lambda beta, p, epsilon: Isotropic(), "isotropic diffusion in the paper's projected form (p = 2)"),
-    ("beltrami", lambda beta, p, epsilon: Beltrami(1.0 if beta is None else float(beta)),
-     "the Beltrami flow (edge-preserving; parameter beta)"),
-    ("tv", lambda beta, p, epsilon: TotalVariation(1e-2 if epsilon is None else float(epsilon)),
-     "total variation (edge-preserving; parameter epsilon)"),
+    ("heat", lambda beta, p, epsilon, coupling: Heat(), "isotropic diffusion, the closest-point Laplacian (linear)"),
+    ("isotropic", lambda beta, p, epsilon, coupling: Isotropic(),
+     "isotropic diffusion in the paper's projected form (p = 2)"),
+    ("beltrami", _beltrami, "the Beltrami flow (edge-preserving; parameter beta)"),
+    ("tv", _tv, "total variation (edge-preserving; parameter epsilon)"),
     ("pharmonic", _pharmonic, "p-harmonic flow, 1 <= p <= 2 (parameters p, epsilon)"),
 ])
 
 
 def flow_from_name(name: str, beta: float | None = None, p: float | None = None,
-                   epsilon: float | None = None) -> Flow:
-    """A flow by name (a key of :data:`FLOWS`), for configs and the command line."""
+                   epsilon: float | None = None, coupling: str = "coupled") -> Flow:
+    """A flow by name (a key of :data:`FLOWS`), for configs and the command line.
+
+    ``coupling`` (one of :data:`CHANNEL_COUPLINGS`) says how the channels of a run share
+    the nonlinear flows' metric: "coupled" (Beltrami: one metric for all channels;
+    p-harmonic and TV: channel by channel), "frame" (every channel its own metric: a
+    batch of scalar frames) or "joint" (:class:`JointBeltrami`, :class:`JointPHarmonic`:
+    one metric, equivariant under mixing of the channels). Heat and isotropic diffusion
+    are linear: the same for every coupling.
+    """
     key = str(name).lower()
     if key not in FLOWS:
         raise ValueError(f"unknown flow {name!r}; expected one of {', '.join(FLOWS.names)}")
-    return FLOWS.get(key).target(beta, p, epsilon)
+    if coupling not in CHANNEL_COUPLINGS:
+        raise ValueError(f"flow_from_name: coupling must be one of {', '.join(CHANNEL_COUPLINGS)}, got {coupling!r}")
+    return FLOWS.get(key).target(beta, p, epsilon, coupling)

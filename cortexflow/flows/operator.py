@@ -36,19 +36,17 @@ _RADII: "weakref.WeakKeyDictionary[Domain, dict]" = weakref.WeakKeyDictionary()
 
 
 class Workspace:
-    """Scratch arrays for one (domain, flow, channel count): allocated once per run."""
+    """Scratch arrays for one (domain, flow, channel count): allocated once per run.
+
+    The fused kernels keep their gradients and fluxes in per-block buffers: nothing of
+    size (N, n, m).
+    """
 
     def __init__(self, domain: Domain, m: int):
-        N, n = len(domain), domain.ndim
-        self.grad = np.zeros((N, n, m))
-        self.flux = np.zeros((N, n, m))
-        self.sqrt_g = np.ones(N)
+        N = len(domain)
         self.density = np.zeros(N)
         self.extended = np.zeros((N, m))
-        self.fw = np.zeros((N, m))
-        self.coef = np.ones((N, m))
-        self.tags = domain.tags if domain.tags is not None else np.zeros((N, 0))
-        self.min_dot = float(domain.tag_min_dot)
+        self.scratch = None  # the fused kernels' per-thread blocks, sized by the flow
 
 
 class ClosestPointOperator:
@@ -65,6 +63,10 @@ class ClosestPointOperator:
             raise ValueError(f"{flow!r} is the closest-point Laplacian of implicit domains; on {domain.name} "
                              "use Isotropic() (or PHarmonic(2)) for isotropic diffusion")
         domain.active(flow.hops)  # stencil closure check, with a clear error
+        flow.check_channels(m)
+        if flow.joint and constraint is not None:
+            raise ValueError(f"{flow!r} is a joint flow (equivariant under mixing of its channels); a value "
+                             "constraint breaks that equivariance: run the channels frame by frame to constrain them")
         self.domain, self.flow, self.constraint = domain, flow, constraint
         self.work = Workspace(domain, m)
         self.penalty = float(np.sum(2.0 / np.asarray(domain.spacing, dtype=float) ** 2))

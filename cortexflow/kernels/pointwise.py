@@ -1,8 +1,8 @@
 """Pointwise geometry of the flows: projections, metrics and fluxes at one point.
 
-These small functions are shared by the band stencils (:mod:`.stencils`) and
-by the tests, which call them through the vectorised wrappers at the bottom of
-this module. Scratch arrays are passed in so that nothing allocates per point.
+These small functions are shared by the flow kernels (:mod:`.fused`) and by the
+tests, which call them through the vectorised wrappers at the bottom of this module.
+Scratch arrays are passed in so that nothing allocates per point.
 
 Notation (see docs/math.md): G (n, k) holds the gradients of the level sets
 psi_1..psi_k; X (n, m) the ambient gradients of the m data channels; Q an
@@ -158,20 +158,6 @@ def beltrami_flux_gram_schmidt(G, X, beta, row, W, out):
         sqrt_g = norms
         out[i] = -norms * W[row, k + m - 1] / (beta * last_norm2)
     return sqrt_g
-
-
-@nb.njit(inline="always", cache=True)
-def pharmonic_flux(J, p, eps, sqrt_g0, row, out):
-    """Row ``row`` of sqrt(g0) J_i / (|J_i|^2 + eps^2)^((2-p)/2), channel by channel (eq. 14)."""
-    n, m = J.shape
-    for j in range(m):
-        if p == 2.0:
-            out[j] = sqrt_g0 * J[row, j]
-            continue
-        norm2 = eps * eps
-        for a in range(n):
-            norm2 += J[a, j] * J[a, j]
-        out[j] = sqrt_g0 * J[row, j] * norm2 ** (0.5 * p - 1.0)
 
 
 # --- vectorised wrappers (tests and diagnostics; the stencils inline the functions above) ---
