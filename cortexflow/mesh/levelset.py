@@ -136,25 +136,18 @@ class MeshLevelSet:
         nearest to their closest point."""
         from dataclasses import replace
 
-        from .masks import as_mask, check_tag_threshold, label_tags, node_labels
+        from .masks import as_mask, node_labels
 
         inside = as_mask(mask, len(self.vertices), f"{self.manifold.name}: mask").astype(np.int32)
-        check_tag_threshold(self.manifold.tag_min_dot, self.manifold.name)
         labels = node_labels(self.faces, self.closest_face, self.barycentric, inside)
         m = self.manifold
-        tags = np.zeros((len(m.band), 0)) if m.tags is None else m.tags
-        manifold = BandedManifold(m.band, m.closest, m.normals, tags=label_tags(tags, labels), name=m.name,
-                                  tag_min_dot=m.tag_min_dot)
+        manifold = BandedManifold(m.band, m.closest, m.normals, tags=m.tags, name=m.name, tag_min_dot=m.tag_min_dot,
+                                  labels=labels)
         return replace(self, manifold=manifold, vertex_labels=inside, node_labels=labels)
 
     def vertex_tags(self) -> np.ndarray:
-        """The tags of the vertices when the band is sampled there: their normals (and labels)."""
-        tags = vertex_normals(self.vertices, self.faces)
-        if self.vertex_labels is None:
-            return tags
-        from .masks import label_tags
-
-        return label_tags(tags, self.vertex_labels)
+        """The tags of the vertices when the band is sampled there: their normals."""
+        return vertex_normals(self.vertices, self.faces)
 
     _ARRAYS = ("distance", "closest_face", "barycentric", "vertices", "faces")
 

@@ -2,12 +2,13 @@
 
 A mask (a boolean per vertex) splits a level set into two sheets that never exchange values:
 :meth:`MeshLevelSet.with_mask` labels every band node by the vertex of its closest face nearest
-to its closest point (label 1 inside the mask, 0 outside), band values come from the vertices
-of the node's own label only, the stencils and the closest-point extension never mix nodes of
-different labels (faces between them are cut, gradients there are one-sided, and the extension
-treats the other label as another sheet), and sampling back at the vertices reads nodes of the
-vertex's own label. The flow then cannot carry anything into or out of the mask, and
-:func:`cortexflow.mesh.regularize_vertices` gives the vertices outside it their input values.
+to its closest point (label 1 inside the mask, 0 outside; the banded manifold's ``labels``),
+band values come from the vertices of the node's own label only, the stencils and the
+closest-point extension never mix nodes of different labels (faces between them are cut,
+gradients there are one-sided, and the extension treats the other label as another sheet),
+and sampling back at the vertices reads nodes of the vertex's own label. The flow then cannot
+carry anything into or out of the mask, and :func:`cortexflow.mesh.regularize_vertices` gives
+the vertices outside it their input values.
 
 Readers: :func:`read_mask` takes a FreeSurfer ``.label``, a FreeSurfer annotation (``.annot``)
 or a GIFTI label file (``.label.gii``), optionally with the names of the regions to keep
@@ -22,17 +23,11 @@ import numpy as np
 
 from .checks import MeshError
 
-__all__ = ["read_mask", "as_mask", "label_tags", "node_labels", "NON_CORTEX_NAMES"]
+__all__ = ["read_mask", "as_mask", "node_labels", "NON_CORTEX_NAMES"]
 
 #: region names that are not cortex in FreeSurfer's and the Destrieux atlas's annotations: an
 #: annotation given without region names keeps every labelled vertex but these
 NON_CORTEX_NAMES = ("unknown", "???", "medial_wall", "corpuscallosum")
-
-# Until the kernels take labels, a node's label rides on its tag: the tag t of a node of label
-# l becomes (t [l = 0], t [l = 1], (2 l - 1) d). Nodes of different labels then have the dot
-# product -d^2 < 0 (another sheet), nodes of one label t . t' + d^2 (the normal test, with
-# the threshold moved by d^2 = 1e-8).
-_LABEL_OFFSET = 1e-4
 
 
 def as_mask(values, n_vertices: int, name: str = "mask") -> np.ndarray:
@@ -146,18 +141,3 @@ def node_labels(faces, closest_face, barycentric, vertex_labels) -> np.ndarray:
     corners = faces[closest_face]
     pick = np.argmax(barycentric, axis=1)
     return np.asarray(vertex_labels)[corners[np.arange(len(corners)), pick]].astype(np.int32)
-
-
-def label_tags(tags, labels) -> np.ndarray:
-    """Tags (N, q) and binary labels (N,) as tags (N, 2q + 1) whose dot product says "another sheet"
-    between different labels and is the tags' own (to 1e-8) within one label."""
-    tags = np.asarray(tags, dtype=float)
-    labels = np.asarray(labels)
-    inside = (labels == 1)[:, None]
-    return np.hstack([np.where(inside, 0.0, tags), np.where(inside, tags, 0.0),
-                      np.where(inside, _LABEL_OFFSET, -_LABEL_OFFSET)])
-
-
-def check_tag_threshold(min_dot, where):
-    if min_dot <= -_LABEL_OFFSET ** 2:
-        raise ValueError(f"{where}: masks need a tag threshold tag_min_dot >= 0, got {min_dot}")

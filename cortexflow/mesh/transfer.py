@@ -41,4 +41,5 @@ def vertex_to_band(level_set: MeshLevelSet, values) -> np.ndarray:
 def band_to_vertices(level_set: MeshLevelSet, u) -> np.ndarray:
     """Vertex values (V,) or (V, m) from band data (N,) or (N, m) by tagged cubic interpolation."""
     u = _as_2d(u, len(level_set.band), "band_to_vertices: u")
-    return level_set.manifold.sample(u, level_set.vertices, point_tags=level_set.vertex_tags())
+    return level_set.manifold.sample(u, level_set.vertices, point_tags=level_set.vertex_tags(),
+                                     point_labels=level_set.vertex_labels)
