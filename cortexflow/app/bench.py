@@ -21,6 +21,11 @@ beltrami-step
     floor set by the bytes such an evaluation must move (its inputs read once, its
     output written once) at the copy bandwidth measured in the same run, and next
     to the traffic of this implementation (its intermediate arrays included).
+channels
+    Cost per band node and channel of the extension, the heat velocity and the
+    Beltrami velocity for 1, 3, 16 and 64 channels (coupled Beltrami for 1 and 3,
+    the joint form for 16 and 64, and every channel its own metric: per-frame
+    batches), each next to its own memory floor at the same copy bandwidth.
 
 Machines here are shared: every timing is the minimum over repeats, and the
 ratios (not the absolute times) are what to compare across runs.
@@ -29,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 
@@ -36,7 +42,14 @@ import numpy as np
 
 from ..synthetic import sphere_points
 
-__all__ = ["main", "sphere_heat", "beltrami_step", "stage_choice", "copy_bandwidth"]
+__all__ = ["main", "sphere_heat", "beltrami_step", "channel_costs", "stage_choice", "copy_bandwidth"]
+
+
+def _conditions():
+    """Threads of the kernels and the 1-minute load average, reported with every timing."""
+    import numba
+
+    return {"threads": numba.get_num_threads(), "load_average": round(os.getloadavg()[0], 2)}
 
 
 def _best_of(repeats, fn):
@@ -122,7 +135,7 @@ def sphere_heat(h=0.05, t=0.5, repeats=5, baseline_repeats=2):
         "error": error(ours.u), "seconds": ours.seconds, "stable_step_seconds": setup,
         "steps": ours.steps, "stages": ours.stages, "scheme": ours.scheme,
         "baseline_error": error(u_base), "baseline_seconds": base_seconds, "baseline_steps": steps,
-        "speedup": base_seconds / (ours.seconds + setup),
+        "speedup": base_seconds / (ours.seconds + setup), **_conditions(),
     }
 
 
@@ -165,6 +178,12 @@ def copy_bandwidth(megabytes=256, repeats=5):
     return 2 * a.nbytes / seconds
 
 
+# Bytes per band node of the plan and geometry the kernels read (n = 3, one level set):
+# the extension's 16 int32 line starts and 3 float64 fractions, the int32 neighbour table,
+# the uint32 link bits, the level-set gradients.
+_PLAN, _NBR, _LINKS, _NORMALS = 4 * 16 + 8 * 3, 4 * 6, 4, 8 * 3
+
+
 def beltrami_step(h=0.05, channels=(1, 3), repeats=20, bandwidth=None):
     """Per-point cost of one Beltrami velocity evaluation versus the memory-traffic floor."""
     import cortexflow as cf
@@ -172,7 +191,6 @@ def beltrami_step(h=0.05, channels=(1, 3), repeats=20, bandwidth=None):
 
     bm = cf.BandedManifold.from_implicit(cf.ImplicitManifold.sphere(), h, [-1] * 3, [1] * 3)
     bandwidth = copy_bandwidth() if bandwidth is None else bandwidth
-    n, k = bm.ndim, bm.codim
     rows = []
     rng = np.random.default_rng(0)
     for m in channels:
@@ -181,21 +199,59 @@ def beltrami_step(h=0.05, channels=(1, 3), repeats=20, bandwidth=None):
         out = np.empty_like(u)
         op(u, out)  # compile
         seconds, _ = _best_of(repeats, lambda op=op, u=u, out=out: op(u, out))
-        # Inputs read once: u, the extension plan (int32 line starts, float64 fractions),
-        # the int32 neighbour table and the level-set gradients; output: the velocity.
-        plan, nbr, normals = 4 * 4 ** (n - 1) + 8 * n, 4 * 2 * n, 8 * n * k
-        bytes_per_point = 8 * m + plan + nbr + normals + 8 * m
-        # What this implementation moves, its intermediates included (one pass per kernel):
-        # extension, central gradients, face fluxes, divergence, penalty.
-        traffic = ((plan + 16 * m) + (nbr + 8 * m + 8 * n * m) + (nbr + normals + 8 * m + 16 * n * m + 8 + 8 * m)
-                   + (nbr + 8 * n * m + 8 + 8 * m) + 40 * m)
+        # Inputs read once: u, the extension plan, the neighbour table and the level-set
+        # gradients; output: the velocity.
+        bytes_per_point = 8 * m + _PLAN + _NBR + _NORMALS + 8 * m
+        # What this implementation moves: the extension (plan, u, w written), then the fused
+        # velocity (w, u, neighbours, links, normals read, the velocity written).
+        traffic = (_PLAN + 16 * m) + (_NBR + _LINKS + _NORMALS + 24 * m)
         floor = bytes_per_point / bandwidth
         rows.append({"case": f"beltrami-step-m{m}", "h": h, "band_points": len(bm), "channels": m,
                      "seconds": seconds, "ns_per_point": 1e9 * seconds / len(bm),
                      "bytes_per_point": bytes_per_point, "bandwidth_GBps": bandwidth / 1e9,
                      "floor_ns_per_point": 1e9 * floor, "ratio_to_floor": seconds / len(bm) / floor,
                      "implementation_bytes_per_point": traffic,
-                     "ratio_to_implementation_traffic": seconds / len(bm) / (traffic / bandwidth)})
+                     "ratio_to_implementation_traffic": seconds / len(bm) / (traffic / bandwidth),
+                     **_conditions()})
+    return rows
+
+
+def channel_costs(h=0.05, channels=(1, 3, 16, 64), repeats=10, bandwidth=None):
+    """ns per band node and channel of the extension, heat velocity and Beltrami velocities, with floors."""
+    import cortexflow as cf
+    from cortexflow.flows import ClosestPointOperator
+
+    bm = cf.BandedManifold.from_implicit(cf.ImplicitManifold.sphere(), h, [-1] * 3, [1] * 3)
+    n_pts = len(bm)
+    bandwidth = copy_bandwidth() if bandwidth is None else bandwidth
+    rng = np.random.default_rng(0)
+    rows = []
+    for m in channels:
+        u = bm.extend(rng.standard_normal((n_pts, m)))
+        w = np.empty_like(u)
+        out = np.empty_like(u)
+        cases = [("extension", lambda u=u, w=w: bm.extend(u, w), _PLAN + 16 * m)]
+        velocity = {"heat": cf.Heat(), ("beltrami" if m <= 3 else "joint-beltrami"): (
+            cf.Beltrami(2.0) if m <= 3 else cf.JointBeltrami(2.0))}
+        if m > 1:
+            velocity["beltrami-frames"] = cf.Beltrami(2.0, group=1)
+        bm.extend(u, w)
+        for name, flow in velocity.items():
+            op = ClosestPointOperator(bm, flow, m)
+            geometry = _NBR + _LINKS + (0 if name == "heat" else _NORMALS)
+            cases.append((f"{name} velocity",
+                          lambda flow=flow, op=op, u=u, w=w, out=out: flow.penalized_velocity(bm, u, w, op.work,
+                                                                                              op.penalty, out),
+                          geometry + 24 * m))
+        for name, fn, floor_bytes in cases:
+            fn()  # compile
+            seconds, _ = _best_of(repeats, fn)
+            per = 1e9 * seconds / (n_pts * m)
+            floor = 1e9 * floor_bytes / bandwidth / (n_pts * m)
+            rows.append({"case": "channels", "part": name, "h": h, "band_points": n_pts, "channels": m,
+                         "seconds": seconds, "ns_per_node_channel": per, "floor_ns_per_node_channel": floor,
+                         "floor_bytes_per_node": floor_bytes, "bandwidth_GBps": bandwidth / 1e9,
+                         "ratio_to_floor": per / floor, **_conditions()})
     return rows
 
 
@@ -206,6 +262,11 @@ def _table(rows):
             lines.append(f"{r['case']:<18} h={r['h']:<5} {r['scheme']:>8} max_stages={r['max_stages']:<3} "
                          f"{r['steps']:>5} steps x {r['stages']:>2} = {r['evaluations']:>5} evaluations   "
                          f"error {r['error']:.2e}   {r['seconds']:7.3f} s")
+        elif r["case"] == "channels":
+            lines.append(f"{r['case']:<18} h={r['h']:<6} band={r['band_points']:>8}  m={r['channels']:<3} "
+                         f"{r['part']:<28} {r['ns_per_node_channel']:8.2f} ns/node/channel   floor "
+                         f"{r['floor_ns_per_node_channel']:6.2f}   ratio {r['ratio_to_floor']:5.1f}x   "
+                         f"[{r['threads']} threads, load {r['load_average']}]")
         elif r["case"] == "sphere-heat":
             lines.append(f"{r['case']:<18} h={r['h']:<5} band={r['band_points']:>7}  "
                          f"cortexflow {r['seconds'] + r['stable_step_seconds']:7.3f} s (err {r['error']:.2e}, "
@@ -216,7 +277,8 @@ def _table(rows):
                          f"{r['ns_per_point']:7.1f} ns/point   floor {r['floor_ns_per_point']:5.1f} ns/point "
                          f"({r['bytes_per_point']} B at {r['bandwidth_GBps']:.1f} GB/s)   "
                          f"ratio {r['ratio_to_floor']:5.1f}x   (vs its own {r['implementation_bytes_per_point']} B "
-                         f"of traffic: {r['ratio_to_implementation_traffic']:4.1f}x)")
+                         f"of traffic: {r['ratio_to_implementation_traffic']:4.1f}x)   "
+                         f"[{r['threads']} threads, load {r['load_average']}]")
     return "\n".join(lines)
 
 
@@ -225,18 +287,25 @@ def main(argv=None) -> int:
                                      description="Speed of the core against a baseline measured in the same run.",
                                      formatter_class=argparse.RawDescriptionHelpFormatter,
                                      epilog="Prints a table, or one JSON object per line with --json.")
-    parser.add_argument("--case", choices=["all", "sphere-heat", "beltrami-step", "stages"], default="all",
-                        help="which case to run (default: sphere-heat and beltrami-step)")
+    parser.add_argument("--case", choices=["all", "sphere-heat", "beltrami-step", "channels", "stages"],
+                        default="all", help="which case to run (default: sphere-heat, beltrami-step and channels)")
     parser.add_argument("--h", type=float, default=0.05, help="grid spacing (default 0.05)")
+    parser.add_argument("--channels", type=int, nargs="+", default=[1, 3, 16, 64],
+                        help="channel counts of the channels case (default 1 3 16 64)")
     parser.add_argument("--json", action="store_true", help="print JSON lines instead of a table")
     args = parser.parse_args(argv)
     if not (0 < args.h <= 0.2):
         parser.error(f"--h must be in (0, 0.2], got {args.h}")
+    if any(m < 1 for m in args.channels):
+        parser.error(f"--channels must be >= 1, got {args.channels}")
     rows = []
     if args.case in ("all", "sphere-heat"):
         rows.append(sphere_heat(args.h))
+    bandwidth = copy_bandwidth() if args.case in ("all", "beltrami-step", "channels") else None
     if args.case in ("all", "beltrami-step"):
-        rows.extend(beltrami_step(args.h))
+        rows.extend(beltrami_step(args.h, bandwidth=bandwidth))
+    if args.case in ("all", "channels"):
+        rows.extend(channel_costs(args.h, tuple(args.channels), bandwidth=bandwidth))
     if args.case == "stages":
         rows.extend(stage_choice(args.h))
     if args.json:
