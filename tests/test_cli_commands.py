@@ -100,8 +100,10 @@ time = 20.0
     assert len(res.sensors["names"]) == 64 and res.sensors["data"].shape == (3, 64)
     np.testing.assert_allclose(np.diff(res.times), 1 / 250.0)
     assert np.all(np.isfinite(res.maps["regularized"].data))
-    d = res.maps["regularized"].diagnostics
-    assert np.all(d["energy_final"] <= d["energy_initial"])  # the flow decreases its energy
+    regularized = res.maps["regularized"]
+    assert regularized.attrs["coupling"] == "joint"  # the default for a recording: one run in its sensor subspace
+    energy = regularized.diagnostics["energy"]  # that run's energy curve, one row per part
+    assert np.all(np.isfinite(energy)) and np.all(np.diff(energy, axis=1) <= 1e-12 * np.abs(energy).max())
     assert (tmp_path / "eeg.html").exists()
 
     # several pipelines (e.g. subjects): all are validated before any runs

@@ -123,3 +123,50 @@ def test_flat_or_nan_signals_fail_before_any_level_set(tmp_path, monkeypatch):
         with pytest.raises(ValueError, match=message):
             runner.run_pipeline(cfg)
         assert not (tmp_path / f"{label}.h5").exists() and not (tmp_path / f"{label}.h5.partial").exists()
+
+
+@pytest.mark.parametrize("flow", [cf.Beltrami(3.0), cf.PHarmonic(1.5, 0.05), cf.TotalVariation(0.05)], ids=str)
+def test_joint_form_keeps_the_per_frame_meaning_of_the_parameters(flow):
+    """T equal frames under the joint form of a flow (beta / sqrt(T); epsilon sqrt(T) and a longer
+    time for p-harmonic) evolve exactly as one frame under the flow."""
+    from cortexflow.mesh.recording import joint_flow
+
+    bm = cf.BandedManifold.from_implicit(cf.ImplicitManifold.sphere(), 0.15, [-1] * 3, [1] * 3)
+    rng = np.random.default_rng(6)
+    u = bm.extend((bm.closest[:, 2:3] > 0.2) + 0.2 * rng.standard_normal((len(bm), 1)))
+    T = 9
+    joint, time = joint_flow(flow, 0.01, T)
+    assert joint.joint
+    one = cf.regularize(bm, u, flow, 0.01)
+    together = cf.regularize(bm, np.repeat(u, T, axis=1), joint, time)
+    assert together.steps == one.steps
+    assert np.max(np.abs(together.u - one.u)) <= 1e-10 * np.max(np.abs(one.u))
+
+
+def test_joint_recording_in_the_subspace_equals_the_joint_flow_of_all_frames(two_spheres):
+    """regularize_recording with a joint flow: the rank-r route equals the flow of all T frames."""
+    from cortexflow.mesh.recording import joint_flow
+
+    mesh, ls = two_spheres
+    rng = np.random.default_rng(7)
+    C, T = 5, 30
+    phi = np.cos(2 * mesh.vertices @ rng.standard_normal((3, C)))
+    X = rng.standard_normal((C, T))
+    flow, time = joint_flow(cf.Beltrami(2.0), 0.02, T)
+    f = regularize_recording(ls, phi, X, flow, time)
+    assert f.rank == C
+    full, _ = regularize_vertices(ls, (phi @ X)[None], flow, time)
+    expected = full[0].T[:, :, None]
+    np.testing.assert_allclose(f.frames(0, T), expected, rtol=0, atol=1e-9 * np.abs(expected).max())
+
+
+def test_beltrami_frames_share_one_run_each_as_if_alone(two_spheres):
+    """Frames of a Beltrami flow run together (one metric per frame): the same bits as one by one."""
+    mesh, ls = two_spheres
+    rng = np.random.default_rng(8)
+    frames = (mesh.vertices[None, :, 2:3] > 0.2) + 0.2 * rng.standard_normal((3, len(mesh.vertices), 1))
+    together, results = regularize_vertices(ls, frames, cf.Beltrami(3.0), 0.01)
+    assert len(results) == 2  # one run per part
+    for t in range(3):
+        alone, _ = regularize_vertices(ls, frames[t:t + 1], cf.Beltrami(3.0), 0.01)
+        assert np.array_equal(alone[0], together[t])

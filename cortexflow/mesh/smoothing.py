@@ -8,11 +8,12 @@ calls it; so does the pipelines' :class:`cortexflow.pipeline.Regularizer`, frame
 """
 from __future__ import annotations
 
+import dataclasses
 import time as _time
 
 import numpy as np
 
-from ..flows import Flow, Heat, PHarmonic, flow_from_name, regularize
+from ..flows import Beltrami, Flow, Heat, PHarmonic, flow_from_name, regularize
 from ..utils import check_number
 from .checks import validate_arrays
 from .io import Mesh
@@ -78,9 +79,20 @@ def flow_and_time(flow, time=None, fwhm=None, *, beta=None, p=None, epsilon=None
     return flow_obj, check_number("time", time, minimum=0.0, exclusive_minimum=True, where=where)
 
 
-def _separable(flow, constraint):
-    """Whether channels evolve independently (so frames can share one run as channels)."""
-    return constraint is None and isinstance(flow, (Heat, PHarmonic))
+def _batched(flow, constraint, m: int):
+    """The flow that runs frames of m channels together as one run of their channels, or None.
+
+    Heat and the channel-by-channel p-harmonic flows treat every channel alone; the Beltrami
+    flow does with one metric per group of m channels (each frame as if alone). Joint flows
+    couple all channels, and value constraints act per frame: those run frame by frame.
+    """
+    if constraint is not None or flow.joint:
+        return None
+    if isinstance(flow, (Heat, PHarmonic)):
+        return flow
+    if isinstance(flow, Beltrami) and flow.group is None:
+        return dataclasses.replace(flow, group=m)
+    return None
 
 
 def regularize_vertices(levelset, frames, flow, time: float, *, constraint=None, progress=None):
@@ -104,8 +116,9 @@ def regularize_vertices(levelset, frames, flow, time: float, *, constraint=None,
     -------
     regularized : (T, V, m) float64
     results : list of FlowResult
-        One per run (and part): frames whose channels evolve independently (heat,
-        p-harmonic, without a constraint) share one run; otherwise one run per frame.
+        One per run (and part): frames share one run where the flow can run them as
+        independent groups of channels (heat, p-harmonic, Beltrami, without a constraint);
+        otherwise (joint flows, constraints) one run per frame.
     """
     if isinstance(levelset, SurfaceLevelSet):  # each part on its own band
         out = np.empty(frames.shape)
@@ -121,9 +134,10 @@ def regularize_vertices(levelset, frames, flow, time: float, *, constraint=None,
                          f"{len(levelset.vertices)}")
     if levelset.vertex_labels is not None and not levelset.vertex_labels.any():  # all outside a mask
         return np.array(frames, dtype=float), []
-    if _separable(flow, constraint):  # every frame's channels in one run
+    batched = _batched(flow, constraint, m)
+    if batched is not None:  # every frame's channels in one run
         result = regularize(levelset.manifold, vertex_to_band(levelset, frames.transpose(1, 0, 2).reshape(V, T * m)),
-                            flow, time, progress=progress)
+                            batched, time, progress=progress)
         regularized = band_to_vertices(levelset, result.u).reshape(V, T, m).transpose(1, 0, 2)
         return _keep_outside(levelset, frames, regularized), [result]
     out, results = [], []

@@ -33,9 +33,11 @@ def vertex_to_band(level_set: MeshLevelSet, values) -> np.ndarray:
     if level_set.node_labels is not None:  # a node reads the corners of its own label only
         w = w * (level_set.vertex_labels[corners] == level_set.node_labels[:, None])
         w = w / w.sum(axis=1, keepdims=True)
-    if vals.ndim == 1:
-        return np.einsum("nk,nk->n", vals[corners], w)
-    return np.einsum("nkm,nk->nm", vals[corners], w)
+    # The three corners summed in a fixed order: a frame's band values do not depend on how
+    # many frames are moved together (einsum's order does).
+    cols = vals if vals.ndim == 2 else vals[:, None]
+    out = cols[corners[:, 0]] * w[:, 0:1] + cols[corners[:, 1]] * w[:, 1:2] + cols[corners[:, 2]] * w[:, 2:3]
+    return out if vals.ndim == 2 else out[:, 0]
 
 
 def band_to_vertices(level_set: MeshLevelSet, u) -> np.ndarray:
