@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..flows import Beltrami, Flow, Heat, PHarmonic
+from ..flows import Beltrami, Flow, Heat, JointBeltrami, JointPHarmonic, PHarmonic
 from ..utils import Registry, check_number, logger
 from .smoothing import regularize_vertices
 
@@ -85,8 +85,6 @@ def joint_flow(flow: Flow, time: float, n_frames: int):
     flow with epsilon sqrt(T) run for time T^((2 - p) / 2) t. Linear flows are their own
     joint form.
     """
-    from ..flows import JointBeltrami, JointPHarmonic
-
     if is_linear(flow):
         return flow, time
     T = int(n_frames)
