@@ -9,17 +9,21 @@ then advances u by one step at a time (:meth:`Integrator.step`). The loop around
 - :class:`RKL2`: the second-order Runge-Kutta-Legendre super-time-stepping scheme of
   Meyer, Balsara and Aslam (2014): s stages are stable up to ``dt_euler (s^2 + s - 2) / 4``,
   so a step of s evaluations goes about s / 4 times further than s Euler steps.
+- :class:`StepDoubling`: RKL2 steps chosen by an error estimate for a requested tolerance
+  (``regularize(tolerance=...)``) instead of a fixed stage count.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
 from ..kernels import stencils
 from ..utils import Registry
 
-__all__ = ["Integrator", "Euler", "RKL2", "Schedule", "INTEGRATORS", "rkl2_stages", "EULER_SAFETY"]
+__all__ = ["Integrator", "Euler", "RKL2", "Schedule", "INTEGRATORS", "rkl2_stages", "EULER_SAFETY",
+           "StepDoubling", "ToleranceError"]
 
 #: Fraction of the estimated Euler limit 2 / rho taken as stable (covers the power iteration's
 #: approach from below and the usual margin).
@@ -84,6 +88,7 @@ def rkl2_stages(dt: float, dt_euler: float) -> int:
     return max(2, s)
 
 
+@lru_cache(maxsize=None)
 def _rkl2_coefficients(s: int):
     b = np.empty(s + 1)
     b[:3] = 1.0 / 3.0
@@ -97,7 +102,7 @@ def _rkl2_coefficients(s: int):
         mu_t = mu * w1
         gamma_t = -(1.0 - b[j - 1]) * mu_t
         coeffs.append((mu, nu, mu_t, gamma_t))
-    return w1 / 3.0, coeffs
+    return w1 / 3.0, tuple(coeffs)
 
 
 class RKL2(Integrator):
@@ -124,8 +129,12 @@ class RKL2(Integrator):
             steps = max(steps, int(min_steps))
         step = time / steps if steps else step
         stages = rkl2_stages(step, dt_euler)
-        self._mu1, self._coeffs = _rkl2_coefficients(stages)
+        self.use_stages(stages)
         return Schedule(step, steps, stages)
+
+    def use_stages(self, stages: int) -> None:
+        """Make the following steps take ``stages`` stages."""
+        self._mu1, self._coeffs = _rkl2_coefficients(int(stages))
 
     def prepare(self, u):
         self._ly0, self._ly1, self._y1, self._y2, self._y3 = (np.empty_like(u) for _ in range(5))
@@ -141,6 +150,83 @@ class RKL2(Integrator):
             stencils.rkl2_combine(mu, nu, mu_t, gamma_t, dt, y1, y2, u, ly1, ly0, y3)
             y2, y1, y3 = y1, y3, y2
         out[...] = y1
+
+
+#: Step-size control: safety factor, largest shrink and growth of the step from one attempt to
+#: the next, and the smallest step (a fraction of the Euler limit) before a tolerance counts as
+#: unreachable (far below any step the stability of an explicit scheme asks for).
+SAFETY, SHRINK, GROWTH, STEP_FLOOR = 0.9, 0.2, 2.0, 1e-3
+
+
+class ToleranceError(RuntimeError):
+    """A tolerance that the step-size control cannot reach."""
+
+
+class StepDoubling:
+    """RKL2 steps chosen by step doubling for a tolerance on the time-integration error at ``time``.
+
+    Every attempt takes one step of dt and two of dt / 2 (stages re-chosen for each length from
+    the stability limit); the two half steps are kept, and their error is estimated as a third of
+    the difference (second order), measured on the manifold (the extension of the difference)
+    relative to max|u|. A step is accepted when that estimate is at most ``tolerance * dt / time``,
+    so that the errors of the accepted steps add up to at most ``tolerance``. The next step is
+    ``dt * clip(SAFETY * ratio^(-1/2), SHRINK, GROWTH)`` (no growth after a rejection), capped
+    at the stability limit of ``max_stages`` stages; the last step ends on ``time`` exactly.
+    Every choice depends on the computed values alone, so the steps are reproducible.
+    """
+
+    def __init__(self, integrator: RKL2, tolerance: float, time: float, dt_euler: float, dt: float):
+        s = integrator.max_stages
+        self.integrator, self.tolerance, self.time, self.dt_euler = integrator, tolerance, time, dt_euler
+        self.dt_max = dt_euler * (s * s + s - 2) / 4.0
+        self.dt = min(dt, self.dt_max)  # the next attempt
+        self.errors, self.rejected, self.stages, self.evaluations = [], [], [], 0
+
+    def prepare(self, u):
+        self.integrator.prepare(u)
+        self._full, self._mid, self._diff = (np.empty_like(u) for _ in range(3))
+
+    def _step(self, op, u, dt, out):
+        stages = rkl2_stages(dt, self.dt_euler)
+        self.integrator.use_stages(stages)
+        self.integrator.step(op, u, dt, out)
+        self.evaluations += stages
+        return stages
+
+    def _estimate(self, op, u, dt, out):
+        """Two half steps into ``out``; returns their estimated error relative to max|u| and their stages."""
+        self._step(op, u, dt, self._full)
+        stages = self._step(op, u, 0.5 * dt, self._mid)
+        self._step(op, self._mid, 0.5 * dt, out)
+        np.subtract(out, self._full, out=self._diff)
+        on_manifold = op.domain.extend(self._diff, self._full)
+        scale = float(np.max(np.abs(u)))
+        return float(np.max(np.abs(on_manifold))) / (3.0 * scale) if scale > 0 else 0.0, stages
+
+    def advance(self, op, u, t: float, out) -> float:
+        """Write the accepted state one step after ``u`` (at ``t``) into ``out``; returns its time."""
+        remaining = self.time - t
+        dt = self.dt
+        while True:
+            last = dt >= remaining * (1 - 1e-12)
+            # Land on time exactly; split what remains in two rather than leave a sliver.
+            dt = remaining if last else min(dt, 0.5 * remaining)
+            error, stages = self._estimate(op, u, dt, out)
+            ratio = error * self.time / (self.tolerance * dt)
+            factor = GROWTH if ratio == 0 else min(GROWTH, max(SHRINK, SAFETY / np.sqrt(ratio)))
+            if ratio <= 1.0:
+                self.errors.append(error)
+                self.stages.append(stages)
+                self.dt = min(dt * factor, self.dt_max)
+                return self.time if last else t + dt
+            self.rejected.append((t, dt, error))
+            dt *= factor
+            if dt < STEP_FLOOR * self.dt_euler:
+                raise ToleranceError(
+                    f"regularize: the {op.flow.name} flow cannot reach tolerance={self.tolerance:.3g}: at step "
+                    f"{len(self.errors) + 1} (t={t:.6g} of {self.time:.6g}) the estimated error {error:.3g} of a "
+                    f"step of {dt / factor:.3g} asks for a step below {STEP_FLOOR:g} of the stable Euler step "
+                    f"{self.dt_euler:.3g}; use a larger tolerance (or none: fixed steps)")
 
 
 #: the time integrators by name (``regularize(scheme=...)``)

@@ -4,18 +4,20 @@ It validates the inputs, builds the flow's stabilised closest-point operator
 (:mod:`.operator`), lets the integrator (:mod:`.integrators`) choose its steps
 from the operator's stability limit, and runs the loop: a step, the value
 constraint's Newton reprojection, a check for instability, the energy, the
-callback and the stopping rules.
+callback and the stopping rules. With a tolerance, step doubling chooses the
+RKL2 steps one by one (:class:`~.integrators.StepDoubling`).
 """
 from __future__ import annotations
 
+import itertools
 import time as _time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from ..core.domain import Domain
 from ..utils import check_number, check_type, progress_bar
-from .integrators import EULER_SAFETY, INTEGRATORS, RKL2, Integrator, Schedule
+from .integrators import EULER_SAFETY, INTEGRATORS, RKL2, Integrator, Schedule, StepDoubling
 from .models import Flow
 from .operator import ClosestPointOperator
 
@@ -33,9 +35,9 @@ class FlowResult:
     times, energies : arrays
         Time and energy after every recorded step (first entry: initial data).
     dt : float
-        Step length (RKL2: the super-step).
+        Step length (RKL2: the super-step; with a tolerance: the longest accepted step).
     stages : int
-        Operator evaluations per step.
+        Operator evaluations per step (with a tolerance: the most of a half step).
     steps : int
     stop_reason : str
         "time reached", "steady state" or "callback".
@@ -46,6 +48,15 @@ class FlowResult:
         reprojection (first entry: after projecting the initial data); else empty.
     dt_euler : float
         The explicit Euler stability limit the step was chosen from.
+    tolerance : float or None
+        The requested tolerance (None: fixed steps).
+    errors : array
+        With a tolerance: the estimated error of every accepted step, relative to max|u|
+        (they add up to at most ``tolerance``); else empty.
+    rejected : (R, 3) array
+        With a tolerance: ``t``, ``dt`` and the estimated error of every rejected attempt.
+    evaluations : int
+        Operator evaluations of the stepping (with a tolerance: of every attempt and estimate).
     """
 
     u: np.ndarray
@@ -61,6 +72,10 @@ class FlowResult:
     scheme: str
     flow: str
     parameters: dict = field(default_factory=dict)
+    tolerance: float | None = None
+    errors: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    rejected: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    evaluations: int = 0
 
 
 def _initial_state(domain, u0):
@@ -85,7 +100,7 @@ def _integrator(scheme, max_stages) -> Integrator:
 def regularize(domain: Domain, u0, flow: Flow, time: float, *, scheme="rkl2", dt: float | None = None,
                max_stages: int = 12, min_steps: int = 10, record_energy: bool = True,
                steady_tol: float | None = None, callback=None, progress: bool | None = None,
-               constraint=None) -> FlowResult:
+               constraint=None, tolerance: float | None = None) -> FlowResult:
     """Run a flow on domain data for a physical time.
 
     Parameters
@@ -126,6 +141,12 @@ def regularize(domain: Domain, u0, flow: Flow, time: float, *, scheme="rkl2", dt
         A value constraint (:mod:`cortexflow.flows.constraints`): every velocity
         is projected onto the constraint's tangent space and every step ends with
         a Newton reprojection onto the target; residuals are recorded.
+    tolerance : float, optional
+        RKL2 only: choose the steps by step doubling so that the time-integration
+        error at ``time``, relative to max|u|, stays about within this (instead of
+        ``max_stages`` stages per step and ``min_steps`` steps; the stages of a step
+        follow from its length, at most ``max_stages``). Excludes ``dt``. A tolerance
+        the steps cannot reach raises :class:`~cortexflow.flows.ToleranceError`.
 
     Returns
     -------
@@ -139,14 +160,20 @@ def regularize(domain: Domain, u0, flow: Flow, time: float, *, scheme="rkl2", dt
     if dt is not None:
         dt = check_number("dt", dt, minimum=0.0, exclusive_minimum=True, where="regularize")
     integrator = _integrator(scheme, max_stages)
+    if tolerance is not None:
+        tolerance = check_number("tolerance", tolerance, minimum=0.0, exclusive_minimum=True, where="regularize")
+        if not isinstance(integrator, RKL2) or dt is not None:
+            raise ValueError(f"regularize: tolerance chooses the steps of scheme='rkl2'; got scheme="
+                             f"{integrator.name!r}{' and a dt' if dt is not None else ''}")
     op = ClosestPointOperator(domain, flow, u.shape[1], constraint)
     dt_euler = EULER_SAFETY * 2.0 / op.spectral_radius()
     plan = integrator.schedule(time, dt, dt_euler, min_steps)
-    return _run(op, integrator, plan, u, time, dt_euler, record_energy, steady_tol, callback, progress)
+    control = None if tolerance is None else StepDoubling(integrator, tolerance, time, dt_euler, plan.dt)
+    return _run(op, integrator, plan, u, time, dt_euler, record_energy, steady_tol, callback, progress, control)
 
 
 def _run(op, integrator: Integrator, plan: Schedule, u, time, dt_euler, record_energy, steady_tol, callback,
-         progress) -> FlowResult:
+         progress, control: StepDoubling | None = None) -> FlowResult:
     domain, flow, constraint = op.domain, op.flow, op.constraint
     residuals = []
     if constraint is not None:
@@ -156,24 +183,28 @@ def _run(op, integrator: Integrator, plan: Schedule, u, time, dt_euler, record_e
         residuals.append(constraint.reproject(domain, u))  # and removes the extension's interpolation error
     times = [0.0]
     energies = [op.energy(u)] if record_energy else []
-    integrator.prepare(u)
+    (control or integrator).prepare(u)
     y_new = np.empty_like(u)
-    bar = progress_bar(plan.steps, f"{flow.name} flow", "step", show=progress)
+    bar = progress_bar(plan.steps if control is None else None, f"{flow.name} flow", "step", show=progress)
     stop_reason = "time reached"
     start = _time.perf_counter()
     t = 0.0
     try:
-        for k in range(plan.steps):
-            integrator.step(op, u, plan.dt, y_new)
+        for k in itertools.count() if control is not None and plan.steps else range(plan.steps):
+            if control is None:
+                integrator.step(op, u, plan.dt, y_new)
+                t_new = (k + 1) * plan.dt
+            else:
+                t_new = control.advance(op, u, t, y_new)
             if constraint is not None:
                 residuals.append(constraint.reproject(domain, y_new))
             if not np.all(np.isfinite(y_new)):
                 raise FloatingPointError(
                     f"regularize: the {flow.name} flow became unstable at t={t:.3g} (step {k + 1}, "
-                    f"dt={plan.dt:.3g}); use a smaller dt")
-            change = float(np.max(np.abs(y_new - u))) / plan.dt if steady_tol is not None else np.inf
+                    f"dt={t_new - t:.3g}); use a smaller dt")
+            change = float(np.max(np.abs(y_new - u))) / (t_new - t) if steady_tol is not None else np.inf
             u, y_new = y_new, u
-            t = (k + 1) * plan.dt
+            t = t_new
             times.append(t)
             if record_energy:
                 energies.append(op.energy(u))
@@ -184,11 +215,19 @@ def _run(op, integrator: Integrator, plan: Schedule, u, time, dt_euler, record_e
             if steady_tol is not None and change < steady_tol:
                 stop_reason = "steady state"
                 break
+            if control is not None and t >= time:
+                break
     finally:
         bar.close()
     seconds = _time.perf_counter() - start
     final = u if constraint is not None else domain.extend(u)
-    return FlowResult(u=final, times=np.asarray(times), energies=np.asarray(energies),
-                      residuals=np.asarray(residuals), dt=plan.dt, stages=plan.stages, steps=len(times) - 1,
-                      stop_reason=stop_reason, seconds=seconds, dt_euler=dt_euler, scheme=integrator.name,
-                      flow=flow.name, parameters=flow.parameters())
+    times = np.asarray(times)
+    result = FlowResult(u=final, times=times, energies=np.asarray(energies), residuals=np.asarray(residuals),
+                        dt=plan.dt, stages=plan.stages, steps=len(times) - 1, stop_reason=stop_reason,
+                        seconds=seconds, dt_euler=dt_euler, scheme=integrator.name, flow=flow.name,
+                        parameters=flow.parameters(), evaluations=(len(times) - 1) * plan.stages)
+    if control is None:
+        return result
+    return replace(result, dt=float(np.max(np.diff(times), initial=0.0)), stages=max(control.stages, default=0),
+                   tolerance=control.tolerance, errors=np.asarray(control.errors),
+                   rejected=np.asarray(control.rejected).reshape(-1, 3), evaluations=control.evaluations)
