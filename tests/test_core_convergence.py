@@ -51,6 +51,29 @@ def test_sphere_degree_two_harmonic_decays_as_exp_minus_6t():
     assert _order(errors, hs) >= 1.8, errors
 
 
+def test_tolerance_bounds_the_time_error_and_scales_with_it():
+    """Degree-2 harmonic (exp(-6t)), t = 0.2, h = 0.1: with a tolerance the error against a
+    fine-step run on the same band (the time error alone) is within a factor 2 (and 1/4) of the tolerance
+    and falls with it; the estimates of the accepted steps add up to at most the tolerance, and
+    the last step ends on t exactly."""
+    bm = cf.BandedManifold.from_implicit(SPHERE, 0.1, *BOX3, hops=1)
+    u0 = bm.extend_function(lambda x: x[:, 0] * x[:, 1])
+
+    def run(**kw):
+        return cf.regularize(bm, u0, cf.Heat(), 0.2, record_energy=False, **kw)
+
+    reference = bm.sample(run(dt=0.2 / 400).u, SPHERE_POINTS)[:, 0]
+    errors = []
+    for tolerance in (1e-3, 1e-4):
+        res = run(tolerance=tolerance)
+        errors.append(np.max(np.abs(bm.sample(res.u, SPHERE_POINTS)[:, 0] - reference)) / np.max(np.abs(reference)))
+        assert tolerance / 4 < errors[-1] < 2 * tolerance, (tolerance, errors)
+        assert res.times[-1] == 0.2 and np.all(np.diff(res.times) > 0)
+        assert res.errors.sum() <= tolerance and res.tolerance == tolerance
+        assert res.evaluations >= 3 * res.steps * 2  # a step and two half steps of >= 2 stages each
+    assert 3 < errors[0] / errors[1] < 30, errors
+
+
 def test_circle_in_r3_codimension_two():
     """{|x| = 1} ∩ {z = 0}, u0 = cos(theta), t = 0.5: exact exp(-t). <= 6e-4 at h = 0.05, order >= 1.8."""
     theta = np.linspace(0, 2 * np.pi, 400, endpoint=False)

@@ -58,6 +58,25 @@ def test_energies_decrease_monotonically(sphere_band, flow):
     assert res.energies[-1] < 0.9 * res.energies[0]
 
 
+def test_tolerance_steps_decrease_the_beltrami_energy(sphere_band):
+    rng = np.random.default_rng(5)
+    u0 = sphere_band.extend((sphere_band.closest[:, 2] > 0.2) + 0.2 * rng.standard_normal(len(sphere_band)))
+    res = cf.regularize(sphere_band, u0, cf.Beltrami(2.0), 0.01, tolerance=1e-3)
+    assert res.times[-1] == 0.01 and res.steps == len(res.errors) >= 2
+    assert np.all(np.diff(res.energies) < 0), res.energies
+    assert res.energies[-1] < 0.9 * res.energies[0]
+
+
+def test_an_unreachable_tolerance_names_the_flow_step_time_and_estimate(sphere_band):
+    u0 = sphere_band.extend(np.random.default_rng(0).standard_normal(len(sphere_band)))
+    with pytest.raises(cf.flows.ToleranceError, match=r"heat flow cannot reach tolerance=1e-15: at step 1 "
+                                                      r"\(t=0 of 0.01\) the estimated error [0-9.e-]+ of a step"):
+        cf.regularize(sphere_band, u0, cf.Heat(), 0.01, tolerance=1e-15, record_energy=False)
+    for bad in (dict(scheme="euler"), dict(dt=1e-3)):
+        with pytest.raises(ValueError, match="tolerance chooses the steps of scheme='rkl2'"):
+            cf.regularize(sphere_band, u0, cf.Heat(), 0.01, tolerance=1e-3, **bad)
+
+
 CAP_LEVEL = 0.3
 
 
