@@ -65,6 +65,8 @@ def test_smooth_heat_on_a_sphere(sphere, tmp_path, capsys):
     assert cli.main(argv) == cli.EXIT_EXISTS
     assert cli.main(argv + ["--overwrite", "--quiet"]) == 0
     assert read(out).maps["regularized"].parameters["time"] == 100.0
+    assert cli.main(argv + ["--overwrite", "--quiet", "--tolerance", "1e-3"]) == 0
+    assert read(out).maps["regularized"].parameters["tolerance"] == 1e-3
 
 
 def test_run_synthetic_eeg_pipeline(tmp_path, capsys):

@@ -45,6 +45,15 @@ def test_frames_and_fwhm():
         as_frames(np.zeros((3, 5)), len(v))
 
 
+def test_a_tolerance_reaches_the_vertices():
+    v, f = icosphere(3)
+    y = real_spherical_harmonic(2, 1, v)
+    fixed, _ = smooth_vertex_values(v, f, y, "heat", time=0.05, spacing=0.1, unit="m")
+    out, info = smooth_vertex_values(v, f, y, "heat", time=0.05, spacing=0.1, unit="m", tolerance=1e-4)
+    assert info["tolerance"] == 1e-4
+    assert 0 < np.max(np.abs(out - fixed)) < 1e-3 * np.max(np.abs(y))
+
+
 def test_no_leak_across_a_narrow_sulcus():
     # gap 0.06 is just over one grid spacing; the band reaches 0.24 on either side of each bank
     fs = folded_sphere(gap=0.06, depth=0.4, spacing=0.02)

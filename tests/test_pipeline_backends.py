@@ -87,15 +87,17 @@ def test_unknown_backend():
         run_frames(RingSmoother(), _frames(), [0], lambda *a: None, backend="mpi")
 
 
-def test_real_regularizer_identical_across_backends(dask_client):
-    """The shipped per-frame step (mesh -> band -> Beltrami -> vertices) on the three backends."""
+@pytest.mark.parametrize("tolerance", [None, 1e-3], ids=["fixed-steps", "tolerance"])
+def test_real_regularizer_identical_across_backends(dask_client, tolerance):
+    """The shipped per-frame step (mesh -> band -> Beltrami -> vertices) on the three backends; with a
+    tolerance the adaptive steps are the same everywhere too."""
     from cortexflow.mesh import Mesh
     from cortexflow.pipeline import Regularizer, build_levelset
     from data_synth.surfaces import icosphere, real_spherical_harmonic
 
     v, f = icosphere(2)
     levelset = build_levelset(Mesh(v, f, "m", "sphere"), spacing=0.2)
-    reg = Regularizer(levelset, "beltrami", time=0.02, beta=2.0)
+    reg = Regularizer(levelset, "beltrami", time=0.02, beta=2.0, tolerance=tolerance)
     data = np.stack([real_spherical_harmonic(l, 0, v) for l in (1, 2, 3)])[:, :, None]
     results = {}
     for backend in ("serial", "processes", "dask"):

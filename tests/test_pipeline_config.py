@@ -106,6 +106,9 @@ def test_coupling_defaults_and_rules(tmp_path):
         validate_config({**_raw(), "regularize": {"flow": "heat", "time": 1.0, "coupling": "joint"}})
     with pytest.raises(ConfigError, match=r"regularize.rank_tolerance: expected a number >= 0.0 and <= 1.0"):
         validate_config(_eeg(rank_tolerance=1.5))
+    assert validate_config(_eeg(tolerance=1e-3))["regularize"]["tolerance"] == 1e-3
+    with pytest.raises(ConfigError, match=r"regularize.tolerance: expected a number > 0.0"):
+        validate_config(_eeg(tolerance=0))
     with pytest.raises(ConfigError, match=r"run.dtype: expected one of 'float64', 'float32', got 'float16'"):
         validate_config({**_eeg(), "run": {"output": "o.h5", "dtype": "float16"}})
 

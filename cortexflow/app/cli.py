@@ -93,6 +93,9 @@ def _add_flow(p):
     g.add_argument("--epsilon", type=_number(float, 0.0), help="TV / p-harmonic regularization of |grad u|")
     g.add_argument("--constraint", choices=CONSTRAINTS.names, default="none",
                    help="constraint on the values (default none): " + CONSTRAINTS.help())
+    g.add_argument("--tolerance", type=_number(float, 0.0), help="choose the flow's steps for this time-integration "
+                                                                 "error, relative to the largest value, e.g. 1e-3 "
+                                                                 "(default: fixed steps)")
     g.add_argument("--spacing", type=_number(float, 0.0), help="grid spacing in mesh units "
                                                                 "(default: chosen from the mesh)")
     g.add_argument("--unit", default="mm", choices=LENGTH_UNITS.names, help="length unit of the mesh (default mm)")
@@ -236,8 +239,9 @@ def _regularize_section(args):
         reg["time"] = args.time
     if args.fwhm is not None:
         reg["fwhm"] = args.fwhm
-    if args.epsilon is not None:
-        reg["epsilon"] = args.epsilon
+    for key in ("epsilon", "tolerance"):
+        if getattr(args, key) is not None:
+            reg[key] = getattr(args, key)
     return reg
 
 

@@ -46,7 +46,7 @@ def is_linear(flow: Flow) -> bool:
     return isinstance(flow, Heat) or (isinstance(flow, PHarmonic) and flow.p == 2.0)
 
 
-def regularize_operator(levelset, operator, flow: Flow, time: float, *, progress=None):
+def regularize_operator(levelset, operator, flow: Flow, time: float, *, progress=None, tolerance=None):
     """The regularized operator ``R`` (V x C): the linear flow applied to every column of ``operator``.
 
     Parameters
@@ -58,6 +58,9 @@ def regularize_operator(levelset, operator, flow: Flow, time: float, *, progress
         A linear flow (:func:`is_linear`).
     time : float
         Diffusion time in (mesh unit)^2.
+    tolerance : float, optional
+        Steps chosen for this time-integration error (see :func:`cortexflow.regularize`),
+        the same steps for every column, so that R stays one linear map.
 
     Returns
     -------
@@ -71,7 +74,7 @@ def regularize_operator(levelset, operator, flow: Flow, time: float, *, progress
     op = np.asarray(operator, dtype=float)
     if op.ndim != 2:
         raise ValueError(f"regularize_operator: operator must be (V, C), got shape {op.shape}")
-    out, results = regularize_vertices(levelset, op[None], flow, time, progress=progress)
+    out, results = regularize_vertices(levelset, op[None], flow, time, progress=progress, tolerance=tolerance)
     return out[0], results
 
 
@@ -159,7 +162,7 @@ def subspace(data, rank_tolerance: float = 0.0, name: str = "signals"):
 
 
 def regularize_recording(levelset, operator, data, flow: Flow, time: float, *, rank_tolerance: float = 0.0,
-                         progress=None, name: str = "signals") -> RecordingFactors:
+                         progress=None, name: str = "signals", tolerance=None) -> RecordingFactors:
     """Regularize every frame of a recording with one flow that couples them (or a linear flow).
 
     The coupled flow runs on the r columns ``operator @ U S`` of the data's sensor subspace
@@ -180,6 +183,8 @@ def regularize_recording(levelset, operator, data, flow: Flow, time: float, *, r
     time : float
     rank_tolerance : float
         See :func:`subspace`; the rank kept is reported.
+    tolerance : float, optional
+        Steps chosen for this time-integration error (see :func:`cortexflow.regularize`).
 
     Returns
     -------
@@ -192,5 +197,6 @@ def regularize_recording(levelset, operator, data, flow: Flow, time: float, *, r
     logger.info("%s: %d frames in a subspace of rank %d (%.2g of the data's norm left out)", name, Vt.shape[1],
                 len(S), discarded)
     columns = op @ (U * S)
-    spatial, results = regularize_vertices(levelset, columns[None], flow, time, progress=progress)
+    spatial, results = regularize_vertices(levelset, columns[None], flow, time, progress=progress,
+                                           tolerance=tolerance)
     return RecordingFactors(spatial[0], Vt, S, len(S), discarded, results)

@@ -83,7 +83,7 @@ def _separable(flow, constraint):
     return constraint is None and isinstance(flow, (Heat, PHarmonic))
 
 
-def regularize_vertices(levelset, frames, flow, time: float, *, constraint=None, progress=None):
+def regularize_vertices(levelset, frames, flow, time: float, *, constraint=None, progress=None, tolerance=None):
     """Regularize frames of vertex values on a mesh's level set.
 
     Parameters
@@ -99,6 +99,8 @@ def regularize_vertices(levelset, frames, flow, time: float, *, constraint=None,
         Value constraint (:mod:`cortexflow.flows.constraints`), evaluated per frame.
     progress : bool, optional
         Progress bars (default: the package logger's level).
+    tolerance : float, optional
+        Steps chosen for this time-integration error (see :func:`cortexflow.regularize`).
 
     Returns
     -------
@@ -112,7 +114,8 @@ def regularize_vertices(levelset, frames, flow, time: float, *, constraint=None,
         results = []
         for part, ls in zip(levelset.parts, levelset.levelsets):
             out[:, part.vertices], part_results = regularize_vertices(ls, frames[:, part.vertices], flow, time,
-                                                                      constraint=constraint, progress=progress)
+                                                                      constraint=constraint, progress=progress,
+                                                                      tolerance=tolerance)
             results.extend(part_results)
         return out, results
     T, V, m = frames.shape
@@ -123,13 +126,13 @@ def regularize_vertices(levelset, frames, flow, time: float, *, constraint=None,
         return np.array(frames, dtype=float), []
     if _separable(flow, constraint):  # every frame's channels in one run
         result = regularize(levelset.manifold, vertex_to_band(levelset, frames.transpose(1, 0, 2).reshape(V, T * m)),
-                            flow, time, progress=progress)
+                            flow, time, progress=progress, tolerance=tolerance)
         regularized = band_to_vertices(levelset, result.u).reshape(V, T, m).transpose(1, 0, 2)
         return _keep_outside(levelset, frames, regularized), [result]
     out, results = [], []
     for frame in frames:
         result = regularize(levelset.manifold, vertex_to_band(levelset, frame), flow, time, constraint=constraint,
-                            progress=progress)
+                            progress=progress, tolerance=tolerance)
         out.append(band_to_vertices(levelset, result.u))
         results.append(result)
     return _keep_outside(levelset, frames, np.stack(out)), results
@@ -148,7 +151,7 @@ def smooth_vertex_values(vertices, faces, values, flow, time: float | None = Non
                          unit: str = "mm", fwhm: float | None = None, *, beta: float | None = None,
                          p: float | None = None, epsilon: float | None = None, half_width: float | None = None,
                          allow_self_intersections: bool = False, progress: bool | None = None, name: str = "mesh",
-                         mask=None):
+                         mask=None, tolerance: float | None = None):
     """Regularize per-vertex values intrinsically on the surface of a closed mesh.
 
     Parameters
@@ -188,6 +191,9 @@ def smooth_vertex_values(vertices, faces, values, flow, time: float | None = Non
     mask : (V,) bool array, optional
         The region the flow runs on (see :mod:`cortexflow.mesh.masks`): values outside it are
         returned as they are and nothing diffuses across its border.
+    tolerance : float, optional
+        Choose the flow's steps for this time-integration error, relative to the largest
+        value, instead of a fixed stage count (see :func:`cortexflow.regularize`).
 
     Returns
     -------
@@ -197,7 +203,7 @@ def smooth_vertex_values(vertices, faces, values, flow, time: float | None = Non
         ``spacing``, ``half_width`` (spacings), ``band_size``, ``unit``, ``time``,
         ``fwhm`` (or None), ``flow`` (name), ``flow_parameters``, ``folds`` (the
         fold report's fractions), ``n_polyhedral``, ``seconds_level_set``,
-        ``seconds_flow``, ``steps`` and ``stop_reasons`` (per run).
+        ``seconds_flow``, ``steps`` and ``stop_reasons`` (per run), ``tolerance``.
 
     Raises
     ------
@@ -224,9 +230,9 @@ def smooth_vertex_values(vertices, faces, values, flow, time: float | None = Non
     if mask is not None:
         ls = ls.with_mask(mask)
     seconds_ls = _time.perf_counter() - start
-    regularized, results = regularize_vertices(ls, frames, flow_obj, time, progress=progress)
+    regularized, results = regularize_vertices(ls, frames, flow_obj, time, progress=progress, tolerance=tolerance)
     info = {"spacing": ls.spacing, "half_width": ls.half_width, "band_size": ls.band_size, "unit": unit,
-            "time": time, "fwhm": None if fwhm is None else float(fwhm), "flow": flow_obj.name,
+            "time": time, "fwhm": None if fwhm is None else float(fwhm), "tolerance": tolerance, "flow": flow_obj.name,
             "flow_parameters": flow_obj.parameters(), "folds": ls.fold_summary(),
             "n_polyhedral": ls.n_polyhedral, "seconds_level_set": seconds_ls,
             "seconds_flow": sum(r.seconds for r in results), "steps": [r.steps for r in results],

@@ -146,6 +146,9 @@ SCHEMA = {
                                    "the largest (0: keep the numerical rank)"),
         "constraint": Key(str, "none", choices=CONSTRAINTS.names, help="tangent: vectors tangent to the surface "
                                                                   "(3 channels); unit: unit vectors"),
+        "tolerance": Key(_NUM, None, minimum=0.0, exclusive_minimum=True,
+                         help="steps chosen for this time-integration error, relative to the largest value "
+                              "(default: fixed steps)"),
         "name": Key(str, "regularized"),
     },
 }

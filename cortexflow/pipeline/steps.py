@@ -294,6 +294,8 @@ class Regularizer:
     constraint : {'none', 'tangent', 'unit'}
         Constraint on the values (:mod:`cortexflow.flows.constraints`): vectors tangent
         to the surface (m = 3), or unit vectors.
+    tolerance : float, optional
+        Steps chosen for this time-integration error (see :func:`cortexflow.regularize`).
 
     Examples
     --------
@@ -301,14 +303,16 @@ class Regularizer:
     >>> smoothed, diagnostics = reg(frame)                             # doctest: +SKIP
     """
 
-    def __init__(self, levelset, flow, *, time=None, fwhm=None, beta=None, p=None, epsilon=None, constraint="none"):
+    def __init__(self, levelset, flow, *, time=None, fwhm=None, beta=None, p=None, epsilon=None, constraint="none",
+                 tolerance=None):
         from ..mesh.smoothing import flow_and_time
 
         self.flow, self.time = flow_and_time(flow, time, fwhm, beta=beta, p=p, epsilon=epsilon, where="Regularizer")
         check_option("constraint", constraint, _constraints.CONSTRAINTS.names, "Regularizer")
-        self.constraint = constraint
+        self.constraint, self.tolerance = constraint, tolerance
         self.levelset = levelset
         self.parameters = {"flow": flow, "time": self.time, "fwhm": fwhm, "constraint": constraint,
+                           "tolerance": tolerance,
                            "spacing": levelset.spacing,
                            "unit": levelset.unit, **{k: v for k, v in self.flow.parameters().items()}}
 
@@ -317,7 +321,8 @@ class Regularizer:
         from ..mesh.smoothing import regularize_vertices
 
         values, (res,) = regularize_vertices(self.levelset, np.asarray(frame, dtype=float)[None], self.flow,
-                                             self.time, constraint=_constraints.constraint_from_names(self.constraint))
+                                             self.time, constraint=_constraints.constraint_from_names(self.constraint),
+                                             tolerance=self.tolerance)
         energies = np.asarray(res.energies, dtype=float)
         residuals = np.asarray(res.residuals, dtype=float)
         diag = {"energy_initial": energies[0] if energies.size else np.nan,
