@@ -10,11 +10,11 @@ sphere-heat
     Both times are for the time stepping (matrix assembly, band construction and
     JIT compilation excluded); the error is the relative L-infinity error on the
     sphere.
-stages
-    The same sphere case with explicit Euler and with RKL2 at several stage
-    counts per step: error and operator evaluations (how the default was chosen);
-    then the degree-2 harmonic xy (t = 0.2) with 10, 40 and 160 steps (time error
-    of faster-decaying content).
+tolerance
+    The same sphere case, and the degree-2 harmonic xy (t = 0.2), with the default
+    fixed steps and with step-size control at tolerances 1e-2 ... 1e-6: steps,
+    rejections, operator evaluations, the time error (against fine steps on the
+    same band) and the total error (against the exact solution).
 beltrami-step
     Cost per band point of one evaluation of the Beltrami velocity (extension,
     face fluxes, divergence, penalty) for m = 1 and m = 3 channels, next to the
@@ -36,7 +36,7 @@ import numpy as np
 
 from ..synthetic import sphere_points
 
-__all__ = ["main", "sphere_heat", "beltrami_step", "stage_choice", "copy_bandwidth"]
+__all__ = ["main", "sphere_heat", "beltrami_step", "tolerance_choice", "copy_bandwidth"]
 
 
 def _best_of(repeats, fn):
@@ -126,34 +126,33 @@ def sphere_heat(h=0.05, t=0.5, repeats=5, baseline_repeats=2):
     }
 
 
-def stage_choice(h=0.05, t=0.5, stage_counts=(6, 8, 12, 16, 20)):
-    """Error and evaluations of Euler and of RKL2 with several stage counts (sphere case)."""
+def tolerance_choice(h=0.05, tolerances=(1e-2, 1e-3, 1e-4, 1e-5, 1e-6), reference_steps=4000):
+    """Error and evaluations of RKL2 with step-size control at several tolerances, next to fixed steps.
+
+    Two cases on the sphere: u0 = z (t = 0.5, exact exp(-2t) z) and the degree-2 harmonic xy
+    (t = 0.2, exp(-6t)). The time error is against ``reference_steps`` RKL2 steps on the same band
+    (what the time stepping converges to), the total error against the exact solution. The
+    fixed steps are explicit Euler at its stability limit and the RKL2 default.
+    """
     import cortexflow as cf
 
     bm = cf.BandedManifold.from_implicit(cf.ImplicitManifold.sphere(), h, [-1] * 3, [1] * 3, hops=1)
     points = sphere_points(4000)
-    exact = np.exp(-2 * t) * points[:, 2]
-    u0 = bm.extend_function(lambda x: x[:, 2])
     rows = []
-    settings = [("euler", 1)] + [("rkl2", s) for s in stage_counts]
-    for scheme, stages in settings:
-        res = cf.regularize(bm, u0, cf.Heat(), t, scheme=scheme, max_stages=max(2, stages), record_energy=False)
-        err = float(np.max(np.abs(bm.sample(res.u, points).reshape(-1) - exact)) / np.max(np.abs(exact)))
-        rows.append({"case": "stages", "h": h, "band_points": len(bm), "scheme": scheme, "max_stages": stages,
-                     "steps": res.steps, "stages": res.stages, "evaluations": res.steps * res.stages,
-                     "error": err, "seconds": res.seconds})
-    # Faster-decaying content: the degree-2 harmonic xy (exp(-6 t)), t = 0.2, by step count.
-    def f(x):
-        return x[:, 0] * x[:, 1]
-
-    exact2 = np.exp(-6 * 0.2) * f(points)
-    u2 = bm.extend_function(f)
-    for steps in (10, 40, 160):
-        res = cf.regularize(bm, u2, cf.Heat(), 0.2, min_steps=steps, record_energy=False)
-        err = float(np.max(np.abs(bm.sample(res.u, points).reshape(-1) - exact2)) / np.max(np.abs(exact2)))
-        rows.append({"case": "stages", "h": h, "band_points": len(bm), "scheme": "rkl2 xy", "max_stages": 12,
-                     "steps": res.steps, "stages": res.stages, "evaluations": res.steps * res.stages,
-                     "error": err, "seconds": res.seconds})
+    for name, f, rate, t in (("z", lambda x: x[:, 2], 2.0, 0.5), ("xy", lambda x: x[:, 0] * x[:, 1], 6.0, 0.2)):
+        u0 = bm.extend_function(f)
+        exact = np.exp(-rate * t) * f(points)
+        reference = bm.sample(cf.regularize(bm, u0, cf.Heat(), t, dt=t / reference_steps, record_energy=False).u,
+                              points).reshape(-1)
+        for scheme, tolerance in (("euler", None), ("rkl2", None), *(("rkl2", tol) for tol in tolerances)):
+            res = cf.regularize(bm, u0, cf.Heat(), t, scheme=scheme, tolerance=tolerance, record_energy=False)
+            got = bm.sample(res.u, points).reshape(-1)
+            rows.append({"case": "tolerance", "h": h, "band_points": len(bm), "u0": name, "t": t,
+                         "scheme": scheme, "tolerance": tolerance, "steps": res.steps, "rejected": len(res.rejected),
+                         "stages": res.stages, "evaluations": res.evaluations,
+                         "time_error": float(np.max(np.abs(got - reference)) / np.max(np.abs(reference))),
+                         "error": float(np.max(np.abs(got - exact)) / np.max(np.abs(exact))),
+                         "seconds": res.seconds})
     return rows
 
 
@@ -202,10 +201,12 @@ def beltrami_step(h=0.05, channels=(1, 3), repeats=20, bandwidth=None):
 def _table(rows):
     lines = []
     for r in rows:
-        if r["case"] == "stages":
-            lines.append(f"{r['case']:<18} h={r['h']:<5} {r['scheme']:>8} max_stages={r['max_stages']:<3} "
-                         f"{r['steps']:>5} steps x {r['stages']:>2} = {r['evaluations']:>5} evaluations   "
-                         f"error {r['error']:.2e}   {r['seconds']:7.3f} s")
+        if r["case"] == "tolerance":
+            tol = "fixed" if r["tolerance"] is None else f"{r['tolerance']:.0e}"
+            lines.append(f"{r['case']:<18} h={r['h']:<5} u0={r['u0']:<3} {r['scheme']:<5} tolerance={tol:<6} "
+                         f"{r['steps']:>5} steps "
+                         f"({r['rejected']} rejected, <= {r['stages']:>2} stages) {r['evaluations']:>6} evaluations   "
+                         f"time error {r['time_error']:.2e}   error {r['error']:.2e}   {r['seconds']:7.3f} s")
         elif r["case"] == "sphere-heat":
             lines.append(f"{r['case']:<18} h={r['h']:<5} band={r['band_points']:>7}  "
                          f"cortexflow {r['seconds'] + r['stable_step_seconds']:7.3f} s (err {r['error']:.2e}, "
@@ -225,7 +226,7 @@ def main(argv=None) -> int:
                                      description="Speed of the core against a baseline measured in the same run.",
                                      formatter_class=argparse.RawDescriptionHelpFormatter,
                                      epilog="Prints a table, or one JSON object per line with --json.")
-    parser.add_argument("--case", choices=["all", "sphere-heat", "beltrami-step", "stages"], default="all",
+    parser.add_argument("--case", choices=["all", "sphere-heat", "beltrami-step", "tolerance"], default="all",
                         help="which case to run (default: sphere-heat and beltrami-step)")
     parser.add_argument("--h", type=float, default=0.05, help="grid spacing (default 0.05)")
     parser.add_argument("--json", action="store_true", help="print JSON lines instead of a table")
@@ -237,8 +238,8 @@ def main(argv=None) -> int:
         rows.append(sphere_heat(args.h))
     if args.case in ("all", "beltrami-step"):
         rows.extend(beltrami_step(args.h))
-    if args.case == "stages":
-        rows.extend(stage_choice(args.h))
+    if args.case == "tolerance":
+        rows.extend(tolerance_choice(args.h))
     if args.json:
         for r in rows:
             print(json.dumps(r))
