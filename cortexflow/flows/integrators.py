@@ -171,14 +171,15 @@ class StepDoubling:
     relative to max|u|. A step is accepted when that estimate is at most ``tolerance * dt / time``,
     so that the errors of the accepted steps add up to at most ``tolerance``. The next step is
     ``dt * clip(SAFETY * ratio^(-1/2), SHRINK, GROWTH)`` (no growth after a rejection), capped
-    at the stability limit of ``max_stages`` stages; the last step ends on ``time`` exactly.
+    so that the kept half steps take at most ``max_stages`` stages; the last step ends on
+    ``time`` exactly.
     Every choice depends on the computed values alone, so the steps are reproducible.
     """
 
     def __init__(self, integrator: RKL2, tolerance: float, time: float, dt_euler: float, dt: float):
         s = integrator.max_stages
         self.integrator, self.tolerance, self.time, self.dt_euler = integrator, tolerance, time, dt_euler
-        self.dt_max = dt_euler * (s * s + s - 2) / 4.0
+        self.dt_max = 2.0 * dt_euler * (s * s + s - 2) / 4.0  # half steps at the limit of s stages
         self.dt = min(dt, self.dt_max)  # the next attempt
         self.errors, self.rejected, self.stages, self.evaluations = [], [], [], 0
 

@@ -39,6 +39,7 @@ class FlowResult:
     stages : int
         Operator evaluations per step (with a tolerance: the most of a half step).
     steps : int
+        With a tolerance: accepted steps (each kept as two half steps).
     stop_reason : str
         "time reached", "steady state" or "callback".
     seconds : float
@@ -145,7 +146,7 @@ def regularize(domain: Domain, u0, flow: Flow, time: float, *, scheme="rkl2", dt
         RKL2 only: choose the steps by step doubling so that the time-integration
         error at ``time``, relative to max|u|, stays about within this (instead of
         ``max_stages`` stages per step and ``min_steps`` steps; the stages of a step
-        follow from its length, at most ``max_stages``). Excludes ``dt``. A tolerance
+        follow from its length, at most ``max_stages`` for the kept half steps). Excludes ``dt``. A tolerance
         the steps cannot reach raises :class:`~cortexflow.flows.ToleranceError`.
 
     Returns
