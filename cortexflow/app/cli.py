@@ -111,6 +111,9 @@ def _add_flow(p):
     g.add_argument("--epsilon", type=_number(float, 0.0), help="TV / p-harmonic regularization of |grad u|")
     g.add_argument("--constraint", choices=CONSTRAINTS.names, default="none",
                    help="constraint on the values (default none): " + CONSTRAINTS.help())
+    g.add_argument("--tolerance", type=_number(float, 0.0), help="choose the flow's steps for this time-integration "
+                                                                 "error, relative to the largest value, e.g. 1e-3 "
+                                                                 "(default: fixed steps)")
     g.add_argument("--spacing", type=_number(float, 0.0), help="grid spacing in mesh units "
                                                                 "(default: chosen from the mesh)")
     g.add_argument("--unit", default="mm", choices=LENGTH_UNITS.names, help="length unit of the mesh (default mm)")
@@ -260,7 +263,8 @@ def _execution(args, run):
 
 def _regularize_section(args):
     reg = {"flow": args.flow, "constraint": args.constraint}
-    for key in ("time", "fwhm", "beta", "p", "epsilon"):  # only what was given: a setting the flow ignores is an error
+    # only what was given: a setting the flow ignores is an error
+    for key in ("time", "fwhm", "beta", "p", "epsilon", "tolerance"):
         if getattr(args, key) is not None:
             reg[key] = getattr(args, key)
     return reg

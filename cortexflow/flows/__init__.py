@@ -11,7 +11,7 @@ from .constraints import (
                           UnitNorm,
                           constraint_from_names,
 )
-from .integrators import INTEGRATORS, RKL2, Euler, Integrator
+from .integrators import INTEGRATORS, RKL2, Euler, Integrator, StepDoubling, ToleranceError
 from .models import (
     CHANNEL_COUPLINGS,
     FLOWS,
@@ -32,5 +32,6 @@ from .stepping import FlowResult, regularize
 __all__ = ["Beltrami", "Flow", "Heat", "Isotropic", "PHarmonic", "TotalVariation", "JointBeltrami", "JointPHarmonic",
            "JointTotalVariation", "FLOWS", "CHANNEL_COUPLINGS", "flow_from_name",
            "FlowResult", "regularize", "ClosestPointOperator", "Integrator", "Euler", "RKL2", "INTEGRATORS",
+           "StepDoubling", "ToleranceError",
            "Combined", "Constraint", "ConstraintError", "Explicit", "Implicit", "Sphere", "Tangent", "UnitNorm",
            "CONSTRAINTS", "constraint_from_names"]

@@ -47,7 +47,8 @@ def is_linear(flow: Flow) -> bool:
     return isinstance(flow, Heat) or (isinstance(flow, PHarmonic) and flow.p == 2.0)
 
 
-def regularize_operator(levelset, operator, flow: Flow, time: float, *, progress=None, max_steps=MAX_STEPS):
+def regularize_operator(levelset, operator, flow: Flow, time: float, *, progress=None, max_steps=MAX_STEPS,
+                        tolerance=None):
     """The regularized operator ``R`` (V x C): the linear flow applied to every column of ``operator``.
 
     Parameters
@@ -59,6 +60,9 @@ def regularize_operator(levelset, operator, flow: Flow, time: float, *, progress
         A linear flow (:func:`is_linear`).
     time : float
         Diffusion time in (mesh unit)^2.
+    tolerance : float, optional
+        Steps chosen for this time-integration error (see :func:`cortexflow.regularize`),
+        the same steps for every column, so that R stays one linear map.
 
     Returns
     -------
@@ -72,7 +76,8 @@ def regularize_operator(levelset, operator, flow: Flow, time: float, *, progress
     op = np.asarray(operator, dtype=float)
     if op.ndim != 2:
         raise ValueError(f"regularize_operator: operator must be (V, C), got shape {op.shape}")
-    out, results = regularize_vertices(levelset, op[None], flow, time, progress=progress, max_steps=max_steps)
+    out, results = regularize_vertices(levelset, op[None], flow, time, progress=progress, max_steps=max_steps,
+                                       tolerance=tolerance)
     return out[0], results
 
 
@@ -158,7 +163,8 @@ def subspace(data, rank_tolerance: float = 0.0, name: str = "signals"):
 
 
 def regularize_recording(levelset, operator, data, flow: Flow, time: float, *, rank_tolerance: float = 0.0,
-                         progress=None, name: str = "signals", max_steps: int = MAX_STEPS) -> RecordingFactors:
+                         progress=None, name: str = "signals", max_steps: int = MAX_STEPS,
+                         tolerance=None) -> RecordingFactors:
     """Regularize every frame of a recording with one flow that couples them (or a linear flow).
 
     The coupled flow runs on the r columns ``operator @ U S`` of the data's sensor subspace
@@ -179,6 +185,8 @@ def regularize_recording(levelset, operator, data, flow: Flow, time: float, *, r
     time : float
     rank_tolerance : float
         See :func:`subspace`; the rank kept is reported.
+    tolerance : float, optional
+        Steps chosen for this time-integration error (see :func:`cortexflow.regularize`).
 
     Returns
     -------
@@ -192,5 +200,5 @@ def regularize_recording(levelset, operator, data, flow: Flow, time: float, *, r
                 len(S), discarded)
     columns = op @ (U * S)
     spatial, results = regularize_vertices(levelset, columns[None], flow, time, progress=progress,
-                                           max_steps=max_steps)
+                                           max_steps=max_steps, tolerance=tolerance)
     return RecordingFactors(spatial[0], Vt, S, len(S), discarded, results)

@@ -130,7 +130,7 @@ def _batched(flow, constraint, m: int):
 
 
 def regularize_vertices(levelset, frames, flow, time: float, *, constraint=None, progress=None,
-                        max_steps: int = MAX_STEPS):
+                        max_steps: int = MAX_STEPS, tolerance=None):
     """Regularize frames of vertex values on a mesh's level set.
 
     Parameters
@@ -148,6 +148,8 @@ def regularize_vertices(levelset, frames, flow, time: float, *, constraint=None,
         Progress bars (default: the package logger's level).
     max_steps : int
         Refuse a flow that needs more time steps (see :func:`cortexflow.regularize`).
+    tolerance : float, optional
+        Steps chosen for this time-integration error (see :func:`cortexflow.regularize`).
 
     Returns
     -------
@@ -163,7 +165,7 @@ def regularize_vertices(levelset, frames, flow, time: float, *, constraint=None,
         for part, ls in zip(levelset.parts, levelset.levelsets):
             out[:, part.vertices], part_results = regularize_vertices(ls, frames[:, part.vertices], flow, time,
                                                                       constraint=constraint, progress=progress,
-                                                                      max_steps=max_steps)
+                                                                      max_steps=max_steps, tolerance=tolerance)
             results.extend(part_results)
         return out, results
     T, V, m = frames.shape
@@ -175,13 +177,13 @@ def regularize_vertices(levelset, frames, flow, time: float, *, constraint=None,
     batched = _batched(flow, constraint, m)
     if batched is not None:  # every frame's channels in one run
         result = regularize(levelset.manifold, vertex_to_band(levelset, frames.transpose(1, 0, 2).reshape(V, T * m)),
-                            batched, time, progress=progress, max_steps=max_steps)
+                            batched, time, progress=progress, max_steps=max_steps, tolerance=tolerance)
         regularized = band_to_vertices(levelset, result.u).reshape(V, T, m).transpose(1, 0, 2)
         return _keep_outside(levelset, frames, regularized), [result]
     out, results = [], []
     for frame in frames:
         result = regularize(levelset.manifold, vertex_to_band(levelset, frame), flow, time, constraint=constraint,
-                            progress=progress, max_steps=max_steps)
+                            progress=progress, max_steps=max_steps, tolerance=tolerance)
         out.append(band_to_vertices(levelset, result.u))
         results.append(result)
     return _keep_outside(levelset, frames, np.stack(out)), results
@@ -200,7 +202,7 @@ def smooth_vertex_values(vertices, faces, values, flow, time: float | None = Non
                          unit: str = "mm", fwhm: float | None = None, *, beta: float | None = None,
                          p: float | None = None, epsilon: float | None = None, half_width: float | None = None,
                          allow_self_intersections: bool = False, progress: bool | None = None, name: str = "mesh",
-                         mask=None):
+                         mask=None, tolerance: float | None = None):
     """Regularize per-vertex values intrinsically on the surface of a closed mesh.
 
     Parameters
@@ -240,6 +242,9 @@ def smooth_vertex_values(vertices, faces, values, flow, time: float | None = Non
     mask : (V,) bool array, optional
         The region the flow runs on (see :mod:`cortexflow.mesh.masks`): values outside it are
         returned as they are and nothing diffuses across its border.
+    tolerance : float, optional
+        Choose the flow's steps for this time-integration error, relative to the largest
+        value, instead of a fixed stage count (see :func:`cortexflow.regularize`).
 
     Returns
     -------
@@ -249,7 +254,7 @@ def smooth_vertex_values(vertices, faces, values, flow, time: float | None = Non
         ``spacing``, ``half_width`` (spacings), ``band_size``, ``unit``, ``time``,
         ``fwhm`` (or None), ``flow`` (name), ``flow_parameters``, ``folds`` (the
         fold report's fractions), ``n_polyhedral``, ``seconds_level_set``,
-        ``seconds_flow``, ``steps`` and ``stop_reasons`` (per run).
+        ``seconds_flow``, ``steps`` and ``stop_reasons`` (per run), ``tolerance``.
 
     Raises
     ------
@@ -276,9 +281,9 @@ def smooth_vertex_values(vertices, faces, values, flow, time: float | None = Non
     if mask is not None:
         ls = ls.with_mask(mask)
     seconds_ls = _time.perf_counter() - start
-    regularized, results = regularize_vertices(ls, frames, flow_obj, time, progress=progress)
+    regularized, results = regularize_vertices(ls, frames, flow_obj, time, progress=progress, tolerance=tolerance)
     info = {"spacing": ls.spacing, "half_width": ls.half_width, "band_size": ls.band_size, "unit": unit,
-            "time": time, "fwhm": None if fwhm is None else float(fwhm), "flow": flow_obj.name,
+            "time": time, "fwhm": None if fwhm is None else float(fwhm), "tolerance": tolerance, "flow": flow_obj.name,
             "flow_parameters": flow_obj.parameters(), "folds": ls.fold_summary(),
             "n_polyhedral": ls.n_polyhedral, "seconds_level_set": seconds_ls,
             "seconds_flow": sum(r.seconds for r in results), "steps": [r.steps for r in results],

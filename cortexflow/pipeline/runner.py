@@ -259,7 +259,7 @@ def _run(config, key, output, cache, quiet, scheduler):
         logger.info("mask: the flows run on %d of %d vertices; the others keep their values", mask.sum(), len(mask))
     regularizer = steps.Regularizer(levelset, reg["flow"], time=reg["time"], fwhm=reg["fwhm"], beta=reg["beta"],
                                     p=reg["p"], epsilon=reg["epsilon"], constraint=reg["constraint"],
-                                    max_steps=run["max_steps"])
+                                    max_steps=run["max_steps"], tolerance=reg["tolerance"])
     if "mask" in config:
         regularizer.parameters["mask"] = config["mask"]["path"]
     if "values" in config:
@@ -316,11 +316,11 @@ def _regularized_recording(cache, config, levelset, regularizer, op, X):
                     "the operator" if linear else "the sensor subspace", op.shape[1], levelset.band_size)
         if linear:
             R, results = regularize_operator(levelset, op, regularizer.flow, regularizer.time,
-                                             max_steps=regularizer.max_steps)
+                                             max_steps=regularizer.max_steps, tolerance=regularizer.tolerance)
             return {"spatial": R, "temporal": X, **_energies(results)}
         flow, time = joint_flow(regularizer.flow, regularizer.time, T)
         f = regularize_recording(levelset, op, X, flow, time, rank_tolerance=reg["rank_tolerance"],
-                                 max_steps=regularizer.max_steps)
+                                 max_steps=regularizer.max_steps, tolerance=regularizer.tolerance)
         return {"spatial": f.spatial, "temporal": f.temporal, "singular_values": f.singular_values,
                 "discarded": np.float64(f.discarded), **_energies(f.results)}
 

@@ -311,6 +311,8 @@ class Regularizer:
         to the surface (m = 3), or unit vectors.
     max_steps : int
         Refuse a frame whose flow needs more time steps (see :func:`cortexflow.regularize`).
+    tolerance : float, optional
+        Steps chosen for this time-integration error (see :func:`cortexflow.regularize`).
 
     Examples
     --------
@@ -319,15 +321,17 @@ class Regularizer:
     """
 
     def __init__(self, levelset, flow, *, time=None, fwhm=None, beta=None, p=None, epsilon=None, constraint="none",
-                 max_steps=MAX_STEPS):
+                 max_steps=MAX_STEPS, tolerance=None):
         from ..mesh.smoothing import flow_and_time
 
         self.flow, self.time = flow_and_time(flow, time, fwhm, beta=beta, p=p, epsilon=epsilon, where="Regularizer")
         check_option("constraint", constraint, _constraints.CONSTRAINTS.names, "Regularizer")
         self.constraint = constraint
         self.max_steps = int(max_steps)
+        self.tolerance = tolerance
         self.levelset = levelset
         self.parameters = {"flow": flow, "time": self.time, "fwhm": fwhm, "constraint": constraint,
+                           "tolerance": tolerance,
                            "spacing": levelset.spacing,
                            "unit": levelset.unit, **{k: v for k, v in self.flow.parameters().items()}}
 
@@ -337,7 +341,7 @@ class Regularizer:
 
         values, (res,) = regularize_vertices(self.levelset, np.asarray(frame, dtype=float)[None], self.flow,
                                              self.time, constraint=_constraints.constraint_from_names(self.constraint),
-                                             max_steps=self.max_steps)
+                                             max_steps=self.max_steps, tolerance=self.tolerance)
         energies = np.asarray(res.energies, dtype=float)
         residuals = np.asarray(res.residuals, dtype=float)
         diag = {"energy_initial": energies[0] if energies.size else np.nan,
