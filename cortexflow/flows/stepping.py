@@ -191,6 +191,7 @@ def _run(op, integrator: Integrator, plan: Schedule, u, time, dt_euler, record_e
     start = _time.perf_counter()
     t = 0.0
     try:
+        # with a tolerance the steps are chosen one by one until time is reached
         for k in itertools.count() if control is not None and plan.steps else range(plan.steps):
             if control is None:
                 integrator.step(op, u, plan.dt, y_new)
