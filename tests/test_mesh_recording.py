@@ -36,6 +36,19 @@ def test_nothing_crosses_between_parts(two_spheres):
     assert np.abs(out[0, :162, 0] - np.exp(-2 * 0.05) * mesh.vertices[:162, 2]).max() < 0.02
 
 
+def test_one_frame_step_on_two_parts_reports_both(two_spheres):
+    """The pipeline's per-frame step on a surface of two parts: one diagnostics dict, energies summed."""
+    from cortexflow.pipeline.steps import Regularizer
+
+    mesh, ls = two_spheres
+    frame = np.c_[mesh.vertices[:, 2] * np.where(np.arange(len(mesh.vertices)) < 162, 1.0, 2.0)]
+    values, diag = Regularizer(ls, "beltrami", time=0.05, beta=1.0)(frame)
+    _, results = regularize_vertices(ls, frame[None], cf.Beltrami(1.0), 0.05)
+    assert values.shape == frame.shape and len(results) == 2
+    assert diag["energy_initial"] == pytest.approx(sum(r.energies[0] for r in results))
+    assert diag["energy_final"] < diag["energy_initial"] and diag["steps"] == max(r.steps for r in results)
+
+
 def test_parts_by_name_and_faces_across_parts_refused():
     v, f = icosphere(1)
     mesh = Mesh(np.vstack([v, v + 3]), np.vstack([f, f + len(v)]), "m", "pair", ("lh", "rh"),

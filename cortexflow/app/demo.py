@@ -42,11 +42,11 @@ DEMO_CONFIG = {
     "synthetic": {"dipoles": 3, "frames": 250, "sfreq": 250.0, "noise": 0.25, "model": "mne-sphere", "seed": 1},
     "interpolate": {"method": "spline"},
     # EEG is in volts and the cortex in mm, so beta is in mm/V: 1e6 makes gradients of 1 uV/mm count
-    "regularize": {"flow": "beltrami", "beta": 1e6, "time": 100.0, "coupling": "joint"},
+    "regularize": {"flow": "beltrami", "beta": 1e6, "time": 25.0, "coupling": "joint", "rank_tolerance": 0.2},
 }
 
 #: frames also regularized one by one (the strongest frames of the ground truth)
-FRAME_BY_FRAME = 3
+FRAME_BY_FRAME = 2
 
 
 def errors_against_truth(estimate, truth):

@@ -339,17 +339,29 @@ class Regularizer:
         """Regularize one (V, m) frame; returns (values (V, m), diagnostics dict)."""
         from ..mesh.smoothing import regularize_vertices
 
-        values, (res,) = regularize_vertices(self.levelset, np.asarray(frame, dtype=float)[None], self.flow,
-                                             self.time, constraint=_constraints.constraint_from_names(self.constraint),
-                                             max_steps=self.max_steps, tolerance=self.tolerance)
-        energies = np.asarray(res.energies, dtype=float)
-        residuals = np.asarray(res.residuals, dtype=float)
-        diag = {"energy_initial": energies[0] if energies.size else np.nan,
-                "energy_final": energies[-1] if energies.size else np.nan,
-                "seconds": res.seconds, "steps": res.steps,
-                "residual": residuals.max() if residuals.size else np.nan,
-                "energy": energies, "energy_time": np.asarray(res.times, dtype=float)}
-        return values[0], diag
+        values, results = regularize_vertices(self.levelset, np.asarray(frame, dtype=float)[None], self.flow,
+                                              self.time, constraint=_constraints.constraint_from_names(self.constraint),
+                                              max_steps=self.max_steps, tolerance=self.tolerance)
+        return values[0], _diagnostics(results)
+
+
+def _diagnostics(results):
+    """One frame's diagnostics from its runs, one per part of the surface: the energy is additive over the
+    parts (each curve on the first part's times), steps and residuals the largest, seconds the sum."""
+    if not results:  # every vertex outside the mask
+        return {"energy_initial": np.nan, "energy_final": np.nan, "seconds": 0.0, "steps": 0, "residual": np.nan,
+                "energy": np.empty(0), "energy_time": np.empty(0)}
+    times = np.asarray(results[0].times, dtype=float)
+    energy = np.zeros(times.shape)
+    for res in results:
+        t, e = np.asarray(res.times, dtype=float), np.asarray(res.energies, dtype=float)
+        energy = energy + (np.interp(times, t, e) if e.size else np.nan)
+    residuals = np.concatenate([np.asarray(r.residuals, dtype=float) for r in results])
+    return {"energy_initial": energy[0] if energy.size else np.nan,
+            "energy_final": energy[-1] if energy.size else np.nan,
+            "seconds": float(sum(r.seconds for r in results)), "steps": max(r.steps for r in results),
+            "residual": residuals.max() if residuals.size else np.nan,
+            "energy": energy, "energy_time": times}
 
 
 @dataclass
