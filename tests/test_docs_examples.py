@@ -34,7 +34,7 @@ def test_guides_quote_the_code():
     assert f"{spacing:.2f} mm for fsaverage5's left pial surface" in guide
     tutorial = (ROOT / "docs" / "tutorial.md").read_text(encoding="utf-8")
     frames = DEMO_CONFIG["synthetic"]["frames"]
-    assert f"{frames} frames at 250 Hz" in tutorial and f"each {frames} x 10242 x 1" in tutorial
+    assert f"{frames} frames at 250 Hz" in tutorial and f"each {frames} x 20484 x 1" in tutorial
 
 
 def test_leave_one_out_with_the_documented_shapes():

@@ -46,7 +46,7 @@ DEMO_CONFIG = {
 }
 
 #: frames also regularized one by one (the strongest frames of the ground truth)
-FRAME_BY_FRAME = 2
+FRAME_BY_FRAME = 1
 
 
 def errors_against_truth(estimate, truth):
