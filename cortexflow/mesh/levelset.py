@@ -22,6 +22,7 @@ import numpy as np
 from ..core import TAG_MIN_DOT, BandedManifold, required_half_width
 from ..core.grid import Band, Grid, nodes_near
 from .checks import check_mesh, repair_mesh
+from .subdivision import midpoint_subdivision, to_children
 
 __all__ = ["MeshLevelSet", "FoldReport", "mesh_level_set", "default_spacing", "fold_report", "surface_gaps",
            "vertex_normals"]
@@ -108,6 +109,9 @@ class MeshLevelSet:
         Nodes whose closest point stayed the polyhedral one (the smooth projection
         along interpolated vertex normals failed there; see Notes of
         :func:`mesh_level_set`).
+    normal_subdivisions : int
+        Midpoint subdivisions of the faces the projection's normal field was
+        interpolated on (0 for the polyhedral projection).
     vertex_labels, node_labels : (V,) and (N,) int32, optional
         With a mask (:meth:`with_mask`): 1 inside, 0 outside; the manifold never mixes labels.
     """
@@ -123,6 +127,7 @@ class MeshLevelSet:
     unit: str
     folds: FoldReport
     n_polyhedral: int = 0
+    normal_subdivisions: int = 0
     vertex_labels: np.ndarray | None = None
     node_labels: np.ndarray | None = None
 
@@ -165,7 +170,8 @@ class MeshLevelSet:
         out.update({f"folds.{k}": v for k, v in self.folds.to_arrays().items()})
         out.update({k: getattr(self, k) for k in self._ARRAYS})
         out.update(spacing=np.float64(self.spacing), half_width=np.float64(self.half_width),
-                   unit=np.str_(self.unit), n_polyhedral=np.int64(self.n_polyhedral))
+                   unit=np.str_(self.unit), n_polyhedral=np.int64(self.n_polyhedral),
+                   normal_subdivisions=np.int64(self.normal_subdivisions))
         return out
 
     @classmethod
@@ -175,7 +181,8 @@ class MeshLevelSet:
 
         return cls(BandedManifold.from_arrays(part("manifold.")), *(np.asarray(arrays[k]) for k in cls._ARRAYS),
                    float(arrays["spacing"]), float(arrays["half_width"]), str(arrays["unit"]),
-                   FoldReport.from_arrays(part("folds.")), int(arrays["n_polyhedral"]))
+                   FoldReport.from_arrays(part("folds.")), int(arrays["n_polyhedral"]),
+                   int(arrays.get("normal_subdivisions", 0)))
 
 
 def vertex_normals(vertices, faces) -> np.ndarray:
@@ -203,6 +210,12 @@ def surface_gaps(vertices, faces):
     v = np.asarray(vertices, dtype=float)
     f = np.asarray(faces, dtype=np.int64)
     return tuple(_surface_gaps(v, f, vertex_normals(v, f)))
+
+
+def _normal_levels(vertices, faces, spacing: float) -> int:
+    """Default ``normal_subdivisions``: the most that keep the subdivided median edge at least two spacings long."""
+    ratio = float(np.median(igl.edge_lengths(vertices, faces))) / (2 * spacing)
+    return int(np.floor(np.log2(ratio))) if ratio >= 1 else 0
 
 
 def default_spacing(vertices, faces, gaps=None) -> float:
@@ -328,7 +341,7 @@ def _smooth_projection(x, vertices, faces, vnormals, face, closest, sd, iters=5,
 def mesh_level_set(vertices, faces, spacing: float | None = None, *, half_width: float | None = None,
                    unit: str = "mm", repair: bool = True, allow_self_intersections: bool = False,
                    projection: str = "smooth", tag_by: str = "normal", tag_min_dot: float = TAG_MIN_DOT,
-                   name: str = "mesh", gaps=None) -> MeshLevelSet:
+                   normal_subdivisions: int | None = None, name: str = "mesh", gaps=None) -> MeshLevelSet:
     """The narrow-band level set of a closed triangle mesh.
 
     Parameters
@@ -363,6 +376,11 @@ def mesh_level_set(vertices, faces, spacing: float | None = None, *, half_width:
     tag_min_dot : float
         Nodes whose tags have a smaller dot product are never mixed (default 0:
         sheets whose normals are more than 90 degrees apart face each other).
+    normal_subdivisions : int, optional
+        Midpoint subdivisions of the faces over which the smooth projection's normal
+        field is interpolated linearly (see Notes). Default: the most that keep the
+        subdivided median edge at least two spacings long (fsaverage5's pial surface:
+        1 from h = 0.76 mm to 0.38 mm, 0 above), 0 for meshes finer than that.
     name : str
         For messages.
     gaps : tuple of (V,) arrays, optional
@@ -371,6 +389,21 @@ def mesh_level_set(vertices, faces, spacing: float | None = None, *, half_width:
     Returns
     -------
     MeshLevelSet
+
+    Notes
+    -----
+    The smooth projection moves each node along a continuous field of normals to
+    the point of the mesh it projects to. Interpolating the vertex normals over
+    whole faces tilts that field away from the face normals everywhere, by up to
+    half the angle between adjacent faces; data constant along tilted normals
+    diffuse as if the face were shorter in the direction of the tilt (by the
+    cosine of the tilt), so a coarse, sharply folded polyhedron's heat flow comes
+    out too fast and locally distorted. With one midpoint subdivision the field is
+    interpolated over the four sub-triangles, with the area-weighted normal of the
+    two adjacent faces at every edge midpoint: the middle sub-triangle is nearly
+    orthogonal to its face, the tilt is confined to half an edge around the edges
+    and vertices, and the field still turns over at least two grid spacings, which
+    the cubic extension resolves. Closest points stay on the given faces either way.
 
     Raises
     ------
@@ -406,22 +439,30 @@ def mesh_level_set(vertices, faces, spacing: float | None = None, *, half_width:
     flat, sd, face, closest = _band_nodes(v, f, grid, reach)
     band = Band(grid, flat)
     x = band.points
-    vn = vertex_normals(v, f)
+    levels = 0
     face_s, bary_s, lost = face.copy(), np.zeros((len(x), 3)), np.ones(len(x), dtype=bool)
+    normals = np.zeros((len(x), 3))
     if projection == "smooth":
+        levels = _normal_levels(v, f, h) if normal_subdivisions is None else int(normal_subdivisions)
+        if levels < 0:
+            raise ValueError(f"{name}: normal_subdivisions must be >= 0, got {normal_subdivisions!r}")
+        sub = midpoint_subdivision(v, f, levels)
+        vn = vertex_normals(sub.vertices, sub.faces)
+        start, _ = to_children(face, _barycentric(closest, v, f, face), len(f), levels)
         # in chunks: the Newton temporaries are a few dozen (3, n) arrays
         for i in range(0, len(x), _CHUNK):
             part = slice(i, i + _CHUNK)
-            face_s[part], bary_s[part], lost[part] = _smooth_projection(x[part], v, f, vn, face[part],
-                                                                        closest[part], sd[part])
+            fs, bs, lost[part] = _smooth_projection(x[part], sub.vertices, sub.faces, vn, start[part], closest[part],
+                                                    sd[part], hops=6 << levels)
+            # grad d: the interpolated normal the node was projected along
+            normals[part] = np.einsum("nij,ni->nj", vn[sub.faces[fs]], bs)
+            face_s[part], bary_s[part] = sub.to_parents(fs, bs)
     bary_p = np.clip(_barycentric(closest, v, f, face), 0.0, None)
     bary = np.where(lost[:, None], bary_p / bary_p.sum(1, keepdims=True), bary_s)
     face = np.where(lost, face, face_s)
     closest = np.einsum("nij,ni->nj", v[f[face]], bary)
     face_normals = np.asarray(igl.per_face_normals(v, f, np.array([0.0, 0.0, 1.0])))[face]
-    # grad d: the interpolated normal the node was projected along; for the few polyhedral
-    # fall-backs (x - c) / d, or the face normal on the surface itself
-    normals = np.einsum("nij,ni->nj", vn[f[face]], bary)
+    # for the few polyhedral fall-backs (x - c) / d, or the face normal on the surface itself
     on_surface = np.abs(sd) < 1e-9 * h
     poly = np.where(on_surface[:, None], face_normals, (x - closest) / np.where(on_surface, 1.0, sd)[:, None])
     normals = np.where(lost[:, None], poly, normals)
@@ -429,7 +470,7 @@ def mesh_level_set(vertices, faces, spacing: float | None = None, *, half_width:
     tags = normals if tag_by == "normal" else face_normals
     manifold = BandedManifold(band, closest, normals[:, :, None], tags=tags, name=name, tag_min_dot=tag_min_dot)
     folds = fold_report(v, f, h, reach, band=band, tags=tags, min_dot=manifold.tag_min_dot, gaps=gaps)
-    return MeshLevelSet(manifold, sd, face, bary, v, f, h, width, unit, folds, int(lost.sum()))
+    return MeshLevelSet(manifold, sd, face, bary, v, f, h, width, unit, folds, int(lost.sum()), levels)
 
 
 def fold_report(vertices, faces, spacing: float, reach: float, band: Band | None = None,
