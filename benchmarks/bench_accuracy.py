@@ -1,0 +1,217 @@
+"""Accuracy on fsaverage5 (nilearn, offline) against the converged intrinsic reference of the polyhedron.
+
+    python benchmarks/bench_accuracy.py                                   # heat, 4 surfaces, h = 0.75 mm
+    python benchmarks/bench_accuracy.py --surfaces pial_left --spacing 1.0 0.75 0.5
+    python benchmarks/bench_accuracy.py --flows beltrami tv --surfaces pial_left
+    python benchmarks/bench_accuracy.py --normal-subdivisions 0           # the projection's earlier normal field
+
+Fields (range about 3): ``space``, products of cosines of wavelength 45-60 mm in the
+coordinates of space (nearly equal on the two banks of a sulcus); ``sphere`` and
+``sphere-long``, the same products in the coordinates of fsaverage5's spherical
+registration (radius 100 mm; wavelengths 45-60 mm and 90-120 mm there), which differ
+across the banks. Reference: the same flow by linear finite elements on the polyhedron
+subdivided ``--refine`` times (``data_synth.mesh_flows``), from the same piecewise-linear
+initial function; the coarser subdivisions are reported against it (refine 0 is what a
+cotangent Laplacian on the input mesh gives, and refine - 1 vs refine shows how converged
+the reference is).
+
+Error: relative L2 norm over the vertices of u - u_ref, divided by that of the reference's
+change u_ref - u0. Per case also: the round trip (mesh -> band -> mesh, no flow) relative to
+the same change; the sampling error (the reference solution put on the band at its closest
+points and sampled back at the vertices); the band error (E u at the closest points of the
+nodes within one spacing of the surface against the reference there), which is the flow's
+error before any transfer back; and, for heat, the leak across sulci
+(``data_synth.surfaces.sulcal_probe``: the largest value on the opposite banks above the
+reference's). Every reference and every band case runs in a fresh process (peak memory is
+its own); a table, then one JSON line per case.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import pickle
+import resource
+import time
+
+import numpy as np
+
+SURFACES = ("pial_left", "white_left", "pial_right", "white_right")
+FIELDS = ("space", "sphere", "sphere-long")
+FLOW_TIME = {"heat": 4.0, "beltrami": 4.0, "tv": 4.0}
+BELTRAMI_BETA = 5.0   # mm per data unit: beta |grad u| about 1 for these fields
+TV_EPSILON = 0.05     # data units per mm, below most of the fields' gradients
+
+
+def _surface(name):
+    from nilearn.datasets import load_fsaverage
+
+    kind, hemi = name.split("_")
+    fs = load_fsaverage()
+    mesh = fs["white_matter" if kind == "white" else kind].parts[hemi]
+    sphere = fs["sphere"].parts[hemi]
+    return (np.asarray(mesh.coordinates, dtype=float), np.asarray(mesh.faces, dtype=np.int64),
+            np.asarray(sphere.coordinates, dtype=float))
+
+
+def _cosines(x, scale):
+    c = x.mean(0)
+    return (np.cos(2 * np.pi * (x[:, 0] - c[0]) / (50 * scale)) * np.sin(2 * np.pi * (x[:, 1] - c[1]) / (60 * scale))
+            + 0.5 * np.cos(2 * np.pi * (x[:, 2] - c[2]) / (45 * scale)))
+
+
+def _fields(v, sphere):
+    return np.stack([_cosines(v, 1.0), _cosines(sphere, 1.0), _cosines(sphere, 2.0)], axis=1)
+
+
+def _flow_parameters(flow):
+    return {"beta": BELTRAMI_BETA} if flow == "beltrami" else ({"epsilon": TV_EPSILON} if flow == "tv" else {})
+
+
+def _reference(surface, flow, refine, steps):
+    """Reference solutions: vertex values at every refine level up to ``refine``, the full solution at ``refine``."""
+    from data_synth.mesh_flows import mesh_flow_reference
+    from data_synth.surfaces import sulcal_probe
+    from cortexflow.mesh import fold_report
+
+    v, f, sphere = _surface(surface)
+    u0 = _fields(v, sphere)
+    if flow == "heat":
+        # the leak probe's bumps ride along as a fourth channel (the gaps do not depend on the spacing)
+        bumps, _, _ = sulcal_probe(v, f, fold_report(v, f, 1.0, 1.0).gap_outside)
+        u0 = np.column_stack([u0, bumps])
+    start = time.perf_counter()
+    levels, seconds = {}, {}
+    for r in range(refine + 1):
+        t0 = time.perf_counter()
+        sol = mesh_flow_reference(v, f, u0, flow, FLOW_TIME[flow], refine=r, steps=steps, **_flow_parameters(flow))
+        seconds[r] = round(time.perf_counter() - t0, 1)
+        levels[r] = sol.at_vertices(len(v))
+    return {"levels": levels, "solution": sol, "seconds": seconds, "total_seconds": time.perf_counter() - start,
+            "peak_rss_MB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+
+
+def _cached_reference(cache, ctx, surface, flow, refine, steps):
+    """:func:`_reference` in a fresh process, or from ``cache`` if it was computed before with the same inputs."""
+    path = None
+    if cache:
+        os.makedirs(cache, exist_ok=True)
+        params = "_".join(f"{k}{v}" for k, v in _flow_parameters(flow).items())
+        path = os.path.join(cache, f"{surface}_{flow}{params}_t{FLOW_TIME[flow]}_refine{refine}_steps{steps}.pkl")
+        if os.path.exists(path):
+            with open(path, "rb") as fh:
+                return pickle.load(fh)
+    with ctx.Pool(1) as pool:
+        reference = pool.apply(_reference, (surface, flow, refine, steps))
+    if path:
+        with open(path + ".part", "wb") as fh:
+            pickle.dump(reference, fh)
+        os.replace(path + ".part", path)
+    return reference
+
+
+def _rel(out, ref, u0):
+    return float(np.linalg.norm(out - ref) / np.linalg.norm(ref - u0))
+
+
+def _case(surface, spacing, flow, reference, normal_subdivisions):
+    from cortexflow import Beltrami, Heat, TotalVariation, regularize
+    from cortexflow.mesh import mesh_level_set
+    from cortexflow.mesh.transfer import band_to_vertices, vertex_to_band
+    from data_synth.surfaces import sulcal_probe
+
+    v, f, sphere = _surface(surface)
+    u0 = _fields(v, sphere)
+    t0 = time.perf_counter()
+    kwargs = {} if normal_subdivisions is None else {"normal_subdivisions": normal_subdivisions}
+    ls = mesh_level_set(v, f, spacing, name=f"fsaverage5 {surface}", **kwargs)
+    seconds_ls = time.perf_counter() - t0
+    flow_obj = {"heat": Heat(), "beltrami": Beltrami(BELTRAMI_BETA), "tv": TotalVariation(TV_EPSILON)}[flow]
+    sol, levels = reference["solution"], reference["levels"]
+    top = max(levels)
+    m = u0.shape[1]
+    ref = levels[top][:, :m]
+    b0 = vertex_to_band(ls, u0)
+    t0 = time.perf_counter()
+    # nonlinear flows act on each channel alone: one run per field
+    runs = [regularize(ls.manifold, b0, flow_obj, FLOW_TIME[flow], record_energy=False)] if flow == "heat" else \
+        [regularize(ls.manifold, b0[:, j], flow_obj, FLOW_TIME[flow], record_energy=False) for j in range(m)]
+    ub = runs[0].u if flow == "heat" else np.column_stack([r.u[:, 0] for r in runs])
+    out = band_to_vertices(ls, ub)
+    seconds_flow = time.perf_counter() - t0
+    back = band_to_vertices(ls, b0)
+    near = np.abs(ls.distance) <= ls.spacing
+    ref_band = sol.at(ls.closest_face[near], ls.barycentric[near])[:, :m]
+    eu = ls.manifold.extend(ub)[near]
+    sampled = band_to_vertices(ls, sol.at(ls.closest_face, ls.barycentric)[:, :m])
+    row = {"surface": surface, "spacing_mm": spacing, "flow": flow, "time_mm2": FLOW_TIME[flow],
+           **_flow_parameters(flow), "band_nodes": len(ls.band), "normal_subdivisions": ls.normal_subdivisions,
+           "n_polyhedral": ls.n_polyhedral, "reference_refine": top,
+           "seconds_level_set": round(seconds_ls, 1), "seconds_flow": round(seconds_flow, 1),
+           "steps": [r.steps for r in runs], "stages": [r.stages for r in runs],
+           "peak_rss_MB": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+           "threads": os.environ.get("NUMBA_NUM_THREADS", str(os.cpu_count())), "load_average": os.getloadavg()[0]}
+    for j, name in enumerate(FIELDS):
+        r, a = ref[:, j], u0[:, j]
+        row[name] = {
+            "error": round(_rel(out[:, j], r, a), 4),
+            "round_trip": round(float(np.linalg.norm(back[:, j] - a) / np.linalg.norm(r - a)), 4),
+            "sampling": round(float(np.linalg.norm(sampled[:, j] - r) / np.linalg.norm(r - a)), 4),
+            "band": round(float(np.linalg.norm(eu[:, j] - ref_band[:, j])
+                                / np.linalg.norm(ref_band[:, j] - b0[near, j])), 4),
+            "amplitude": round(float((out[:, j] - a) @ (r - a) / ((r - a) @ (r - a))), 4),
+            **{f"mesh_refine{k}": round(_rel(levels[k][:, j], r, a), 4) for k in range(top)}}
+    if flow == "heat":
+        bumps, opposite, seeds = sulcal_probe(v, f, ls.folds.gap_outside)
+        leak = band_to_vertices(ls, regularize(ls.manifold, vertex_to_band(ls, bumps), Heat(), FLOW_TIME[flow],
+                                               record_energy=False).u)[:, 0]
+        leak_ref = levels[top][:, m]
+        row.update({"leak_seeds": len(seeds), "leak_max_band": round(float(leak[opposite].max()), 4),
+                    "leak_max_reference": round(float(leak_ref[opposite].max()), 4),
+                    "leak_excess": round(float(np.max(leak[opposite] - leak_ref[opposite])), 4)})
+    return row
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--surfaces", nargs="+", default=list(SURFACES), choices=SURFACES)
+    parser.add_argument("--spacing", type=float, nargs="+", default=[0.75])
+    parser.add_argument("--flows", nargs="+", default=["heat"], choices=sorted(FLOW_TIME))
+    parser.add_argument("--refine", type=int, default=None,
+                        help="subdivisions of the reference (default 3 for heat, 2 for beltrami and tv)")
+    parser.add_argument("--steps", type=int, default=80, help="Crank-Nicolson steps of the reference")
+    parser.add_argument("--normal-subdivisions", type=int, default=None,
+                        help="passed to mesh_level_set (default: its own choice)")
+    parser.add_argument("--cache", default=None,
+                        help="directory where references are kept between runs (computed if missing)")
+    args = parser.parse_args(argv)
+    ctx = mp.get_context("spawn")
+    rows = []
+    for surface in args.surfaces:
+        for flow in args.flows:
+            refine = args.refine if args.refine is not None else (3 if flow == "heat" else 2)
+            reference = _cached_reference(args.cache, ctx, surface, flow, refine, args.steps)
+            print(f"# reference {surface} {flow}: refine 0..{refine} in {reference['seconds']} s, "
+                  f"peak RSS {reference['peak_rss_MB']:.0f} MB", flush=True)
+            for h in args.spacing:
+                with ctx.Pool(1) as pool:
+                    row = pool.apply(_case, (surface, h, flow, reference, args.normal_subdivisions))
+                row["seconds_reference"] = reference["seconds"]
+                rows.append(row)
+                print(json.dumps(row), flush=True)
+    cols = ["error", "round_trip", "sampling", "band", "amplitude", "mesh_refine0", "mesh_refine1"]
+    print("surface | h (mm) | flow | field | " + " | ".join(cols) + " | reference refine-1 vs refine | "
+          "leak excess | level set (s) | flow (s)")
+    for r in rows:
+        top = r["reference_refine"]
+        for name in FIELDS:
+            d = r[name]
+            print(" | ".join([r["surface"], str(r["spacing_mm"]), r["flow"], name]
+                             + [str(d.get(c, "")) for c in cols]
+                             + [str(d.get(f"mesh_refine{top - 1}", "")), str(r.get("leak_excess", "")),
+                                str(r["seconds_level_set"]), str(r["seconds_flow"])]))
+
+
+if __name__ == "__main__":
+    main()
