@@ -86,21 +86,24 @@ def test_smooth_field_matches_mesh_reference_on_a_folded_sphere():
 
 
 # fsaverage5 (nilearn, offline): the real cortex at h = 0.5 mm; minutes, so marked slow.
-# benchmarks/bench_levelset.py --accuracy runs the same comparison and reports the numbers.
+# benchmarks/bench_accuracy.py runs the same comparisons on both surfaces and hemispheres and
+# reports the numbers (docs/benchmarks-meshes.md).
 
 @pytest.fixture(scope="module")
 def fsaverage5_heat():
     from nilearn.datasets import load_fsaverage
 
-    mesh = load_fsaverage()["pial"].parts["left"]
+    fs = load_fsaverage()
+    mesh = fs["pial"].parts["left"]
     v, f = np.asarray(mesh.coordinates, float), np.asarray(mesh.faces, np.int64)
+    sphere = np.asarray(fs["sphere"].parts["left"].coordinates, float)
     ls = mesh_level_set(v, f, spacing=0.5, name="fsaverage5 lh.pial")
-    return v, f, ls
+    return v, f, sphere, ls
 
 
 @pytest.mark.slow
 def test_fsaverage5_no_leak_across_sulci(fsaverage5_heat):
-    v, f, ls = fsaverage5_heat
+    v, f, _, ls = fsaverage5_heat
     bumps, opposite, seeds = sulcal_probe(v, f, ls.folds.gap_outside)
     assert len(seeds) >= 10 and opposite.sum() > 0
     out = band_to_vertices(ls, regularize(ls.manifold, vertex_to_band(ls, bumps), Heat(), 4.0).u)[:, 0]
@@ -110,10 +113,20 @@ def test_fsaverage5_no_leak_across_sulci(fsaverage5_heat):
 
 @pytest.mark.slow
 def test_fsaverage5_heat_matches_mesh_reference(fsaverage5_heat):
-    v, f, ls = fsaverage5_heat
-    c = v.mean(0)
-    u0 = (np.cos(2 * np.pi * (v[:, 0] - c[0]) / 50) * np.sin(2 * np.pi * (v[:, 1] - c[1]) / 60)
-          + 0.5 * np.cos(2 * np.pi * (v[:, 2] - c[2]) / 45))
-    out = band_to_vertices(ls, regularize(ls.manifold, vertex_to_band(ls, u0), Heat(), 4.0).u)[:, 0]
+    # a field smooth in the spherical registration's coordinates differs across the banks of a
+    # sulcus; one smooth in space is nearly equal on both and hides the errors at the folds
+    v, f, sphere, ls = fsaverage5_heat
+
+    def cosines(x):
+        c = x.mean(0)
+        return (np.cos(2 * np.pi * (x[:, 0] - c[0]) / 50) * np.sin(2 * np.pi * (x[:, 1] - c[1]) / 60)
+                + 0.5 * np.cos(2 * np.pi * (x[:, 2] - c[2]) / 45))
+
+    u0 = np.column_stack([cosines(sphere), cosines(v)])
+    out = band_to_vertices(ls, regularize(ls.manifold, vertex_to_band(ls, u0), Heat(), 4.0).u)
     ref = mesh_heat_reference(v, f, u0, 4.0, refine=2)
-    assert np.linalg.norm(out - ref) <= 0.10 * np.linalg.norm(ref - u0)
+    errors = np.linalg.norm(out - ref, axis=0) / np.linalg.norm(ref - u0, axis=0)
+    # measured 7.1% and 5.1% against the reference refined three times (bench_accuracy); the
+    # issue's goal at 0.5 mm, 3%, is not reached
+    assert errors[0] <= 0.08
+    assert errors[1] <= 0.06
