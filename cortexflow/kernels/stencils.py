@@ -44,26 +44,11 @@ def _tags_agree(tags, a, b, min_dot):
     return dot >= min_dot
 
 
-@nb.njit(inline="always", cache=True)
-def _ghost(w, tags, min_dot, i, other, j):
-    """Value standing in for the neighbour of node i across a cut face: the linear extrapolation
-    from i and its opposite neighbour ``other`` if that one is of i's sheet, else w[i]."""
-    if not _tags_agree(tags, i, other, min_dot):
-        return w[i, j]
-    return 2.0 * w[i, j] - w[other, j]
-
-
 @nb.njit(parallel=True, cache=True)
 def laplacian(w, u, nbr, inv_h2, active, tags, min_dot, penalty, out):
     """(2n+1)-point Laplacian of w on active nodes, minus penalty (u - w) everywhere.
 
     The heat flow's whole stabilised velocity in one pass (its diffusion coefficient is 1).
-    A neighbour across a face cut by the tags is replaced by the linear extrapolation of the
-    node's own sheet along that axis (:func:`_ghost`): that axis's second difference drops
-    out, an error of the size of the second derivative, where a closed face (the node's own
-    value as the neighbour) leaves one of order |grad w| / h. No value of the other sheet
-    enters; the quadratic extrapolation, which would be first order, puts a positive weight
-    on the node itself (the operator is no longer dissipative).
     """
     n_pts, m = w.shape
     n = inv_h2.size
@@ -76,9 +61,11 @@ def laplacian(w, u, nbr, inv_h2, active, tags, min_dot, penalty, out):
                     for d in range(n):
                         lo = nbr[i, 2 * d]
                         hi = nbr[i, 2 * d + 1]
-                        w_lo = w[lo, j] if _tags_agree(tags, i, lo, min_dot) else _ghost(w, tags, min_dot, i, hi, j)
-                        w_hi = w[hi, j] if _tags_agree(tags, i, hi, min_dot) else _ghost(w, tags, min_dot, i, lo, j)
-                        s += (w_lo + w_hi - 2.0 * w[i, j]) * inv_h2[d]
+                        if not _tags_agree(tags, i, lo, min_dot):
+                            lo = i
+                        if not _tags_agree(tags, i, hi, min_dot):
+                            hi = i
+                        s += (w[lo, j] + w[hi, j] - 2.0 * w[i, j]) * inv_h2[d]
                 out[i, j] = s
 
 
