@@ -56,6 +56,7 @@ class BandedManifold(Domain):
     name: str = "banded manifold"
     tag_min_dot: float = TAG_MIN_DOT
     _plan: InterpolationPlan = field(init=False, repr=False)
+    bounded_extension = True
 
     def __post_init__(self):
         n = self.band.ndim
@@ -158,9 +159,13 @@ class BandedManifold(Domain):
         """The extension's interpolation plan (the stencils of the closest points)."""
         return self._plan
 
-    def extend(self, u: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        """The closest-point extension E u: every node takes the value at its closest point."""
-        return self._plan.apply(u, out, self._extension_fallback())
+    def extend(self, u: np.ndarray, out: np.ndarray | None = None, bounded: bool = False) -> np.ndarray:
+        """The closest-point extension E u: every node takes the value at its closest point.
+
+        ``bounded``: clipped to the data's range over the cell of each closest point (the
+        bounded extension of the maximum-principle limiter, :mod:`cortexflow.flows.limiter`).
+        """
+        return self._plan.apply(u, out, self._extension_fallback(), bounded)
 
     def _extension_fallback(self) -> "TagFallback | None":
         """The extension's least-squares rows (cached per threshold: they depend on the geometry alone)."""
@@ -183,13 +188,14 @@ class BandedManifold(Domain):
                 "the grid is too coarse for the folds there; use a finer spacing")
         return fallback
 
-    def sample(self, u: np.ndarray, points, point_tags=None) -> np.ndarray:
-        """Cubic interpolation of band data at points on or near M (e.g. mesh vertices)."""
+    def sample(self, u: np.ndarray, points, point_tags=None, bounded: bool = False) -> np.ndarray:
+        """Cubic interpolation of band data at points on or near M (e.g. mesh vertices); ``bounded``
+        clips every value to the data's range over the cell of its point."""
         plan = InterpolationPlan.build(self.band, points, "sample points")
         if self.tags is not None and point_tags is None:
             raise ValueError("sample: this band has tags; pass point_tags (P, q) for the sample points")
         fallback = None if self.tags is None else self._tag_fallback(plan, point_tags, points, "sample points")
-        return plan.apply(u, None, fallback)
+        return plan.apply(u, None, fallback, bounded)
 
     def active(self, hops: int) -> np.ndarray:
         """Nodes where a flow with the given stencil reach is evaluated; checks closure once."""

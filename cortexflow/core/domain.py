@@ -46,6 +46,8 @@ class Domain(abc.ABC):
         Whether the (2d+1)-point Laplacian of extended data is the Laplace-Beltrami
         operator on M (implicit bands: yes; parametrised graphs: no), i.e. whether
         :class:`~cortexflow.flows.Heat` applies.
+    bounded_extension : bool
+        Whether :meth:`extend` takes ``bounded=True`` (default False: limited runs refused).
 
     Methods a subclass provides: :meth:`extend`, :meth:`active`,
     :meth:`quadrature_weights`. :meth:`extend_function`, :meth:`integrate` and
@@ -56,6 +58,8 @@ class Domain(abc.ABC):
     tags = None
     tag_min_dot = TAG_MIN_DOT
     closest_point_laplacian = True
+    #: whether :meth:`extend` takes ``bounded=True`` (the maximum-principle limiter's extension)
+    bounded_extension = False
 
     @property
     def ndim(self) -> int:
@@ -72,7 +76,12 @@ class Domain(abc.ABC):
 
     @abc.abstractmethod
     def extend(self, u: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        """The extension E u: every node takes the value of its point on M (N, m) -> (N, m)."""
+        """The extension E u: every node takes the value of its point on M (N, m) -> (N, m).
+
+        The maximum-principle limiter (:mod:`cortexflow.flows.limiter`) calls it with
+        ``bounded=True``: every value within the range of the data it is interpolated from.
+        A domain that cannot bound its extension leaves the keyword out, and limited runs
+        on it are refused (:attr:`bounded_extension`)."""
 
     @abc.abstractmethod
     def active(self, hops: int) -> np.ndarray:

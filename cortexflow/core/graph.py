@@ -45,6 +45,7 @@ class GraphDomain(Domain):
     """
 
     closest_point_laplacian = False
+    bounded_extension = True
 
     def __init__(self, grid: Grid, phi: Callable[[np.ndarray], np.ndarray],
                  gradient: Callable[[np.ndarray], np.ndarray] | None = None, periodic: bool = True,
@@ -91,8 +92,8 @@ class GraphDomain(Domain):
             self._active[hops] = full_stencil_mask(self.neighbors, hops)
         return self._active[hops]
 
-    def extend(self, u, out=None):
-        """Identity: data on a parametrised surface need no normal extension."""
+    def extend(self, u, out=None, bounded: bool = False):
+        """Identity: data on a parametrised surface need no normal extension (and are their own bound)."""
         u = np.asarray(u, dtype=float)
         if out is None:
             return u.copy()

@@ -19,6 +19,7 @@ from ..kernels.interpolation import (
     quadratic_fit_weights,
     stencil_tags_agree,
 )
+from ..kernels.bounded import central_lines, clip_rows_to_cells, clip_to_cells
 from .grid import Band, StencilError, as_points
 
 __all__ = ["InterpolationPlan", "TagFallback", "TAG_MIN_DOT", "required_half_width"]
@@ -116,8 +117,15 @@ class InterpolationPlan:
                               weights)
         return TagFallback(targets, self.nodes(targets), weights)
 
-    def apply(self, values: np.ndarray, out: np.ndarray | None = None, fallback: "TagFallback | None" = None):
-        """Interpolate band values (N,) or (N, m) at the targets; ``fallback`` rows replace the cubic where given."""
+    def apply(self, values: np.ndarray, out: np.ndarray | None = None, fallback: "TagFallback | None" = None,
+              bounded: bool = False):
+        """Interpolate band values (N,) or (N, m) at the targets; ``fallback`` rows replace the cubic where given.
+
+        ``bounded``: every value is then clipped to the range of the data over the grid cell
+        that contains its point (a fallback row: over its nodes of the same sheet in that
+        cell, or in the stencil if the cell has none), so that no value leaves the data's
+        range (:mod:`cortexflow.kernels.bounded`).
+        """
         values = np.ascontiguousarray(values, dtype=float)
         squeeze = values.ndim == 1
         if squeeze:
@@ -128,7 +136,19 @@ class InterpolationPlan:
         kernel(values, self.line_start, self.frac, out)
         if fallback is not None and len(fallback.targets):
             apply_rows(values, fallback.targets, fallback.nodes, fallback.weights, out)
+        if bounded:
+            self._bound(values, fallback, out)
         return out[:, 0] if squeeze else out
+
+    def _bound(self, values, fallback, out):
+        lines = central_lines(self.frac.shape[1])
+        skip = np.zeros(len(self.line_start), dtype=np.bool_)
+        if fallback is not None and len(fallback.targets):
+            skip[fallback.targets] = True
+            # the central cell's positions in a row of 4^n stencil nodes (digits 1, 2 on every axis)
+            cell = (4 * lines[:, None] + np.arange(1, 3)).reshape(-1)
+            clip_rows_to_cells(values, fallback.targets, fallback.nodes, fallback.weights, cell, out)
+        clip_to_cells(values, self.line_start, lines, skip, out)
 
 
 @dataclass

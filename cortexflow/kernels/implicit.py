@@ -1,0 +1,114 @@
+"""Kernels of the compact p-harmonic stencil and its frozen-coefficient (lagged-diffusivity) operator.
+
+The compact stencil writes the p-harmonic flux through the face between node i and its
++e_d neighbour j as ``k_f (w_j - w_i) / h_d`` with the face coefficient
+``k_f = |P X_f|_eps^(p-2)``, where X_f is the face gradient of :func:`stencils.face_fluxes`
+(compact difference across the face, averaged central differences along it) and P the
+projection onto the tangent space. For data constant along the normals (the closest-point
+extension) the ambient flux is tangent, and its divergence on M is the intrinsic one (the
+closest-point principle; with k = 1 this is the heat flow's Laplacian). The stabilising
+penalty is the stencil's own diagonal ``D_i = sum_faces k_f / h_d^2`` (the operator of
+Macdonald and Ruuth, diag L + (L - diag L) E), so
+
+    A(k) u = sum_faces k_f (E u)_j / h_d^2 - D_i u_i,
+
+whose weights on E u are all non-negative: with a bounded extension an explicit step with
+``dt D_i <= 1`` and an implicit step are convex combinations (a discrete maximum principle).
+"""
+import numba as nb
+import numpy as np
+
+from ._parallel import chunk_bounds
+from .pointwise import orthonormalize, project
+
+
+@nb.njit(parallel=True, cache=True)
+def face_coefficients(w, grad, nbr, G, inv_h, full, p, eps, tags, min_dot, k):
+    """k[i, d, j] = |P X|_eps^(p-2) on the face between node i and its +e_d neighbour, 0 where
+    the face is closed (a node lacks neighbours, or the tags disagree).
+
+    w (N, m) extended data, grad (N, n, m) central gradients, G (N, n, q) level-set gradients.
+    """
+    n_pts, m = w.shape
+    n_axes = inv_h.size
+    n = G.shape[1]
+    q = G.shape[2]
+    n_chunks, size = chunk_bounds(n_pts)
+    for c in nb.prange(n_chunks):
+        Gf = np.empty((n, q))
+        Q = np.empty((n, q))
+        X = np.empty((n, m))
+        J = np.empty((n, m))
+        for i in range(c * size, min(n_pts, (c + 1) * size)):
+            for d in range(n_axes):
+                jn = nbr[i, 2 * d + 1]
+                open_face = jn >= 0 and full[i] and full[jn]
+                if open_face and tags.shape[1] > 0:
+                    dot = 0.0
+                    for t in range(tags.shape[1]):
+                        dot += tags[i, t] * tags[jn, t]
+                    open_face = dot >= min_dot
+                if not open_face:
+                    for j in range(m):
+                        k[i, d, j] = 0.0
+                    continue
+                for a in range(n):
+                    for l in range(q):
+                        Gf[a, l] = 0.5 * (G[i, a, l] + G[jn, a, l])
+                    for j in range(m):
+                        if a == d:
+                            X[a, j] = (w[jn, j] - w[i, j]) * inv_h[d]
+                        else:
+                            X[a, j] = 0.5 * (grad[i, a, j] + grad[jn, a, j])
+                orthonormalize(Gf, Q)
+                project(Q, X, J)
+                for j in range(m):
+                    norm2 = eps * eps
+                    for a in range(n):
+                        norm2 += J[a, j] * J[a, j]
+                    k[i, d, j] = norm2 ** (0.5 * p - 1.0)
+
+
+@nb.njit(inline="always", cache=True)
+def _low_face(k, nbr, i, d, j):
+    lo = nbr[i, 2 * d]
+    return k[lo, d, j] if lo >= 0 else 0.0
+
+
+@nb.njit(parallel=True, cache=True)
+def frozen_operator(w, u, nbr, inv_h2, k, out):
+    """out = sum_faces k_f w_j / h^2 - D u with D = sum_faces k_f / h^2 (w = E u): the compact
+    p-harmonic velocity with coefficients k frozen, stabilised by its own diagonal."""
+    n_pts, m = w.shape
+    n = inv_h2.size
+    n_chunks, size = chunk_bounds(n_pts)
+    for c in nb.prange(n_chunks):
+        for i in range(c * size, min(n_pts, (c + 1) * size)):
+            for j in range(m):
+                s = 0.0
+                diag = 0.0
+                for d in range(n):
+                    hi = nbr[i, 2 * d + 1]
+                    lo = nbr[i, 2 * d]
+                    k_hi = k[i, d, j]
+                    k_lo = _low_face(k, nbr, i, d, j)
+                    if k_hi != 0.0:
+                        s += k_hi * w[hi, j] * inv_h2[d]
+                    if k_lo != 0.0:
+                        s += k_lo * w[lo, j] * inv_h2[d]
+                    diag += (k_hi + k_lo) * inv_h2[d]
+                out[i, j] = s - diag * u[i, j]
+
+
+@nb.njit(parallel=True, cache=True)
+def frozen_diagonal(nbr, inv_h2, k, out):
+    """out[i, j] = D_i = sum of node i's face coefficients / h^2 (the Jacobi preconditioner's part)."""
+    n_pts, n, m = k.shape
+    n_chunks, size = chunk_bounds(n_pts)
+    for c in nb.prange(n_chunks):
+        for i in range(c * size, min(n_pts, (c + 1) * size)):
+            for j in range(m):
+                diag = 0.0
+                for d in range(inv_h2.size):
+                    diag += (k[i, d, j] + _low_face(k, nbr, i, d, j)) * inv_h2[d]
+                out[i, j] = diag
