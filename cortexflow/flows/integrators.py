@@ -9,6 +9,10 @@ then advances u by one step at a time (:meth:`Integrator.step`). The loop around
 - :class:`RKL2`: the second-order Runge-Kutta-Legendre super-time-stepping scheme of
   Meyer, Balsara and Aslam (2014): s stages are stable up to ``dt_euler (s^2 + s - 2) / 4``,
   so a step of s evaluations goes about s / 4 times further than s Euler steps.
+- :class:`SemiImplicit`: lagged-diffusivity implicit Euler, then BDF2, for the compact
+  p-harmonic stencil (:mod:`.semi_implicit`); its step does not shrink with epsilon.
+- :class:`Chebyshev`: exp(t A) of a linear flow by a Chebyshev polynomial
+  (:mod:`.exponential`), one step for the whole time by default.
 """
 from __future__ import annotations
 
@@ -17,9 +21,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..kernels import stencils
-from ..utils import Registry
+from ..utils import Registry, check_number
+from .exponential import DEFAULT_TOLERANCE as CHEBYSHEV_TOLERANCE
+from .exponential import ChebyshevExponential
+from .semi_implicit import DEFAULT_MAX_ITERATIONS, DEFAULT_TOLERANCE, LaggedDiffusivity
 
-__all__ = ["Integrator", "Euler", "RKL2", "Schedule", "INTEGRATORS", "rkl2_stages", "EULER_SAFETY"]
+__all__ = ["Integrator", "Euler", "RKL2", "SemiImplicit", "Chebyshev", "Schedule", "INTEGRATORS", "rkl2_stages",
+           "EULER_SAFETY"]
 
 #: Fraction of the estimated Euler limit 2 / rho taken as stable (covers the power iteration's
 #: approach from below and the usual margin).
@@ -39,6 +47,11 @@ class Integrator:
     """Base class: subclasses set ``name`` and implement :meth:`schedule` and :meth:`step`."""
 
     name = "integrator"
+    #: the limiter when the caller leaves it to the flow (None: the flow's choice, ``regularize(limiter=None)``)
+    default_limiter = None
+
+    def bind(self, op) -> None:
+        """Called once with the run's operator, before :meth:`schedule` (checks and setup)."""
 
     def schedule(self, time: float, dt: float | None, dt_euler: float, min_steps: int) -> Schedule:
         """The steps that reach ``time``; ``dt`` is the caller's request (None: choose)."""
@@ -50,6 +63,10 @@ class Integrator:
     def step(self, op, u: np.ndarray, dt: float, out: np.ndarray) -> None:
         """Write the state one step of length ``dt`` after ``u`` into ``out``."""
         raise NotImplementedError
+
+    def diagnostics(self) -> dict:
+        """What the run's :class:`~cortexflow.flows.stepping.FlowResult` reports of the integrator."""
+        return {}
 
 
 def _steps_to(time, step):
@@ -143,8 +160,119 @@ class RKL2(Integrator):
         out[...] = y1
 
 
+class SemiImplicit(Integrator):
+    """Lagged-diffusivity implicit steps of a compact-stencil p-harmonic flow (:mod:`.semi_implicit`).
+
+    The first step is implicit Euler, the next ones BDF2; under the limiter a BDF2 step that
+    leaves the input's range by more than ``tol`` (relative) is taken again as implicit Euler.
+    The default step is the RKL2 step of ``max_stages`` stages of the linear flow of the same
+    stencil (the heat flow's): it does not depend on epsilon.
+
+    Parameters
+    ----------
+    tol : float in (0, 1)
+        Relative residual of every step's linear solve.
+    max_iterations : int >= 1
+        BiCGStab iterations allowed per solve before :class:`~.semi_implicit.SolverError`.
+    max_stages : int >= 2
+        Sets the default step (above).
+    """
+
+    name = "semi-implicit"
+
+    def __init__(self, tol: float = DEFAULT_TOLERANCE, max_iterations: int = DEFAULT_MAX_ITERATIONS,
+                 max_stages: int = 12):
+        self.tol = check_number("solver_tol", tol, minimum=0.0, maximum=1.0, exclusive_minimum=True,
+                                where="regularize")
+        self.max_iterations = check_number("max_iterations", max_iterations, minimum=1, integer=True,
+                                           where="regularize")
+        self.max_stages = check_number("max_stages", max_stages, minimum=2, integer=True, where="regularize")
+
+    def bind(self, op):
+        if op.constraint is not None:
+            raise ValueError("regularize: scheme='semi-implicit' cannot project its implicit steps onto a value "
+                             "constraint's tangent space; use scheme='rkl2' (the default under a constraint)")
+        self._solver = LaggedDiffusivity(op, self.tol, self.max_iterations)
+        self._stiffness = op.flow.stiffness()
+
+    def schedule(self, time, dt, dt_euler, min_steps):
+        if dt is None:  # the RKL2 steps of the linear stencil, whose Euler limit is stiffness times this flow's
+            plan = RKL2(self.max_stages).schedule(time, None, self._stiffness * dt_euler, min_steps)
+            return Schedule(plan.dt, plan.steps, 1)
+        steps = _steps_to(time, dt)
+        return Schedule(time / steps if steps else dt, steps, 1)
+
+    def prepare(self, u):
+        self._previous = None
+        self.iterations, self.euler_steps = [], []
+
+    def step(self, op, u, dt, out):
+        number = len(self.iterations) + 1
+        x = None
+        if self._previous is not None:
+            x, its = self._solver.bdf2(u, self._previous, dt, number)
+            if op.limiter is not None and np.any(op.limiter.excess(x) > self.tol):
+                self.iterations.append(its)
+                x = None  # BDF2 overshot the range: implicit Euler, which keeps it
+        if x is None:
+            x, its = self._solver.euler(u, dt, number)
+            self.euler_steps.append(number)
+        self.iterations.append(its)
+        self._previous = u.copy()
+        out[...] = x
+
+    def diagnostics(self):
+        return {"iterations": np.asarray(self.iterations, dtype=int),
+                "euler_steps": np.asarray(self.euler_steps, dtype=int)}
+
+
+class Chebyshev(Integrator):
+    """exp(t A) of a linear flow by a Chebyshev polynomial (:mod:`.exponential`).
+
+    One step for the whole time unless a step is asked for; the schedule's ``stages`` is
+    the polynomial's degree (operator evaluations per step). Refuses nonlinear flows, a
+    value constraint and the limiter (all make the flow nonlinear).
+
+    Parameters
+    ----------
+    tol : float in (0, 1)
+        Bound on the neglected coefficients: the error on the operator's spectrum.
+    """
+
+    name = "chebyshev"
+    default_limiter = False  # the polynomial of a linear operator; the limiter is nonlinear
+
+    def __init__(self, tol: float = CHEBYSHEV_TOLERANCE):
+        self.tol = check_number("chebyshev_tol", tol, minimum=0.0, maximum=1.0, exclusive_minimum=True,
+                                where="regularize")
+
+    def bind(self, op):
+        if not op.flow.is_linear or op.constraint is not None or op.limiter is not None:
+            raise ValueError(f"regularize: scheme='chebyshev' is exp(t A) for a linear flow (heat, isotropic) without "
+                             f"constraint or limiter; got {op.flow!r}" + (", a constraint" if op.constraint else "")
+                             + (", the limiter" if op.limiter is not None else ""))
+        self._exponential = ChebyshevExponential(op, op.spectral_radius(), self.tol)
+
+    def schedule(self, time, dt, dt_euler, min_steps):
+        step = time if dt is None else float(dt)
+        steps = _steps_to(time, step) if step > 0 else 0
+        step = time / steps if steps else step
+        return Schedule(step, steps, self._exponential.degree(step) if steps else 0)
+
+    def prepare(self, u):
+        self._steps = 0
+
+    def step(self, op, u, dt, out):
+        self._steps += 1
+        self._exponential(u, dt, out, self._steps)
+
+
 #: the time integrators by name (``regularize(scheme=...)``)
 INTEGRATORS = Registry("scheme", [
-    ("rkl2", RKL2, "second-order Runge-Kutta-Legendre super-time-stepping (default)"),
+    ("rkl2", RKL2, "second-order Runge-Kutta-Legendre super-time-stepping (default except for TV and p < 2)"),
     ("euler", Euler, "explicit Euler at the stability limit"),
+    ("semi-implicit", SemiImplicit, "lagged-diffusivity implicit Euler then BDF2 steps of the compact stencil "
+                                    "(default for TV and p < 2; any epsilon, same steps)"),
+    ("chebyshev", Chebyshev, "exp(t A) of a linear flow (heat, isotropic) by a Chebyshev polynomial: one step, "
+                             "degree ~ sqrt(t rho)"),
 ])

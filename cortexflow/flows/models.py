@@ -7,11 +7,12 @@ extended along the normals. The equations are in docs/math.md.
 """
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import numpy as np
 
-from ..kernels import stencils
+from ..kernels import implicit, stencils
 from ..utils import Registry
 
 __all__ = ["Flow", "Heat", "Beltrami", "PHarmonic", "TotalVariation", "Isotropic", "FLOWS", "flow_from_name"]
@@ -22,10 +23,25 @@ class Flow:
 
     hops = 2
     name = "flow"
+    #: whether the channels share one metric (Beltrami): a per-channel limiter would break that
+    couples_channels = False
+    #: whether the flow is linear in the data: a fixed operator A, exp(t A) (scheme="chebyshev")
+    is_linear = False
+    #: the integrator :func:`~cortexflow.regularize` uses when none is asked for
+    default_scheme = "rkl2"
 
     def stiffness(self) -> float:
         """Upper bound of the flow's diffusion coefficient (1 for heat and Beltrami)."""
         return 1.0
+
+    def for_domain(self, domain) -> "Flow":
+        """The flow as it runs on ``domain`` (a choice left to the domain made): itself by default."""
+        return self
+
+    def linearised(self) -> "Flow":
+        """The linear flow of the same stencil, whose spectral radius (times :meth:`stiffness`)
+        bounds this flow's: the projected isotropic flow for the face-flux stencils."""
+        return self if self.hops == 1 else PHarmonic(2.0, stencil="projected")
 
     def parameters(self) -> dict:
         return {}
@@ -75,6 +91,7 @@ class Heat(Flow):
 
     hops = 1
     name = "heat"
+    is_linear = True
 
     def penalized_velocity(self, bm, u, w, work, penalty, out):
         stencils.laplacian(w, u, bm.neighbors, 1.0 / bm.spacing ** 2, bm.active(1),
@@ -98,23 +115,67 @@ class PHarmonic(Flow):
         |Du|_eps = sqrt(|Du|^2 + epsilon^2) regularizes the flux where Du = 0,
         in data units per length unit; ignored for p = 2. The stable time step
         shrinks like epsilon^(2-p).
+    stencil : {"compact", "projected"}, optional
+        "projected": the paper's projected face fluxes ``sqrt(g0) P X / |P X|_eps^(2-p)``;
+        "compact": the flux across a face is ``k_f (w_j - w_i) / h`` with the face
+        coefficient ``k_f = |P X|_eps^(p-2)`` (the closest-point form; monotone, so with the
+        limiter its values keep the input's range; :mod:`cortexflow.kernels.implicit`),
+        which the semi-implicit scheme solves. Default (None): compact for p < 2 on domains
+        whose (2n+1)-point Laplacian is the Laplace-Beltrami operator (implicit bands),
+        projected for p = 2 and on parametrised graphs (:meth:`for_domain`).
     """
 
     p: float = 2.0
     epsilon: float = 1e-2
+    stencil: str | None = None
 
     def __post_init__(self):
         if not np.isfinite(self.p) or not (1.0 <= self.p <= 2.0):
             raise ValueError(f"PHarmonic: p must be in [1, 2], got {self.p}")
         if not np.isfinite(self.epsilon) or self.epsilon <= 0:
             raise ValueError(f"PHarmonic: epsilon must be > 0 (it regularizes |Du| near 0), got {self.epsilon}")
+        if self.p == 2.0 and self.stencil is None:
+            self.stencil = "projected"
+        if self.stencil not in (None, "compact", "projected"):
+            raise ValueError(f"PHarmonic: stencil must be 'compact' or 'projected', got {self.stencil!r}")
         self.name = "isotropic" if self.p == 2.0 else ("tv" if self.p == 1.0 else "pharmonic")
 
     def stiffness(self):
         return 1.0 if self.p == 2.0 else self.epsilon ** (self.p - 2.0)
 
+    @property
+    def is_linear(self):
+        return self.p == 2.0
+
+    def for_domain(self, domain):
+        if self.stencil is not None:
+            return self
+        flow = copy.copy(self)
+        flow.stencil = "compact" if domain.closest_point_laplacian else "projected"
+        return flow
+
+    @property
+    def default_scheme(self):
+        return "semi-implicit" if self.stencil == "compact" and self.p < 2.0 else "rkl2"
+
+    def linearised(self):
+        return Heat() if self.stencil == "compact" else super().linearised()
+
     def parameters(self):
-        return {"p": self.p, "epsilon": self.epsilon}
+        chosen = {} if self.stencil is None else {"stencil": self.stencil}  # None: the domain's (for_domain)
+        return {"p": self.p, "epsilon": self.epsilon, **chosen}
+
+    def face_coefficients(self, bm, w, work):
+        """The compact stencil's face coefficients k (N, n, m) of data w = E u (in ``work.flux``)."""
+        full = _central(bm, w, work)
+        implicit.face_coefficients(w, work.grad, bm.neighbors, bm.normals, 1.0 / bm.spacing, full, float(self.p),
+                                   float(self.epsilon), work.tags, work.min_dot, work.flux)
+        return work.flux
+
+    def penalized_velocity(self, bm, u, w, work, penalty, out):
+        if self.stencil == "projected":
+            return super().penalized_velocity(bm, u, w, work, penalty, out)
+        implicit.frozen_operator(w, u, bm.neighbors, 1.0 / bm.spacing ** 2, self.face_coefficients(bm, w, work), out)
 
     def velocity(self, bm, w, work, out):
         full = _central(bm, w, work)
@@ -132,14 +193,14 @@ class Isotropic(PHarmonic):
     """Isotropic diffusion in the paper's projected form (p = 2)."""
 
     def __init__(self):
-        super().__init__(2.0)
+        super().__init__(2.0, stencil="projected")
 
 
 class TotalVariation(PHarmonic):
-    """Total-variation flow (p = 1) with |Du| regularized by ``epsilon``."""
+    """Total-variation flow (p = 1) with |Du| regularized by ``epsilon`` (stencils: :class:`PHarmonic`)."""
 
-    def __init__(self, epsilon: float = 1e-2):
-        super().__init__(1.0, epsilon)
+    def __init__(self, epsilon: float = 1e-2, stencil: str | None = None):
+        super().__init__(1.0, epsilon, stencil)
 
 
 @dataclass(repr=False)
@@ -162,6 +223,7 @@ class Beltrami(Flow):
 
     beta: float = 1.0
     form: str = "closed"
+    couples_channels = True
 
     def __post_init__(self):
         if not np.isfinite(self.beta) or self.beta <= 0:

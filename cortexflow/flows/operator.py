@@ -22,7 +22,7 @@ import numpy as np
 
 from ..core.domain import Domain
 from ..utils import check_type
-from .models import Flow, PHarmonic
+from .models import Flow
 
 __all__ = ["ClosestPointOperator", "Workspace", "POWER_ITERATIONS"]
 
@@ -55,44 +55,59 @@ class ClosestPointOperator:
     """u -> F(E u) - penalty c(x) (u - E u) for one flow on one domain, m channels.
 
     With a value constraint, the velocity is projected onto the tangent space
-    of the target manifold at u (gradient projection, paper eqs. 18, 20).
+    of the target manifold at u (gradient projection, paper eqs. 18, 20). With a
+    ``limiter`` (the maximum-principle limiter, :class:`.limiter.RangeLimiter`) E is the
+    bounded extension: every value inside the range of the nodes it is interpolated from.
     """
 
-    def __init__(self, domain: Domain, flow: Flow, m: int, constraint=None):
+    def __init__(self, domain: Domain, flow: Flow, m: int, constraint=None, limiter=None):
         check_type("domain", domain, Domain, "a Domain (BandedManifold, GraphDomain, ...)", "regularize")
         check_type("flow", flow, Flow, "a Flow (Heat(), Beltrami(beta), ...)", "regularize")
+        flow = flow.for_domain(domain)
         if flow.hops == 1 and not domain.closest_point_laplacian:
             raise ValueError(f"{flow!r} is the closest-point Laplacian of implicit domains; on {domain.name} "
                              "use Isotropic() (or PHarmonic(2)) for isotropic diffusion")
+        if getattr(flow, "stencil", None) == "compact" and not domain.closest_point_laplacian:
+            raise ValueError(f"{flow!r}: the compact stencil needs the closest-point extension of implicit domains; "
+                             f"on {domain.name} use stencil='projected'")
         domain.active(flow.hops)  # stencil closure check, with a clear error
-        self.domain, self.flow, self.constraint = domain, flow, constraint
+        self.domain, self.flow, self.constraint, self.limiter = domain, flow, constraint, limiter
+        self.bounded = limiter is not None
         self.work = Workspace(domain, m)
         self.penalty = float(np.sum(2.0 / np.asarray(domain.spacing, dtype=float) ** 2))
 
+    def extend(self, u, out=None):
+        """E u, bounded if the operator is (the limiter's extension)."""
+        if self.bounded:
+            return self.domain.extend(u, out, bounded=True)
+        return self.domain.extend(u, out)
+
     def __call__(self, u, out):
-        w = self.domain.extend(u, self.work.extended)
+        w = self.extend(u, self.work.extended)
         self.flow.penalized_velocity(self.domain, u, w, self.work, self.penalty, out)
         if self.constraint is not None:
             self.constraint.project_velocity(self.domain, u, out)
         return out
 
     def energy(self, u) -> float:
-        w = self.domain.extend(u, self.work.extended)
+        w = self.extend(u, self.work.extended)
         return self.domain.integrate(self.flow.energy_density(self.domain, w, self.work))
 
     def spectral_radius(self, iterations: int = POWER_ITERATIONS, seed: int = 0) -> float:
         """Estimate of the largest |eigenvalue| of the linear(ised) operator, by power iteration.
 
         For nonlinear flows the iteration runs on the linear flow of the same stencil
-        (isotropic diffusion) and the flow's stiffness bound scales the result. The
-        estimate is remembered per domain and stencil (it depends on the geometry alone).
+        (:meth:`Flow.linearised`: isotropic diffusion for the face fluxes, heat for the
+        compact stencil) and the flow's stiffness bound scales the result. The estimate is
+        remembered per domain and stencil (it depends on the geometry alone).
         """
         domain = self.domain
-        key = (self.flow.hops, float(domain.tag_min_dot), int(iterations), int(seed))
+        linear_flow = self.flow.linearised()
+        key = (repr(linear_flow), float(domain.tag_min_dot), int(iterations), int(seed))
         memo = _RADII.setdefault(domain, {})
         if key not in memo:
-            # One channel, no value constraint: the linear flow of the same stencil.
-            linear = ClosestPointOperator(domain, self.flow if self.flow.hops == 1 else PHarmonic(2.0), 1)
+            # One channel, no value constraint, unbounded extension: the linear flow of the same stencil.
+            linear = ClosestPointOperator(domain, linear_flow, 1)
             rng = np.random.default_rng(seed)
             x = rng.standard_normal((len(domain), 1))
             y = np.empty_like(x)

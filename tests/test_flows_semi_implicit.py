@@ -1,0 +1,179 @@
+"""The compact p-harmonic stencil and its semi-implicit (lagged-diffusivity) steps."""
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import cortexflow as cf
+from cortexflow.flows import ClosestPointOperator, SolverError
+from data_synth.surfaces import sphere_points
+
+SPHERE = cf.ImplicitManifold.sphere()
+
+
+@pytest.fixture(scope="module")
+def sphere_band():
+    return cf.BandedManifold.from_implicit(SPHERE, 0.1, [-1] * 3, [1] * 3)
+
+
+def _noisy_cap(bm, sigma=0.2, seed=0):
+    rng = np.random.default_rng(seed)
+    return bm.extend(bm.extend_function(lambda x: (x[:, 2] > 0.3).astype(float)) + sigma * rng.standard_normal(len(bm)))
+
+
+def test_compact_stencil_with_p_2_is_the_heat_flow(sphere_band):
+    bm = sphere_band
+    u = bm.extend(np.random.default_rng(1).standard_normal((len(bm), 2)))
+    heat = ClosestPointOperator(bm, cf.Heat(), 2)(u, np.empty_like(u))
+    compact = ClosestPointOperator(bm, cf.PHarmonic(2.0, stencil="compact"), 2)(u, np.empty_like(u))
+    # on the nodes whose neighbours all have their 2n neighbours; elsewhere the face gradient
+    # cannot be formed and the face is closed (as in the projected face fluxes)
+    full = bm.active(1)
+    inner = full & np.all(full[bm.band.neighbors], axis=1)
+    assert inner.mean() > 0.5
+    assert np.max(np.abs(compact - heat)[inner]) <= 1e-12 * np.max(np.abs(heat))
+
+
+def test_semi_implicit_heat_converges_at_second_order_in_time_and_to_the_exact_solution():
+    """Compact p = 2 (the heat flow) with semi-implicit steps (implicit Euler, then BDF2), u0 = z,
+    t = 0.5: against the semi-discrete solution exp(t A) u0 (Chebyshev, to 1e-10) the time error
+    falls at second order; against the exact exp(-2t) z the error reaches the spatial one."""
+    bm = cf.BandedManifold.from_implicit(SPHERE, 0.05, [-1] * 3, [1] * 3)
+    points = sphere_points(2000)
+    exact = np.exp(-1.0) * points[:, 2]
+    u0 = bm.extend_function(lambda x: x[:, 2])
+    flow = cf.PHarmonic(2.0, stencil="compact")
+    semi_discrete = bm.sample(cf.regularize(bm, u0, flow, 0.5, scheme="chebyshev", record_energy=False).u, points)[:, 0]
+    errors, exact_errors = [], []
+    for steps in (10, 20, 40):
+        res = cf.regularize(bm, u0, flow, 0.5, scheme="semi-implicit", dt=0.5 / steps, solver_tol=1e-10,
+                            record_energy=False, limiter=False)
+        assert res.steps == steps and list(res.diagnostics["euler_steps"]) == [1]  # then BDF2 throughout
+        got = bm.sample(res.u, points)[:, 0]
+        errors.append(np.max(np.abs(got - semi_discrete)) / np.max(exact))
+        exact_errors.append(np.max(np.abs(got - exact)) / np.max(exact))
+    orders = np.log(np.array(errors[:-1]) / errors[1:]) / np.log(2)
+    assert np.all(orders > 1.7), errors
+    spatial = np.max(np.abs(semi_discrete - exact)) / np.max(exact)
+    assert spatial < 8e-4 and exact_errors[-1] < 2 * spatial, (spatial, exact_errors)
+
+
+@pytest.mark.parametrize("flow", [cf.TotalVariation(1e-2), cf.PHarmonic(1.5, 1e-2)], ids=["tv", "p=1.5"])
+def test_semi_implicit_converges_to_the_fine_step_explicit_flow(sphere_band, flow):
+    bm = sphere_band
+    u0 = _noisy_cap(bm)
+    points = sphere_points(3000)
+    t = 0.02
+    ref = bm.sample(cf.regularize(bm, u0, flow, t, scheme="rkl2", max_stages=4, min_steps=300,
+                                  record_energy=False).u, points)
+    change = np.linalg.norm(ref - bm.sample(u0, points))
+    errors = []
+    for steps in (4, 8, 16):
+        res = cf.regularize(bm, u0, flow, t, min_steps=steps, solver_tol=1e-8)
+        assert res.scheme == "semi-implicit" and res.steps == steps
+        assert len(res.diagnostics["iterations"]) >= steps
+        assert np.all(np.diff(res.energies) < 0), res.energies
+        errors.append(np.linalg.norm(bm.sample(res.u, points) - ref) / change)
+    # BDF2: second order until the reference's own error (about 2e-5 of the change) is reached
+    assert np.log(errors[0] / errors[1]) / np.log(2) > 1.5, errors
+    assert errors[1] < 1e-3 and errors[2] < errors[1], errors
+
+
+def test_solver_cost_does_not_grow_with_one_over_epsilon(sphere_band):
+    """The explicit step shrinks tenfold from epsilon 1e-2 to 1e-3; the semi-implicit step and its
+    Krylov iterations stay about the same."""
+    bm = sphere_band
+    u0 = _noisy_cap(bm)
+    runs = {eps: cf.regularize(bm, u0, cf.TotalVariation(eps), 0.02, record_energy=False) for eps in (1e-2, 1e-3)}
+    assert runs[1e-2].steps == runs[1e-3].steps
+    its = {eps: r.diagnostics["iterations"].sum() for eps, r in runs.items()}
+    assert its[1e-3] <= 1.5 * its[1e-2], its
+    assert runs[1e-3].dt_euler < 0.2 * runs[1e-2].dt_euler
+
+
+def test_compact_tv_keeps_a_sharp_edge_in_range_without_the_safety_clip(sphere_band):
+    bm = sphere_band
+    u0 = bm.extend_function(lambda x: (x[:, 2] > 0.3).astype(float))
+    # the stencil is monotone: explicit steps with dt max D <= 1 (half the Euler limit here) need no
+    # clip; BDF2 steps (second order, not positive) that overshoot by more than the solver tolerance
+    # (1e-4) are taken again by implicit Euler, so the clip removes solver residue only (without the
+    # switch: 1.1e-3 of the jump, measured)
+    implicit = cf.regularize(bm, u0, cf.TotalVariation(1e-2), 0.005, record_energy=False)
+    explicit = cf.regularize(bm, u0, cf.TotalVariation(1e-2), 0.005, scheme="euler", dt=0.5 * implicit.dt_euler,
+                             record_energy=False)
+    for res, clip in ((explicit, 1e-12), (implicit, 1e-4)):
+        assert res.u.min() >= -1e-12 and res.u.max() <= 1 + 1e-12
+        assert res.largest_clip <= clip, (res.scheme, res.largest_clip)
+    switched = implicit.diagnostics["euler_steps"]
+    assert switched[0] == 1 and 1 < len(switched) < implicit.steps, switched  # the switch acted, not everywhere
+    res = cf.regularize(bm, u0, cf.TotalVariation(1e-2, stencil="projected"), 0.005, scheme="euler",
+                        dt=0.5 * implicit.dt_euler, record_energy=False)
+    assert res.largest_clip > 1e-6  # the projected stencil is not: the test can fail
+
+
+def test_semi_implicit_keeps_tv_sharper_than_heat(sphere_band):
+    """Edge contrast of a noisy cap when the noise has fallen to the same level."""
+    bm = sphere_band
+    u0 = _noisy_cap(bm, sigma=0.3)
+    points = sphere_points(4000)
+    flat = np.abs(points[:, 2] - 0.3) > 0.25
+    above = (points[:, 2] > 0.35) & (points[:, 2] < 0.45)
+    below = (points[:, 2] < 0.25) & (points[:, 2] > 0.15)
+    clean = (points[:, 2] > 0.3).astype(float)
+
+    def run(flow, t_max):
+        state = {}
+
+        def measure(step, t, u):
+            v = bm.sample(u, points)[:, 0]
+            state["contrast"] = v[above].mean() - v[below].mean()
+            return np.sqrt(np.mean((v - clean)[flat] ** 2)) <= 0.12
+
+        res = cf.regularize(bm, u0, flow, t_max, dt=t_max / 100, callback=measure, record_energy=False)
+        assert res.stop_reason == "callback", flow
+        return state["contrast"]
+
+    assert run(cf.TotalVariation(0.02), 0.1) > run(cf.Heat(), 0.05) + 0.05
+
+
+def test_errors_name_the_flow_the_step_and_the_residual(sphere_band):
+    bm = sphere_band
+    u0 = _noisy_cap(bm)
+    with pytest.raises(SolverError, match=r"semi-implicit step 1 of the tv flow did not converge: relative residual "
+                                          r"[0-9.e-]+ \(channel 0\) after 1 BiCGStab iterations"):
+        cf.regularize(bm, u0, cf.TotalVariation(1e-2), 0.02, solver_tol=1e-12, max_iterations=1)
+    with pytest.raises(ValueError, match="needs a flow on the compact stencil"):
+        cf.regularize(bm, u0, cf.Heat(), 0.01, scheme="semi-implicit")
+    with pytest.raises(ValueError, match="needs a flow on the compact stencil"):
+        cf.regularize(bm, u0, cf.TotalVariation(stencil="projected"), 0.01, scheme="semi-implicit")
+    with pytest.raises(ValueError, match=r"solver_tol must be a finite number > 0 and <= 1"):
+        cf.regularize(bm, u0, cf.TotalVariation(), 0.01, solver_tol=0.0)
+    with pytest.raises(ValueError, match="stencil must be 'compact' or 'projected'"):
+        cf.PHarmonic(1.5, stencil="fancy")
+    unit = bm.extend_function(lambda x: x / np.linalg.norm(x, axis=1, keepdims=True))
+    with pytest.raises(ValueError, match="cannot project its implicit steps onto a value constraint"):
+        cf.regularize(bm, unit, cf.TotalVariation(), 0.01, scheme="semi-implicit", constraint=cf.flows.UnitNorm())
+    res = cf.regularize(bm, unit, cf.TotalVariation(0.1), 1e-4, constraint=cf.flows.UnitNorm(), record_energy=False)
+    assert res.scheme == "rkl2"  # the default under a constraint
+
+
+_SCRIPT = """
+import hashlib, numpy as np, cortexflow as cf
+bm = cf.BandedManifold.from_implicit(cf.ImplicitManifold.sphere(), 0.1, [-1] * 3, [1] * 3)
+rng = np.random.default_rng(0)
+u0 = bm.extend(bm.extend_function(lambda x: (x[:, 2] > 0.3).astype(float)) + 0.2 * rng.standard_normal(len(bm)))
+res = cf.regularize(bm, u0, cf.TotalVariation(1e-2), 0.01, record_energy=False)
+print(hashlib.sha256(res.u.tobytes()).hexdigest())
+"""
+
+
+def test_bit_identical_across_processes_and_thread_counts():
+    import os
+
+    digests = set()
+    for threads in ("1", "2"):
+        env = dict(os.environ, NUMBA_NUM_THREADS=threads)
+        out = subprocess.run([sys.executable, "-c", _SCRIPT], capture_output=True, text=True, env=env, check=True)
+        digests.add(out.stdout.strip())
+    assert len(digests) == 1, digests
