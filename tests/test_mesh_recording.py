@@ -63,12 +63,18 @@ def test_regularized_operator_equals_frame_by_frame(two_spheres):
     V, C, T = len(mesh.vertices), 6, 4
     phi = np.cos(mesh.vertices @ rng.standard_normal((3, C)))  # smooth columns
     X = rng.standard_normal((C, T))
-    R, _ = regularize_operator(ls, phi, cf.Heat(), 0.05)
+    R, results = regularize_operator(ls, phi, cf.Heat(), 0.05)
+    assert not any(r.limited for r in results)  # the limiter is nonlinear: the operator runs without it
     frames = (phi @ X).T[:, :, None]
-    per_frame, _ = regularize_vertices(ls, frames, cf.Heat(), 0.05)
+    per_frame, _ = regularize_vertices(ls, frames, cf.Heat(), 0.05, limiter=False)
     for t in range(T):
         expected = per_frame[t, :, 0]
         assert np.linalg.norm(R @ X[:, t] - expected) <= 1e-10 * np.linalg.norm(expected)
+    # the default frame-by-frame run is limited (it keeps each frame's range) and so is not R x
+    limited, results = regularize_vertices(ls, frames, cf.Heat(), 0.05)
+    assert all(r.limited for r in results)
+    for t in range(T):
+        assert limited[t].min() >= frames[t].min() - 1e-12 and limited[t].max() <= frames[t].max() + 1e-12
     with pytest.raises(ValueError, match="not linear"):
         regularize_operator(ls, phi, cf.Beltrami(1.0), 0.05)
 
@@ -81,7 +87,8 @@ def test_heat_in_the_subspace_equals_heat_per_frame(two_spheres):
     X = rng.standard_normal((C, 3)) @ rng.standard_normal((3, T))  # rank 3
     f = regularize_recording(ls, phi, X, cf.Heat(), 0.05)
     assert f.rank == 3 and f.discarded < 1e-12
-    per_frame, _ = regularize_vertices(ls, (phi @ X).T[:, :, None], cf.Heat(), 0.05)
+    assert not any(r.limited for r in f.results)
+    per_frame, _ = regularize_vertices(ls, (phi @ X).T[:, :, None], cf.Heat(), 0.05, limiter=False)
     np.testing.assert_allclose(f.frames(0, T), per_frame, rtol=0, atol=1e-10 * np.abs(per_frame).max())
 
 

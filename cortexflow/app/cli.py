@@ -19,6 +19,7 @@ import traceback
 from pathlib import Path
 
 from ..flows.constraints import CONSTRAINTS
+from ..flows.integrators import INTEGRATORS
 from ..flows.models import FLOWS
 from ..io.export import EXPORT_FORMATS
 from ..io.hdf5 import DTYPES
@@ -91,6 +92,8 @@ def _add_flow(p):
     g.add_argument("--p", type=_number(float, 1.0, exclusive=False, maximum=2.0), default=1.5,
                    help="p-harmonic exponent in [1, 2] (default 1.5)")
     g.add_argument("--epsilon", type=_number(float, 0.0), help="TV / p-harmonic regularization of |grad u|")
+    g.add_argument("--scheme", choices=INTEGRATORS.names,
+                   help="time integrator (default: the flow's): " + INTEGRATORS.help())
     g.add_argument("--constraint", choices=CONSTRAINTS.names, default="none",
                    help="constraint on the values (default none): " + CONSTRAINTS.help())
     g.add_argument("--spacing", type=_number(float, 0.0), help="grid spacing in mesh units "
@@ -238,6 +241,8 @@ def _regularize_section(args):
         reg["fwhm"] = args.fwhm
     if args.epsilon is not None:
         reg["epsilon"] = args.epsilon
+    if args.scheme is not None:
+        reg["scheme"] = args.scheme
     return reg
 
 

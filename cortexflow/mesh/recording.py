@@ -6,7 +6,8 @@ make a recording of any length cost about as much as C frames:
 
 - A linear flow (heat, isotropic diffusion) commutes with ``Phi``: regularizing its C
   columns once gives the regularized operator ``R`` (V x C), and every frame is
-  ``R x_t`` (:func:`regularize_operator`).
+  ``R x_t`` (:func:`regularize_operator`). The maximum-principle limiter is nonlinear,
+  so these runs go without it (``limiter=False``), equal to frame-by-frame runs without it.
 - A coupled flow whose channels share one metric (the vector Beltrami flow of the
   paper, the vectorial p-harmonic and TV flows) commutes with orthogonal mixing of its
   channels, ``flow(U Q) = flow(U) Q``. With the SVD of the sensor data
@@ -22,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..flows import Beltrami, Flow, Heat, PHarmonic
+from ..flows import Beltrami, Flow, PHarmonic
 from ..utils import Registry, check_number, logger
 from .smoothing import regularize_vertices
 
@@ -42,11 +43,12 @@ COUPLINGS = Registry("coupling", [
 
 
 def is_linear(flow: Flow) -> bool:
-    """Heat and isotropic diffusion (p = 2) are linear; the edge-preserving flows are not."""
-    return isinstance(flow, Heat) or (isinstance(flow, PHarmonic) and flow.p == 2.0)
+    """Heat and isotropic diffusion (p = 2) are linear (:attr:`Flow.is_linear`); the edge-preserving
+    flows are not. A linear flow is an operator only without the (nonlinear) limiter."""
+    return bool(flow.is_linear)
 
 
-def regularize_operator(levelset, operator, flow: Flow, time: float, *, progress=None):
+def regularize_operator(levelset, operator, flow: Flow, time: float, *, progress=None, scheme=None):
     """The regularized operator ``R`` (V x C): the linear flow applied to every column of ``operator``.
 
     Parameters
@@ -58,11 +60,14 @@ def regularize_operator(levelset, operator, flow: Flow, time: float, *, progress
         A linear flow (:func:`is_linear`).
     time : float
         Diffusion time in (mesh unit)^2.
+    scheme : str, optional
+        Time integrator (default: the flow's, RKL2; "chebyshev" takes one polynomial step).
 
     Returns
     -------
     R : (V, C) float64
-        ``R @ x`` equals the flow applied to ``operator @ x`` for every x (to rounding).
+        ``R @ x`` equals the flow applied to ``operator @ x`` for every x (to rounding), run
+        without the limiter (``regularize_vertices(..., limiter=False)``).
     results : list of FlowResult
     """
     if not is_linear(flow):
@@ -71,7 +76,8 @@ def regularize_operator(levelset, operator, flow: Flow, time: float, *, progress
     op = np.asarray(operator, dtype=float)
     if op.ndim != 2:
         raise ValueError(f"regularize_operator: operator must be (V, C), got shape {op.shape}")
-    out, results = regularize_vertices(levelset, op[None], flow, time, progress=progress)
+    out, results = regularize_vertices(levelset, op[None], flow, time, progress=progress, limiter=False,
+                                       scheme=scheme)
     return out[0], results
 
 
@@ -159,7 +165,7 @@ def subspace(data, rank_tolerance: float = 0.0, name: str = "signals"):
 
 
 def regularize_recording(levelset, operator, data, flow: Flow, time: float, *, rank_tolerance: float = 0.0,
-                         progress=None, name: str = "signals") -> RecordingFactors:
+                         progress=None, name: str = "signals", scheme=None) -> RecordingFactors:
     """Regularize every frame of a recording with one flow that couples them (or a linear flow).
 
     The coupled flow runs on the r columns ``operator @ U S`` of the data's sensor subspace
@@ -180,10 +186,13 @@ def regularize_recording(levelset, operator, data, flow: Flow, time: float, *, r
     time : float
     rank_tolerance : float
         See :func:`subspace`; the rank kept is reported.
+    scheme : str, optional
+        Time integrator (default: the flow's).
 
     Returns
     -------
     RecordingFactors
+        Runs without the limiter (a per-channel clip breaks the equivariance).
     """
     op = np.asarray(operator, dtype=float)
     U, S, Vt, discarded = subspace(data, rank_tolerance, name)
@@ -192,5 +201,6 @@ def regularize_recording(levelset, operator, data, flow: Flow, time: float, *, r
     logger.info("%s: %d frames in a subspace of rank %d (%.2g of the data's norm left out)", name, Vt.shape[1],
                 len(S), discarded)
     columns = op @ (U * S)
-    spatial, results = regularize_vertices(levelset, columns[None], flow, time, progress=progress)
+    spatial, results = regularize_vertices(levelset, columns[None], flow, time, progress=progress, limiter=False,
+                                           scheme=scheme)
     return RecordingFactors(spatial[0], Vt, S, len(S), discarded, results)

@@ -83,7 +83,8 @@ def _separable(flow, constraint):
     return constraint is None and isinstance(flow, (Heat, PHarmonic))
 
 
-def regularize_vertices(levelset, frames, flow, time: float, *, constraint=None, progress=None):
+def regularize_vertices(levelset, frames, flow, time: float, *, constraint=None, progress=None, limiter=None,
+                        scheme=None):
     """Regularize frames of vertex values on a mesh's level set.
 
     Parameters
@@ -99,6 +100,11 @@ def regularize_vertices(levelset, frames, flow, time: float, *, constraint=None,
         Value constraint (:mod:`cortexflow.flows.constraints`), evaluated per frame.
     progress : bool, optional
         Progress bars (default: the package logger's level).
+    limiter : bool, optional
+        The maximum-principle limiter (:func:`cortexflow.regularize`; default: the flow's);
+        a limited run is sampled at the vertices with the bounded interpolation.
+    scheme : str or Integrator, optional
+        The time integrator (:func:`cortexflow.regularize`; default: the flow's).
 
     Returns
     -------
@@ -112,7 +118,8 @@ def regularize_vertices(levelset, frames, flow, time: float, *, constraint=None,
         results = []
         for part, ls in zip(levelset.parts, levelset.levelsets):
             out[:, part.vertices], part_results = regularize_vertices(ls, frames[:, part.vertices], flow, time,
-                                                                      constraint=constraint, progress=progress)
+                                                                      constraint=constraint, progress=progress,
+                                                                      limiter=limiter, scheme=scheme)
             results.extend(part_results)
         return out, results
     T, V, m = frames.shape
@@ -123,14 +130,14 @@ def regularize_vertices(levelset, frames, flow, time: float, *, constraint=None,
         return np.array(frames, dtype=float), []
     if _separable(flow, constraint):  # every frame's channels in one run
         result = regularize(levelset.manifold, vertex_to_band(levelset, frames.transpose(1, 0, 2).reshape(V, T * m)),
-                            flow, time, progress=progress)
-        regularized = band_to_vertices(levelset, result.u).reshape(V, T, m).transpose(1, 0, 2)
+                            flow, time, progress=progress, limiter=limiter, scheme=scheme)
+        regularized = band_to_vertices(levelset, result.u, result.limited).reshape(V, T, m).transpose(1, 0, 2)
         return _keep_outside(levelset, frames, regularized), [result]
     out, results = [], []
     for frame in frames:
         result = regularize(levelset.manifold, vertex_to_band(levelset, frame), flow, time, constraint=constraint,
-                            progress=progress)
-        out.append(band_to_vertices(levelset, result.u))
+                            progress=progress, limiter=limiter, scheme=scheme)
+        out.append(band_to_vertices(levelset, result.u, result.limited))
         results.append(result)
     return _keep_outside(levelset, frames, np.stack(out)), results
 

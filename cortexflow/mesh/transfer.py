@@ -38,7 +38,8 @@ def vertex_to_band(level_set: MeshLevelSet, values) -> np.ndarray:
     return np.einsum("nkm,nk->nm", vals[corners], w)
 
 
-def band_to_vertices(level_set: MeshLevelSet, u) -> np.ndarray:
-    """Vertex values (V,) or (V, m) from band data (N,) or (N, m) by tagged cubic interpolation."""
+def band_to_vertices(level_set: MeshLevelSet, u, bounded: bool = False) -> np.ndarray:
+    """Vertex values (V,) or (V, m) from band data (N,) or (N, m) by tagged cubic interpolation;
+    ``bounded`` keeps every value inside the data's range over its cell (for limited flows)."""
     u = _as_2d(u, len(level_set.band), "band_to_vertices: u")
-    return level_set.manifold.sample(u, level_set.vertices, point_tags=level_set.vertex_tags())
+    return level_set.manifold.sample(u, level_set.vertices, point_tags=level_set.vertex_tags(), bounded=bounded)

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..flows.constraints import CONSTRAINTS
+from ..flows.integrators import INTEGRATORS
 from ..flows.models import FLOWS
 from ..io.hdf5 import DTYPES
 from ..mesh.recording import COUPLINGS
@@ -138,6 +139,8 @@ SCHEMA = {
         "beta": Key(_NUM, 1.0, minimum=0.0, exclusive_minimum=True),
         "p": Key(_NUM, 1.5, minimum=1.0, maximum=2.0, help="exponent of the p-harmonic flow"),
         "epsilon": Key(_NUM, None, minimum=0.0, exclusive_minimum=True),
+        "scheme": Key(str, None, choices=INTEGRATORS.names,
+                      help="time integrator (default: the flow's, semi-implicit for tv and pharmonic, else rkl2)"),
         "coupling": Key(str, None, choices=COUPLINGS.names,
                         help="joint: one metric for all frames of a recording (default for [sensors]); "
                              "frame: each frame its own (default for [values])"),

@@ -204,7 +204,8 @@ def _run(config, key, output, cache, quiet):
         levelset = levelset.with_mask(mask)
         logger.info("mask: the flows run on %d of %d vertices; the others keep their values", mask.sum(), len(mask))
     regularizer = steps.Regularizer(levelset, reg["flow"], time=reg["time"], fwhm=reg["fwhm"], beta=reg["beta"],
-                                    p=reg["p"], epsilon=reg["epsilon"], constraint=reg["constraint"])
+                                    p=reg["p"], epsilon=reg["epsilon"], constraint=reg["constraint"],
+                                    scheme=reg["scheme"])
     if "mask" in config:
         regularizer.parameters["mask"] = config["mask"]["path"]
     if "values" in config:
@@ -261,10 +262,12 @@ def _regularized_recording(cache, config, levelset, regularizer, op, X):
         logger.info("regularizing the recording (%s flow, %s): %d sensor columns on %d band nodes", reg["flow"],
                     "the operator" if linear else "the sensor subspace", op.shape[1], levelset.band_size)
         if linear:
-            R, results = regularize_operator(levelset, op, regularizer.flow, regularizer.time)
+            R, results = regularize_operator(levelset, op, regularizer.flow, regularizer.time,
+                                             scheme=regularizer.scheme)
             return {"spatial": R, "temporal": X, **_energies(results)}
         flow, time = joint_flow(regularizer.flow, regularizer.time, T)
-        f = regularize_recording(levelset, op, X, flow, time, rank_tolerance=reg["rank_tolerance"])
+        f = regularize_recording(levelset, op, X, flow, time, rank_tolerance=reg["rank_tolerance"],
+                                 scheme=regularizer.scheme)
         return {"spatial": f.spatial, "temporal": f.temporal, "singular_values": f.singular_values,
                 "discarded": np.float64(f.discarded), **_energies(f.results)}
 

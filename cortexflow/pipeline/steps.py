@@ -28,6 +28,7 @@ from typing import Callable
 import numpy as np
 
 from ..flows import constraints as _constraints
+from ..flows import integrators as _integrators
 from ..io import Writer
 from ..utils import check_option
 from .backends import run_frames
@@ -294,6 +295,8 @@ class Regularizer:
     constraint : {'none', 'tangent', 'unit'}
         Constraint on the values (:mod:`cortexflow.flows.constraints`): vectors tangent
         to the surface (m = 3), or unit vectors.
+    scheme : str, optional
+        Time integrator (:data:`cortexflow.flows.INTEGRATORS`; default: the flow's).
 
     Examples
     --------
@@ -301,23 +304,27 @@ class Regularizer:
     >>> smoothed, diagnostics = reg(frame)                             # doctest: +SKIP
     """
 
-    def __init__(self, levelset, flow, *, time=None, fwhm=None, beta=None, p=None, epsilon=None, constraint="none"):
+    def __init__(self, levelset, flow, *, time=None, fwhm=None, beta=None, p=None, epsilon=None, constraint="none",
+                 scheme=None):
         from ..mesh.smoothing import flow_and_time
 
         self.flow, self.time = flow_and_time(flow, time, fwhm, beta=beta, p=p, epsilon=epsilon, where="Regularizer")
         check_option("constraint", constraint, _constraints.CONSTRAINTS.names, "Regularizer")
         self.constraint = constraint
+        self.scheme = None if scheme is None else _integrators.INTEGRATORS.get(scheme, "Regularizer").name
         self.levelset = levelset
         self.parameters = {"flow": flow, "time": self.time, "fwhm": fwhm, "constraint": constraint,
                            "spacing": levelset.spacing,
-                           "unit": levelset.unit, **{k: v for k, v in self.flow.parameters().items()}}
+                           "unit": levelset.unit, **{k: v for k, v in self.flow.parameters().items()},
+                           **({} if scheme is None else {"scheme": scheme})}
 
     def __call__(self, frame):
         """Regularize one (V, m) frame; returns (values (V, m), diagnostics dict)."""
         from ..mesh.smoothing import regularize_vertices
 
         values, (res,) = regularize_vertices(self.levelset, np.asarray(frame, dtype=float)[None], self.flow,
-                                             self.time, constraint=_constraints.constraint_from_names(self.constraint))
+                                             self.time, constraint=_constraints.constraint_from_names(self.constraint),
+                                             scheme=self.scheme)
         energies = np.asarray(res.energies, dtype=float)
         residuals = np.asarray(res.residuals, dtype=float)
         diag = {"energy_initial": energies[0] if energies.size else np.nan,
