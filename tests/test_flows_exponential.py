@@ -78,7 +78,7 @@ def test_coefficients_sum_to_one_within_the_tolerance():
 
 
 def test_refusals_and_an_interval_that_misses_the_spectrum():
-    bm = _band(0.1)
+    bm = cf.BandedManifold.from_implicit(SPHERE, 0.1, [-1] * 3, [1] * 3)  # wide enough for every flow
     u0 = bm.extend_function(lambda x: x[:, 2])
     for kwargs, flow in (({}, cf.Beltrami(1.0)), ({}, cf.TotalVariation()), ({"limiter": True}, cf.Heat())):
         with pytest.raises(ValueError, match="scheme='chebyshev' is exp\\(t A\\) for a linear flow"):

@@ -54,6 +54,22 @@ def test_regularizer_arguments(sphere_levelset):
         Regularizer(sphere_levelset, "heat", time=1.0, constraint="positive")
     reg = Regularizer(sphere_levelset, "heat", fwhm=0.1)
     assert reg.time == pytest.approx(0.1**2 / (16 * np.log(2)))
+    with pytest.raises(ValueError, match="scheme must be one of"):
+        Regularizer(sphere_levelset, "heat", time=1.0, scheme="implicit")
+
+
+def test_regularizer_runs_the_scheme_asked_for(sphere_levelset):
+    """The scheme reaches the flow: Chebyshev exp(t A) (unlimited) against the default limited RKL2 run."""
+    frame = sphere_levelset.vertices[:, 2:3]  # a degree-1 harmonic: decays like exp(-2 t)
+    exact = np.exp(-2 * 0.05) * frame
+    reg = Regularizer(sphere_levelset, "heat", time=0.05, scheme="chebyshev")
+    assert reg.parameters["scheme"] == "chebyshev"
+    cheb, diag = reg(frame)
+    assert diag["steps"] == 1
+    rkl2, diag = Regularizer(sphere_levelset, "heat", time=0.05)(frame)
+    assert diag["steps"] >= 10
+    for values in (cheb, rkl2):
+        assert np.max(np.abs(values - exact)) < 0.05 * np.max(np.abs(exact))
 
 
 def test_tangent_constraint_keeps_vectors_tangent(sphere_levelset):

@@ -163,8 +163,8 @@ class RKL2(Integrator):
 class SemiImplicit(Integrator):
     """Lagged-diffusivity implicit steps of a compact-stencil p-harmonic flow (:mod:`.semi_implicit`).
 
-    The first step is implicit Euler, the next ones BDF2; under the limiter a BDF2 step that
-    leaves the input's range by more than ``tol`` (relative) is taken again as implicit Euler.
+    The first step is implicit Euler, the next ones BDF2; under the limiter a channel whose BDF2
+    step leaves the input's range by more than ``tol`` (relative) takes the implicit Euler step.
     The default step is the RKL2 step of ``max_stages`` stages of the linear flow of the same
     stencil (the heat flow's): it does not depend on epsilon.
 
@@ -203,20 +203,25 @@ class SemiImplicit(Integrator):
         return Schedule(time / steps if steps else dt, steps, 1)
 
     def prepare(self, u):
-        self._previous = None
+        self._previous, self._count = None, 0
         self.iterations, self.euler_steps = [], []
 
     def step(self, op, u, dt, out):
-        number = len(self.iterations) + 1
-        x = None
-        if self._previous is not None:
-            x, its = self._solver.bdf2(u, self._previous, dt, number)
-            if op.limiter is not None and np.any(op.limiter.excess(x) > self.tol):
-                self.iterations.append(its)
-                x = None  # BDF2 overshot the range: implicit Euler, which keeps it
-        if x is None:
+        self._count += 1
+        number = self._count
+        if self._previous is None:
             x, its = self._solver.euler(u, dt, number)
             self.euler_steps.append(number)
+        else:
+            x, its = self._solver.bdf2(u, self._previous, dt, number)
+            # channels whose BDF2 step overshot the range take the implicit Euler step, which keeps it
+            # (channel by channel: the solver's channels are independent, and so stay the results)
+            over = op.limiter.excess(x) > self.tol if op.limiter is not None else np.zeros(x.shape[1], bool)
+            if np.any(over):
+                self.iterations.append(its)
+                euler, its = self._solver.euler(u, dt, number)
+                x[:, over] = euler[:, over]
+                self.euler_steps.append(number)
         self.iterations.append(its)
         self._previous = u.copy()
         out[...] = x

@@ -19,9 +19,9 @@ unconditionally stable. Implicit Euler decreases the energy when solved exactly 
 p <= 2 (``(s + eps^2)^(p/2)`` is concave in ``s = |Du|^2``: the frozen quadratic energy
 majorises the true one) and, with a bounded extension, keeps the range (its weights are a
 convex combination). BDF2 is second order but has neither guarantee: its weights
-``4/3, -1/3`` overshoot at a sharp edge. Under the limiter a BDF2 step that leaves the
-input's range by more than the solver tolerance is therefore taken again as an implicit
-Euler step (an order switch where the solution is not smooth in time, as in
+``4/3, -1/3`` overshoot at a sharp edge. Under the limiter a channel whose BDF2 step leaves the
+input's range by more than the solver tolerance therefore takes the implicit Euler step
+instead (an order switch where the solution is not smooth in time, as in
 Hundsdorfer and Verwer's positivity-preserving BDF variants), so the range is kept by the
 scheme and the limiter's clip removes solver residue only. With the limiter the bounded
 extension's clip at the lagged state is frozen into the right-hand side, so the solve
