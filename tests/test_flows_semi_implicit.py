@@ -35,10 +35,13 @@ def test_compact_stencil_with_p_2_is_the_heat_flow(sphere_band):
     assert np.max(np.abs(compact - heat)[inner]) <= 1e-12 * np.max(np.abs(heat))
 
 
+@pytest.mark.slow
 def test_semi_implicit_heat_converges_at_second_order_in_time_and_to_the_exact_solution():
     """Compact p = 2 (the heat flow) with semi-implicit steps (implicit Euler, then BDF2), u0 = z,
     t = 0.5: against the semi-discrete solution exp(t A) u0 (Chebyshev, to 1e-10) the time error
-    falls at second order; against the exact exp(-2t) z the error reaches the spatial one."""
+    falls at second order; against the exact exp(-2t) z the error reaches the spatial one.
+    (Slow: h = 0.05 and a 1e-10 solver tolerance; the TV and p = 1.5 case below checks the order
+    at h = 0.1.)"""
     bm = cf.BandedManifold.from_implicit(SPHERE, 0.05, [-1] * 3, [1] * 3)
     points = sphere_points(2000)
     exact = np.exp(-1.0) * points[:, 2]
