@@ -61,10 +61,12 @@ def test_no_leak_across_a_narrow_sulcus():
     # the indicator did diffuse along its own bank
     rim = (fs.bank == 1) & (((rho > 0.6) & (rho < 0.64)) | ((rho > 0.86) & (rho < 0.9)))
     assert band[rim].mean() > 0.1 and ref[rim].mean() > 0.1
-    # and the test can fail: without bank tags the same band mixes the banks
+    # and the test can fail: without bank tags the same band's stencils read the other bank, and its
+    # result there is off the reference (unlimited: the bounded extension of the limiter keeps that
+    # error inside the data's range, 2.3% here, where the unlimited run shows it whole, 4.5%)
     bm = ls.manifold
     untagged = BandedManifold(bm.band, bm.closest, bm.normals)
-    leak = untagged.sample(regularize(untagged, vertex_to_band(ls, u0), Heat(), t).u, v)[:, 0]
+    leak = untagged.sample(regularize(untagged, vertex_to_band(ls, u0), Heat(), t, limiter=False).u, v)[:, 0]
     assert np.max(np.abs(leak[lower] - ref[lower])) > 0.03 * np.ptp(u0)
 
 
