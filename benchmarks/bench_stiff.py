@@ -1,0 +1,296 @@
+"""The stiff flows: semi-implicit TV and p-harmonic against Beltrami, the explicit scheme and a flat-grid TV solver.
+
+    python benchmarks/bench_stiff.py --case cortex [--spacing 0.75] [--time 4]
+    python benchmarks/bench_stiff.py --case sphere
+    python benchmarks/bench_stiff.py --case linear [--spacing 0.75] [--time 100] [--channels 4]
+    python benchmarks/bench_stiff.py --case range [--spacing 1.5] [--time 4]
+
+cortex
+    FreeSurfer thickness on fsaverage5's left pial surface (nilearn, offline), its medial wall
+    included. In one run: Beltrami (beta 1, default scheme), TV (epsilon 1e-2 and 1e-3) and
+    p = 1.5 (epsilon 1e-2) with their default scheme (semi-implicit, compact stencil), each
+    against a converged reference of the same flow: fine explicit RKL2 steps (4 stages per
+    step, at least 8 times the run's steps), or, with --implicit-reference, semi-implicit steps
+    eight times shorter with a 1e-8 solver tolerance (for epsilon 1e-3 at fine spacings, where
+    the explicit run takes hours). Accuracy: relative L2 at the vertices of (result -
+    reference) over the change (reference - input). Range: the output's minimum and maximum
+    against the input's, and the vertex that moved most below the input's minimum.
+sphere
+    Unit sphere, h = 0.05, a noisy cap indicator (sigma 0.2), TV (epsilon 1e-2) for t = 0.02:
+    semi-implicit and explicit RKL2 against a fine explicit reference; scikit-image's
+    ``denoise_tv_chambolle`` on a flat 2-D grid of the same node count (weight 0.1, its
+    default stopping rule) as a cost-per-node anchor.
+
+linear
+    Heat for a long time (default t = 100 mm^2) of a few channels (random vertex data) on the
+    same level set: the Chebyshev polynomial of exp(t A) against the default RKL2 steps and
+    against RKL2 with 4 times the steps (its time error): operator evaluations and seconds,
+    and the relative L-infinity gaps between them. First, the spectrum of the heat flow's
+    closest-point operator on the unit sphere at h = 0.25 (dense, 2,301 nodes): its extent,
+    the largest imaginary part, and the power-iteration estimate of its radius.
+
+range
+    The thickness case of the cortex with every scalar flow (heat, isotropic, p = 1.5, TV on
+    the compact and on the projected stencil, Beltrami beta 10) with and without the limiter:
+    the output's range at the vertices against the input's, the limiter's largest clip, and
+    the vertex that fell furthest below the input's minimum.
+
+Seconds are wall time of ``regularize`` (the stable-step estimate included, JIT compilation
+excluded by a warm-up run). Prints a table and JSON lines; the load average is in every row.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import numpy as np
+
+import cortexflow as cf
+
+
+def _load():
+    return round(os.getloadavg()[0], 2)
+
+
+def _krylov(res):
+    """BiCGStab iterations of a semi-implicit run (0 for the other schemes)."""
+    return int(np.sum(res.diagnostics.get("iterations", 0)))
+
+
+def _timed(fn, *args, **kwargs):
+    start = time.perf_counter()
+    value = fn(*args, **kwargs)
+    return time.perf_counter() - start, value
+
+
+def _warm_up():
+    bm = cf.BandedManifold.from_implicit(cf.ImplicitManifold.sphere(), 0.2, [-1] * 3, [1] * 3)
+    u0 = bm.extend_function(lambda x: (x[:, 2] > 0).astype(float))
+    for flow in (cf.Beltrami(1.0), cf.TotalVariation(), cf.PHarmonic(1.5)):
+        cf.regularize(bm, u0, flow, 0.01)
+        cf.regularize(bm, u0, flow, 0.001, scheme="rkl2", max_stages=4)
+
+
+def cortex(spacing=0.75, time_=4.0, implicit_reference=False):
+    from nilearn import datasets
+
+    from cortexflow.mesh import mesh_level_set
+    from cortexflow.mesh.transfer import band_to_vertices, vertex_to_band
+
+    fs = datasets.load_fsaverage("fsaverage5")
+    pial = fs["pial"].parts["left"]
+    v, f = np.asarray(pial.coordinates, float), np.asarray(pial.faces, np.int64)
+    thickness = np.asarray(datasets.load_fsaverage_data("fsaverage5", data_type="thickness").data.parts["left"],
+                           float)
+    ls = mesh_level_set(v, f, spacing, name="fsaverage5 lh.pial")
+    bm = ls.manifold
+    u0 = vertex_to_band(ls, thickness)
+    _warm_up()
+    rows = []
+    cases = [("beltrami beta=1", cf.Beltrami(1.0)), ("tv eps=1e-2", cf.TotalVariation(1e-2)),
+             ("tv eps=1e-3", cf.TotalVariation(1e-3)), ("p=1.5 eps=1e-2", cf.PHarmonic(1.5, 1e-2))]
+    for label, flow in cases:
+        seconds, res = _timed(cf.regularize, bm, u0, flow, time_, record_energy=True)
+        out = band_to_vertices(ls, res.u, bounded=res.limited)[:, 0]
+        if implicit_reference and res.scheme == "semi-implicit":
+            ref_kw = dict(min_steps=8 * res.steps, solver_tol=1e-8)
+            ref_label = f"semi-implicit x{8 * res.steps}"
+        else:
+            ref_kw = dict(scheme="rkl2", max_stages=4, min_steps=8 * res.steps)
+            ref_label = "rkl2 4 stages"
+        ref_seconds, ref = _timed(cf.regularize, bm, u0, flow, time_, record_energy=False, **ref_kw)
+        ref_out = band_to_vertices(ls, ref.u, bounded=ref.limited)[:, 0]
+        worst = int(np.argmin(out))
+        rows.append({
+            "case": "cortex", "flow": label, "spacing": spacing, "time": time_, "band_points": len(bm),
+            "scheme": res.scheme, "steps": res.steps, "stages": res.stages,
+            "krylov_iterations": _krylov(res), "seconds": seconds,
+            "error_vs_reference": float(np.linalg.norm(out - ref_out) / np.linalg.norm(ref_out - thickness)),
+            "reference": ref_label, "reference_steps": ref.steps, "reference_seconds": ref_seconds,
+            "energy_monotone": bool(np.all(np.diff(res.energies) <= 0)),
+            "input_range": [float(thickness.min()), float(thickness.max())],
+            "output_range": [float(out.min()), float(out.max())], "largest_clip": res.largest_clip,
+            "worst_vertex": [float(thickness[worst]), float(out[worst])], "load": _load()})
+        print(_row(rows[-1]), flush=True)
+    base = rows[0]["seconds"]
+    for r in rows:
+        r["ratio_to_beltrami"] = r["seconds"] / base
+    return rows
+
+
+def sphere(h=0.05, t=0.02, sigma=0.2, eps=1e-2):
+    from skimage.restoration import denoise_tv_chambolle
+
+    from data_synth.surfaces import sphere_points
+
+    bm = cf.BandedManifold.from_implicit(cf.ImplicitManifold.sphere(), h, [-1] * 3, [1] * 3)
+    rng = np.random.default_rng(0)
+    cap = bm.extend_function(lambda x: (x[:, 2] > 0.3).astype(float))
+    u0 = bm.extend(cap + sigma * rng.standard_normal(len(bm)))
+    points = sphere_points(4000)
+    _warm_up()
+    ref = bm.sample(cf.regularize(bm, u0, cf.TotalVariation(eps), t, scheme="rkl2", max_stages=4,
+                                  record_energy=False).u, points)[:, 0]
+    change = np.linalg.norm(ref - bm.sample(u0, points).reshape(-1))
+    rows = []
+    for label, kw in (("semi-implicit", {}), ("semi-implicit 40 steps", {"min_steps": 40}),
+                      ("rkl2 (12 stages)", {"scheme": "rkl2"}),
+                      ("rkl2 projected", {"scheme": "rkl2", "flow": cf.TotalVariation(eps, stencil="projected")})):
+        flow = kw.pop("flow", cf.TotalVariation(eps))
+        seconds, res = _timed(cf.regularize, bm, u0, flow, t, record_energy=False, **kw)
+        got = bm.sample(res.u, points, bounded=res.limited)[:, 0]
+        rows.append({"case": "sphere", "method": label, "h": h, "band_points": len(bm), "steps": res.steps,
+                     "stages": res.stages, "krylov_iterations": _krylov(res), "seconds": seconds,
+                     "ns_per_node": 1e9 * seconds / len(bm),
+                     "error_vs_reference": float(np.linalg.norm(got - ref) / change), "load": _load()})
+        print(_row(rows[-1]), flush=True)
+    side = int(round(np.sqrt(len(bm))))
+    image = (np.arange(side)[:, None] > 0.65 * side).astype(float) + sigma * rng.standard_normal((side, side))
+    denoise_tv_chambolle(image[:16, :16], weight=0.1)
+    seconds, _ = _timed(denoise_tv_chambolle, image, weight=0.1)
+    rows.append({"case": "sphere", "method": "skimage denoise_tv_chambolle (2-D grid)", "h": h,
+                 "band_points": side * side, "steps": None, "stages": None, "krylov_iterations": None,
+                 "seconds": seconds, "ns_per_node": 1e9 * seconds / (side * side), "error_vs_reference": None,
+                 "load": _load()})
+    print(_row(rows[-1]), flush=True)
+    return rows
+
+
+def value_range(spacing=1.5, time_=4.0):
+    from nilearn import datasets
+
+    from cortexflow.mesh import mesh_level_set
+    from cortexflow.mesh.transfer import band_to_vertices, vertex_to_band
+
+    fs = datasets.load_fsaverage("fsaverage5")
+    pial = fs["pial"].parts["left"]
+    v, f = np.asarray(pial.coordinates, float), np.asarray(pial.faces, np.int64)
+    thickness = np.asarray(datasets.load_fsaverage_data("fsaverage5", data_type="thickness").data.parts["left"],
+                           float)
+    ls = mesh_level_set(v, f, spacing, name="fsaverage5 lh.pial")
+    u0 = vertex_to_band(ls, thickness)
+    rows = []
+    flows = (("heat", cf.Heat()), ("isotropic", cf.Isotropic()), ("p=1.5", cf.PHarmonic(1.5, 1e-2)),
+             ("tv compact", cf.TotalVariation(1e-2)), ("tv projected", cf.TotalVariation(1e-2, stencil="projected")),
+             ("beltrami beta=10", cf.Beltrami(10.0)))
+    for label, flow in flows:
+        for limiter in (False, True):
+            seconds, res = _timed(cf.regularize, ls.manifold, u0, flow, time_, record_energy=False,
+                                  limiter=limiter)
+            out = band_to_vertices(ls, res.u, bounded=res.limited)[:, 0]
+            worst = int(np.argmin(out - thickness))
+            rows.append({"case": "range", "flow": label, "limiter": limiter, "scheme": res.scheme, "spacing": spacing,
+                         "time": time_, "input_range": [float(thickness.min()), float(thickness.max())],
+                         "output_range": [float(out.min()), float(out.max())], "largest_clip": res.largest_clip,
+                         "worst_vertex": [float(thickness[worst]), float(out[worst])], "seconds": seconds,
+                         "load": _load()})
+            print(_row(rows[-1]), flush=True)
+    return rows
+
+
+def spectrum(h=0.25):
+    from cortexflow.flows import ClosestPointOperator
+
+    bm = cf.BandedManifold.from_implicit(cf.ImplicitManifold.sphere(), h, [-1] * 3, [1] * 3, hops=1)
+    op = ClosestPointOperator(bm, cf.Heat(), 1)
+    n = len(bm)
+    A = np.empty((n, n))
+    e, out = np.zeros((n, 1)), np.empty((n, 1))
+    for j in range(n):
+        e[:] = 0.0
+        e[j] = 1.0
+        A[:, j] = op(e, out)[:, 0]
+    lam = np.linalg.eigvals(A)
+    radius = float(np.abs(lam).max())
+    row = {"case": "spectrum", "h": h, "band_points": n, "min_real": float(lam.real.min()),
+           "max_real": float(lam.real.max()), "max_abs_imag_over_radius": float(np.abs(lam.imag).max() / radius),
+           "power_iteration_over_radius": op.spectral_radius() / radius, "load": _load()}
+    print(_row(row), flush=True)
+    return row
+
+
+def linear(spacing=0.75, time_=100.0, channels=4):
+    from nilearn import datasets
+
+    from cortexflow.mesh import mesh_level_set
+    from cortexflow.mesh.transfer import vertex_to_band
+
+    fs = datasets.load_fsaverage("fsaverage5")
+    pial = fs["pial"].parts["left"]
+    v, f = np.asarray(pial.coordinates, float), np.asarray(pial.faces, np.int64)
+    ls = mesh_level_set(v, f, spacing, name="fsaverage5 lh.pial")
+    bm = ls.manifold
+    u0 = vertex_to_band(ls, np.random.default_rng(0).standard_normal((len(v), channels)))
+    _warm_up()
+    rows, results = [spectrum()], {}
+    for label, kw in (("chebyshev", {"scheme": "chebyshev"}), ("rkl2 default", {"limiter": False}),
+                      ("rkl2 4x steps", {"limiter": False, "min_steps": None})):
+        if kw.get("min_steps", 0) is None:
+            kw["min_steps"] = 4 * rows[2]["steps"]
+        seconds, res = _timed(cf.regularize, bm, u0, cf.Heat(), time_, record_energy=False, **kw)
+        results[label] = res.u
+        rows.append({"case": "linear", "method": label, "spacing": spacing, "time": time_, "band_points": len(bm),
+                     "channels": channels, "steps": res.steps, "stages": res.stages,
+                     "evaluations": res.steps * res.stages, "seconds": seconds, "load": _load()})
+    scale = np.max(np.abs(results["chebyshev"]))
+    for r in rows[1:]:
+        r["gap_to_chebyshev"] = float(np.max(np.abs(results[r["method"]] - results["chebyshev"])) / scale)
+        r["gap_to_rkl2_4x"] = float(np.max(np.abs(results[r["method"]] - results["rkl2 4x steps"])) / scale)
+        print(_row(r), flush=True)
+    return rows
+
+
+def _row(r):
+    if r["case"] == "spectrum":
+        return (f"heat operator on the sphere h={r['h']} ({r['band_points']} nodes): real parts in "
+                f"[{r['min_real']:.1f}, {r['max_real']:.1e}], |Im| <= {r['max_abs_imag_over_radius']:.4f} of the "
+                f"radius, power iteration {r['power_iteration_over_radius']:.4f} of it  load {r['load']}")
+    if r["case"] == "range":
+        return (f"{r['flow']:<17} limiter {str(r['limiter']):<5} {r['scheme']:<13} range "
+                f"[{r['output_range'][0]:7.3f}, {r['output_range'][1]:6.3f}] of [{r['input_range'][0]:.3f}, "
+                f"{r['input_range'][1]:.3f}]  largest clip {r['largest_clip']:.3g}  worst vertex "
+                f"{r['worst_vertex'][0]:.2f} -> {r['worst_vertex'][1]:.2f}  {r['seconds']:6.1f} s  load {r['load']}")
+    if r["case"] == "linear":
+        return (f"heat {r['method']:<14} {r['steps']:>3} steps x {r['stages']:>3} = {r['evaluations']:>4} evaluations "
+                f"of {r['channels']} channels  {r['seconds']:7.1f} s  gap to chebyshev {r['gap_to_chebyshev']:.2e}  "
+                f"gap to rkl2 4x {r['gap_to_rkl2_4x']:.2e}  load {r['load']}")
+    if r["case"] == "cortex":
+        return (f"{r['flow']:<16} {r['scheme']:<13} {r['steps']:>3} steps x {r['stages']:>2} "
+                f"(krylov {r['krylov_iterations']:>4})  {r['seconds']:7.1f} s  error {r['error_vs_reference']:.3f} "
+                f"vs {r['reference']} ({r['reference_steps']} steps, {r['reference_seconds']:.0f} s)  "
+                f"range [{r['output_range'][0]:.3f}, {r['output_range'][1]:.3f}] of "
+                f"[{r['input_range'][0]:.3f}, {r['input_range'][1]:.3f}]  energy down {r['energy_monotone']}  "
+                f"load {r['load']}")
+    err = "" if r["error_vs_reference"] is None else f"error {r['error_vs_reference']:.4f}"
+    return (f"{r['method']:<40} {r['band_points']:>7} nodes  {r['seconds']:7.2f} s  {r['ns_per_node']:8.0f} ns/node  "
+            f"{err}  load {r['load']}")
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--case", choices=["cortex", "sphere", "linear", "range"], default="sphere")
+    parser.add_argument("--channels", type=int, default=4, help="linear case: channels of heat")
+    parser.add_argument("--spacing", type=float, default=0.75, help="grid spacing in mm (range case: 1.5)")
+    parser.add_argument("--time", type=float, default=None, help="flow time (default 4, linear case 100)")
+    parser.add_argument("--implicit-reference", action="store_true",
+                        help="reference of the semi-implicit flows: 8x shorter semi-implicit steps (see the docstring)")
+    args = parser.parse_args(argv)
+    if args.case == "cortex":
+        rows = cortex(args.spacing, args.time or 4.0, args.implicit_reference)
+    elif args.case == "range":
+        rows = value_range(args.spacing, args.time or 4.0)
+    elif args.case == "linear":
+        rows = linear(args.spacing, args.time or 100.0, args.channels)
+    else:
+        rows = sphere()
+    if args.case == "cortex":
+        print("seconds / Beltrami's: " + ", ".join(f"{r['flow']} {r['ratio_to_beltrami']:.2f}x" for r in rows))
+    for r in rows:
+        print(json.dumps(r))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
