@@ -35,7 +35,7 @@ class Flow:
         return 1.0
 
     def for_domain(self, domain) -> "Flow":
-        """The flow as it runs on ``domain`` (a choice left to the domain made): itself by default."""
+        """The flow as it runs on ``domain`` (choices left open resolved for it): itself by default."""
         return self
 
     def linearised(self) -> "Flow":
