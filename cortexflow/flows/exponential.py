@@ -12,8 +12,9 @@ where ``I_k`` are modified Bessel functions and ``T_k`` Chebyshev polynomials, a
 the three-term recurrence ``T_{k+1} = 2 X T_k - T_{k-1}`` (one operator evaluation per
 term, four band arrays of memory). The coefficients fall like ``exp(-k^2 / 2a)``, so the
 degree is about ``sqrt(2 a ln(1/tol))``: it grows like the square root of ``t rho``, where
-explicit super-steps of bounded error grow like ``t rho`` (heat for t = 100 mm^2 at
-0.75 mm: ~190 evaluations against ~750 for RKL2; docs/benchmarks.md). The interval's end
+explicit super-steps of bounded error grow like ``t rho`` (tested: heat for t = 8 on the
+unit sphere at h = 0.1 takes fewer than half RKL2's evaluations; ``benchmarks/bench_stiff.py
+--case linear`` compares them on the cortex). The interval's end
 is the power-iteration estimate times 1.1 (the estimate approaches rho from below); an
 eigenvalue left outside would make ``T_k`` grow exponentially, which is checked at every
 term and reported as an error, never returned.
