@@ -19,6 +19,7 @@ import traceback
 from pathlib import Path
 
 from ..flows.constraints import CONSTRAINTS
+from ..flows.integrators import INTEGRATORS
 from ..flows.models import FLOWS
 from ..io.export import EXPORT_FORMATS
 from ..io.hdf5 import DTYPES
@@ -109,6 +110,8 @@ def _add_flow(p):
     g.add_argument("--p", type=_number(float, 1.0, exclusive=False, maximum=2.0),
                    help="p-harmonic exponent in [1, 2] (default 1.5)")
     g.add_argument("--epsilon", type=_number(float, 0.0), help="TV / p-harmonic regularization of |grad u|")
+    g.add_argument("--scheme", choices=INTEGRATORS.names,
+                   help="time integrator (default: the flow's): " + INTEGRATORS.help())
     g.add_argument("--constraint", choices=CONSTRAINTS.names, default="none",
                    help="constraint on the values (default none): " + CONSTRAINTS.help())
     g.add_argument("--tolerance", type=_number(float, 0.0), help="choose the flow's steps for this time-integration "
@@ -264,7 +267,7 @@ def _execution(args, run):
 def _regularize_section(args):
     reg = {"flow": args.flow, "constraint": args.constraint}
     # only what was given: a setting the flow ignores is an error
-    for key in ("time", "fwhm", "beta", "p", "epsilon", "tolerance"):
+    for key in ("time", "fwhm", "beta", "p", "epsilon", "tolerance", "scheme"):
         if getattr(args, key) is not None:
             reg[key] = getattr(args, key)
     return reg

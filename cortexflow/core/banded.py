@@ -62,6 +62,7 @@ class BandedManifold(Domain):
     tag_min_dot: float = TAG_MIN_DOT
     labels: np.ndarray | None = None
     _plan: InterpolationPlan = field(init=False, repr=False)
+    bounded_extension = True
 
     def __post_init__(self):
         n = self.band.ndim
@@ -175,9 +176,13 @@ class BandedManifold(Domain):
         """The extension's interpolation plan (the stencils of the closest points)."""
         return self._plan
 
-    def extend(self, u: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        """The closest-point extension E u: every node takes the value at its closest point."""
-        return self._plan.apply(u, out, self._extension_fallback())
+    def extend(self, u: np.ndarray, out: np.ndarray | None = None, bounded: bool = False) -> np.ndarray:
+        """The closest-point extension E u: every node takes the value at its closest point.
+
+        ``bounded``: clipped to the data's range over the cell of each closest point (the
+        bounded extension of the maximum-principle limiter, :mod:`cortexflow.flows.limiter`).
+        """
+        return self._plan.apply(u, out, self._extension_fallback(), bounded)
 
     def _extension_fallback(self) -> "TagFallback | None":
         """The extension's least-squares rows (cached per threshold: they depend on the geometry alone)."""
@@ -205,11 +210,12 @@ class BandedManifold(Domain):
                 "the grid is too coarse for the folds there; use a finer spacing")
         return fallback
 
-    def sample(self, u: np.ndarray, points, point_tags=None, point_labels=None) -> np.ndarray:
+    def sample(self, u: np.ndarray, points, point_tags=None, point_labels=None,
+               bounded: bool = False) -> np.ndarray:
         """Cubic interpolation of band data at points on or near M (e.g. mesh vertices).
 
         With tags (labels) on the band, the points' own tags (labels) say which sheet each
-        point is on.
+        point is on. ``bounded`` clips every value to the data's range over the cell of its point.
         """
         plan = InterpolationPlan.build(self.band, points, "sample points")
         if self.tags is not None and point_tags is None:
@@ -217,10 +223,10 @@ class BandedManifold(Domain):
         if self.labels is not None and point_labels is None:
             raise ValueError("sample: this band has labels; pass point_labels (P,) for the sample points")
         if self.tags is None and self.labels is None:
-            return plan.apply(u, None, None)
+            return plan.apply(u, None, None, bounded)
         tags = point_tags if self.tags is not None else np.zeros((len(plan.line_start), 0))
         fallback = self._tag_fallback(plan, tags, point_labels, points, "sample points")
-        return plan.apply(u, None, fallback)
+        return plan.apply(u, None, fallback, bounded)
 
     def active(self, hops: int) -> np.ndarray:
         """Nodes where a flow with the given stencil reach is evaluated; checks closure once."""

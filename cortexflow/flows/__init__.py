@@ -11,7 +11,7 @@ from .constraints import (
                           UnitNorm,
                           constraint_from_names,
 )
-from .integrators import INTEGRATORS, RKL2, Euler, Integrator, StepDoubling, ToleranceError
+from .integrators import INTEGRATORS, RKL2, Chebyshev, Euler, Integrator, SemiImplicit, StepDoubling, ToleranceError
 from .models import (
     CHANNEL_COUPLINGS,
     FLOWS,
@@ -27,11 +27,12 @@ from .models import (
     flow_from_name,
 )
 from .operator import ClosestPointOperator
+from .semi_implicit import SolverError
 from .stepping import FlowResult, regularize
 
 __all__ = ["Beltrami", "Flow", "Heat", "Isotropic", "PHarmonic", "TotalVariation", "JointBeltrami", "JointPHarmonic",
            "JointTotalVariation", "FLOWS", "CHANNEL_COUPLINGS", "flow_from_name",
-           "FlowResult", "regularize", "ClosestPointOperator", "Integrator", "Euler", "RKL2", "INTEGRATORS",
-           "StepDoubling", "ToleranceError",
+           "FlowResult", "regularize", "ClosestPointOperator", "Integrator", "Euler", "RKL2", "SemiImplicit",
+           "Chebyshev", "INTEGRATORS", "StepDoubling", "ToleranceError", "SolverError",
            "Combined", "Constraint", "ConstraintError", "Explicit", "Implicit", "Sphere", "Tangent", "UnitNorm",
            "CONSTRAINTS", "constraint_from_names"]

@@ -130,7 +130,7 @@ def _batched(flow, constraint, m: int):
 
 
 def regularize_vertices(levelset, frames, flow, time: float, *, constraint=None, progress=None,
-                        max_steps: int = MAX_STEPS, tolerance=None):
+                        max_steps: int = MAX_STEPS, tolerance=None, limiter=None, scheme=None):
     """Regularize frames of vertex values on a mesh's level set.
 
     Parameters
@@ -150,6 +150,11 @@ def regularize_vertices(levelset, frames, flow, time: float, *, constraint=None,
         Refuse a flow that needs more time steps (see :func:`cortexflow.regularize`).
     tolerance : float, optional
         Steps chosen for this time-integration error (see :func:`cortexflow.regularize`).
+    limiter : bool, optional
+        The maximum-principle limiter (:func:`cortexflow.regularize`; default: the flow's);
+        a limited run is sampled at the vertices with the bounded interpolation.
+    scheme : str or Integrator, optional
+        The time integrator (:func:`cortexflow.regularize`; default: the flow's).
 
     Returns
     -------
@@ -165,7 +170,8 @@ def regularize_vertices(levelset, frames, flow, time: float, *, constraint=None,
         for part, ls in zip(levelset.parts, levelset.levelsets):
             out[:, part.vertices], part_results = regularize_vertices(ls, frames[:, part.vertices], flow, time,
                                                                       constraint=constraint, progress=progress,
-                                                                      max_steps=max_steps, tolerance=tolerance)
+                                                                      max_steps=max_steps, tolerance=tolerance,
+                                                                      limiter=limiter, scheme=scheme)
             results.extend(part_results)
         return out, results
     T, V, m = frames.shape
@@ -177,14 +183,16 @@ def regularize_vertices(levelset, frames, flow, time: float, *, constraint=None,
     batched = _batched(flow, constraint, m)
     if batched is not None:  # every frame's channels in one run
         result = regularize(levelset.manifold, vertex_to_band(levelset, frames.transpose(1, 0, 2).reshape(V, T * m)),
-                            batched, time, progress=progress, max_steps=max_steps, tolerance=tolerance)
-        regularized = band_to_vertices(levelset, result.u).reshape(V, T, m).transpose(1, 0, 2)
+                            batched, time, progress=progress, max_steps=max_steps, tolerance=tolerance,
+                            limiter=limiter, scheme=scheme)
+        regularized = band_to_vertices(levelset, result.u, result.limited).reshape(V, T, m).transpose(1, 0, 2)
         return _keep_outside(levelset, frames, regularized), [result]
     out, results = [], []
     for frame in frames:
         result = regularize(levelset.manifold, vertex_to_band(levelset, frame), flow, time, constraint=constraint,
-                            progress=progress, max_steps=max_steps, tolerance=tolerance)
-        out.append(band_to_vertices(levelset, result.u))
+                            progress=progress, max_steps=max_steps, tolerance=tolerance, limiter=limiter,
+                            scheme=scheme)
+        out.append(band_to_vertices(levelset, result.u, result.limited))
         results.append(result)
     return _keep_outside(levelset, frames, np.stack(out)), results
 

@@ -29,6 +29,7 @@ import numpy as np
 
 from ..flows import constraints as _constraints
 from ..flows.stepping import MAX_STEPS
+from ..flows import integrators as _integrators
 from ..io import Writer
 from ..io.safety import check_free_space, storage_error
 from ..utils import check_option
@@ -313,6 +314,8 @@ class Regularizer:
         Refuse a frame whose flow needs more time steps (see :func:`cortexflow.regularize`).
     tolerance : float, optional
         Steps chosen for this time-integration error (see :func:`cortexflow.regularize`).
+    scheme : str, optional
+        Time integrator (:data:`cortexflow.flows.INTEGRATORS`; default: the flow's).
 
     Examples
     --------
@@ -321,7 +324,7 @@ class Regularizer:
     """
 
     def __init__(self, levelset, flow, *, time=None, fwhm=None, beta=None, p=None, epsilon=None, constraint="none",
-                 max_steps=MAX_STEPS, tolerance=None):
+                 max_steps=MAX_STEPS, tolerance=None, scheme=None):
         from ..mesh.smoothing import flow_and_time
 
         self.flow, self.time = flow_and_time(flow, time, fwhm, beta=beta, p=p, epsilon=epsilon, where="Regularizer")
@@ -329,11 +332,13 @@ class Regularizer:
         self.constraint = constraint
         self.max_steps = int(max_steps)
         self.tolerance = tolerance
+        self.scheme = None if scheme is None else _integrators.INTEGRATORS.get(scheme, "Regularizer").name
         self.levelset = levelset
         self.parameters = {"flow": flow, "time": self.time, "fwhm": fwhm, "constraint": constraint,
                            "tolerance": tolerance,
                            "spacing": levelset.spacing,
-                           "unit": levelset.unit, **{k: v for k, v in self.flow.parameters().items()}}
+                           "unit": levelset.unit, **{k: v for k, v in self.flow.parameters().items()},
+                           **({} if scheme is None else {"scheme": scheme})}
 
     def __call__(self, frame):
         """Regularize one (V, m) frame; returns (values (V, m), diagnostics dict)."""
@@ -341,7 +346,8 @@ class Regularizer:
 
         values, results = regularize_vertices(self.levelset, np.asarray(frame, dtype=float)[None], self.flow,
                                               self.time, constraint=_constraints.constraint_from_names(self.constraint),
-                                              max_steps=self.max_steps, tolerance=self.tolerance)
+                                              max_steps=self.max_steps, tolerance=self.tolerance,
+                                              scheme=self.scheme)
         return values[0], _diagnostics(results)
 
 
