@@ -119,8 +119,8 @@ def test_too_many_steps_are_refused_before_any_work(bm):
     assert cf.regularize(bm, u, cf.Heat(), 0.05, max_steps=few.steps).steps == few.steps
 
 
-@pytest.mark.parametrize("flow", [cf.Beltrami(1e300), cf.Beltrami(1e160)])
-def test_parameters_out_of_floating_point_range_are_bad_input(bm, flow):
-    u = bm.extend_function(lambda x: x[:, 2])
+@pytest.mark.parametrize("make", [lambda: cf.Beltrami(1e300), lambda: cf.Beltrami(1e160),
+                                  lambda: cf.JointBeltrami(1e200)])
+def test_parameters_out_of_floating_point_range_are_bad_input(make):
     with pytest.raises(ValueError, match="out of floating-point range"):
-        cf.regularize(bm, u, flow, 0.1)
+        make()

@@ -178,7 +178,7 @@ FLOWS = [  # (flow, channels, reference kind, group)
     (cf.Beltrami(2.0), 1, "beltrami", 1), (cf.Beltrami(2.0), 3, "beltrami", 3),
     (cf.Beltrami(2.0, form="gram-schmidt"), 3, "beltrami", 3), (cf.Beltrami(3.0, group=1), 4, "beltrami", 1),
     (cf.Beltrami(1.5, group=2), 4, "beltrami", 2), (cf.JointBeltrami(2.0), 5, "joint", 5),
-    (cf.PHarmonic(1.3, 0.05), 2, "pharmonic", 1), (cf.JointPHarmonic(1.3, 0.05), 3, "pharmonic", 3),
+    (cf.PHarmonic(1.3, 0.05, stencil="projected"), 2, "pharmonic", 1), (cf.JointPHarmonic(1.3, 0.05), 3, "pharmonic", 3),
     (cf.Isotropic(), 2, "pharmonic", 1),
 ]
 

@@ -78,7 +78,7 @@ def test_joint_beltrami_is_the_coupled_flow_where_both_apply(cut_band):
     one = u[:, :1].copy()
     v1 = _velocity(cut_band, cf.Beltrami(2.5), one)
     assert np.max(np.abs(_velocity(cut_band, cf.JointBeltrami(2.5), one) - v1)) <= 1e-13 * np.max(np.abs(v1))
-    p1 = _velocity(cut_band, cf.PHarmonic(1.5, 0.05), one)
+    p1 = _velocity(cut_band, cf.PHarmonic(1.5, 0.05, stencil="projected"), one)  # the joint flows' stencil
     assert np.max(np.abs(_velocity(cut_band, cf.JointPHarmonic(1.5, 0.05), one) - p1)) <= 1e-13 * np.max(np.abs(p1))
 
 

@@ -145,7 +145,8 @@ def test_flat_or_nan_signals_fail_before_any_level_set(tmp_path, monkeypatch):
         assert not (tmp_path / f"{label}.h5").exists() and not (tmp_path / f"{label}.h5.partial").exists()
 
 
-@pytest.mark.parametrize("flow", [cf.Beltrami(3.0), cf.PHarmonic(1.5, 0.05), cf.TotalVariation(0.05)], ids=str)
+@pytest.mark.parametrize("flow", [cf.Beltrami(3.0), cf.PHarmonic(1.5, 0.05, stencil="projected"),
+                                  cf.TotalVariation(0.05, stencil="projected")], ids=str)
 def test_joint_form_keeps_the_per_frame_meaning_of_the_parameters(flow):
     """T equal frames under the joint form of a flow (beta / sqrt(T); epsilon sqrt(T) and a longer
     time for p-harmonic) evolve exactly as one frame under the flow."""
@@ -157,7 +158,7 @@ def test_joint_form_keeps_the_per_frame_meaning_of_the_parameters(flow):
     T = 9
     joint, time = joint_flow(flow, 0.01, T)
     assert joint.joint
-    one = cf.regularize(bm, u, flow, 0.01)
+    one = cf.regularize(bm, u, flow, 0.01, limiter=False)
     together = cf.regularize(bm, np.repeat(u, T, axis=1), joint, time)
     assert together.steps == one.steps
     assert np.max(np.abs(together.u - one.u)) <= 1e-10 * np.max(np.abs(one.u))

@@ -21,6 +21,9 @@ from ..utils import Registry
 __all__ = ["Flow", "Heat", "Beltrami", "PHarmonic", "TotalVariation", "Isotropic", "JointBeltrami", "JointPHarmonic",
            "JointTotalVariation", "FLOWS", "CHANNEL_COUPLINGS", "flow_from_name", "band_links"]
 
+# beta^2 must stay finite (and leave room for |grad u|^2)
+_BETA_MAX = 1e150
+
 #: how the channels of one run share a nonlinear flow's metric (see :func:`flow_from_name`)
 CHANNEL_COUPLINGS = ("coupled", "frame", "joint")
 
@@ -329,6 +332,9 @@ class Beltrami(_Projected):
     def __post_init__(self):
         if not np.isfinite(self.beta) or self.beta <= 0:
             raise ValueError(f"Beltrami: beta must be a finite number > 0, got {self.beta}")
+        if self.beta > _BETA_MAX:
+            raise ValueError(f"Beltrami: beta = {self.beta:g} is out of floating-point range (beta^2 |grad u|^2 "
+                             f"overflows); choose beta of the data's scale, about 1 / |grad u|")
         if self.form not in ("closed", "gram-schmidt"):
             raise ValueError(f"Beltrami: form must be 'closed' or 'gram-schmidt', got {self.form!r}")
         if self.group is not None and (int(self.group) != self.group or self.group < 1):
@@ -376,6 +382,9 @@ class JointBeltrami(_Projected):
     def __post_init__(self):
         if not np.isfinite(self.beta) or self.beta <= 0:
             raise ValueError(f"JointBeltrami: beta must be a finite number > 0, got {self.beta}")
+        if self.beta > _BETA_MAX:
+            raise ValueError(f"JointBeltrami: beta = {self.beta:g} is out of floating-point range (beta^2 |grad u|^2 "
+                             f"overflows); choose beta of the data's scale, about 1 / |grad u|")
         self.name = "joint-beltrami"
 
     def parameters(self):
