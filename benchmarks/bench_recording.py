@@ -16,6 +16,8 @@ are printed with every timing; compare the ratios of one run.
 
     python benchmarks/bench_recording.py                       # all cases, 15,000 frames
     python benchmarks/bench_recording.py --cases heat --frames 2000 --spacing 1.0
+    python benchmarks/bench_recording.py --cases heat --heat-scheme chebyshev   # exp(t A), one step
+    python benchmarks/bench_recording.py --cases joint --rank-tolerance 0.2     # above the noise floor
 """
 from __future__ import annotations
 
@@ -32,7 +34,7 @@ from pathlib import Path
 CASES = ("heat", "joint", "frame")
 
 
-def _config(case, out, frames, spacing, frame_count):
+def _config(case, out, frames, spacing, frame_count, heat_scheme=None, rank_tolerance=0.0):
     cfg = {"run": {"output": str(out), "report": False, "figures": False, "cache": False},
            "mesh": {"path": "fsaverage5:pial"},
            "sensors": {"montage": "fsaverage_1005", "channels": "biosemi64"},
@@ -42,10 +44,14 @@ def _config(case, out, frames, spacing, frame_count):
            {"flow": "beltrami", "beta": 1e6, "time": 100.0, "coupling": "joint" if case == "joint" else "frame"}}
     if spacing:
         cfg["levelset"] = {"spacing": spacing}
+    if case == "heat" and heat_scheme:
+        cfg["regularize"]["scheme"] = heat_scheme
+    if case == "joint" and rank_tolerance:
+        cfg["regularize"]["rank_tolerance"] = rank_tolerance
     return cfg
 
 
-def run_case(case, frames, spacing, frame_count) -> dict:
+def run_case(case, frames, spacing, frame_count, heat_scheme=None, rank_tolerance=0.0) -> dict:
     """One case in this process: the pipeline's stage times, rank, band size, peak memory."""
     import numba
 
@@ -54,7 +60,8 @@ def run_case(case, frames, spacing, frame_count) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / f"{case}.h5"
         start = time.perf_counter()
-        res = run_pipeline(validate_config(_config(case, out, frames, spacing, frame_count), source=case))
+        cfg = _config(case, out, frames, spacing, frame_count, heat_scheme, rank_tolerance)
+        res = run_pipeline(validate_config(cfg, source=case))
         seconds = time.perf_counter() - start
         size = out.stat().st_size
         import h5py
@@ -93,15 +100,22 @@ def main(argv=None) -> int:
     parser.add_argument("--frames", type=int, default=15000, help="frames of the recording (default 15,000)")
     parser.add_argument("--spacing", type=float, default=None, help="grid spacing, mm (default: the surface's)")
     parser.add_argument("--frame-count", type=int, default=3, help="frames of the frame-by-frame case")
+    parser.add_argument("--heat-scheme", choices=["rkl2", "chebyshev"], default=None,
+                        help="integrator of the heat case (default: the flow's, rkl2)")
+    parser.add_argument("--rank-tolerance", type=float, default=0.0,
+                        help="the joint case's rank tolerance (default 0: every singular value above rounding)")
     parser.add_argument("--one", help=argparse.SUPPRESS)  # a single case in this process (the workers)
     args = parser.parse_args(argv)
     if args.one:
-        print(json.dumps(run_case(args.one, args.frames, args.spacing, args.frame_count)))
+        print(json.dumps(run_case(args.one, args.frames, args.spacing, args.frame_count, args.heat_scheme,
+                                  args.rank_tolerance)))
         return 0
     rows = []
     for case in args.cases:
         cmd = [sys.executable, __file__, "--one", case, "--frames", str(args.frames), "--frame-count",
-               str(args.frame_count)] + (["--spacing", str(args.spacing)] if args.spacing else [])
+               str(args.frame_count), "--rank-tolerance", str(args.rank_tolerance)] \
+            + (["--spacing", str(args.spacing)] if args.spacing else []) \
+            + (["--heat-scheme", args.heat_scheme] if args.heat_scheme else [])
         done = subprocess.run(cmd, capture_output=True, text=True)
         if done.returncode:
             sys.stderr.write(done.stderr)

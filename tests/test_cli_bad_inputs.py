@@ -128,7 +128,10 @@ CASES = [
     ("time absurd", _smooth(time="1e300"), 2, "needs 1.9e+297 steps"),
     ("steps over the bound", _smooth() + ["--max-steps", "5"], 2, "more than max_steps = 5"),
     ("beta overflows", _smooth(flow="beltrami") + ["--beta", "1e300"], 2, "out of floating-point range"),
-    ("epsilon underflows", _smooth(flow="tv") + ["--epsilon", "1e-300"], 2, "more than max_steps = 100000"),
+    # the semi-implicit steps do not shrink with epsilon; their solve cannot converge, and says so
+    ("epsilon underflows", _smooth(flow="tv") + ["--epsilon", "1e-300"], 2, "did not converge: relative residual"),
+    ("epsilon underflows, explicit", _smooth(flow="tv") + ["--epsilon", "1e-300", "--scheme", "rkl2"], 2,
+     "more than max_steps = 100000"),
     ("fwhm absurd", _smooth(time=None) + ["--fwhm", "1e300"], 2, "fwhm 1e+300 is out of floating-point range"),
     ("spacing too fine", _smooth(spacing="1e-3"), 2, "band nodes and the run would need about"),
     ("memory over the limit", _smooth(spacing="2") + ["--max-memory", "10MB"], 2, "more than the limit of 10 MB"),

@@ -87,7 +87,7 @@ def _cortexflow(*args, cwd):
 def test_quiet_prints_nothing_but_errors(unit_field_inputs):
     d = unit_field_inputs
     argv = ["smooth", "s.obj", "--values", "vectors.npy", "--flow", "heat", "--time", "1", "--spacing", "5",
-            "--constraint", "unit", "--no-report"]
+            "--constraint", "unit", "--no-report", "--values-layout", "vertices x channels"]
     loud = _cortexflow(*argv, "--out", "loud.h5", cwd=d)
     assert loud.returncode == 0, loud.stderr
     assert "cortexflow: warning:" in loud.stderr and "UserWarning" not in loud.stderr  # one line, no source line

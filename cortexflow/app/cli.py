@@ -349,12 +349,16 @@ def _run_config(raw_or_path, args, source):
 
 
 def _bad_input_types():
+    from ..flows import SolverError, ToleranceError
     from ..io import FormatError, PartialMismatchError
     from ..pipeline import ConfigError
 
     # OSError: every failure of the operating system (no space, read-only, size limit, permission, a
     # vanished directory) is one line naming the path and the cause
-    return (ConfigError, FormatError, PartialMismatchError, ValueError, OSError, KeyError)
+    # SolverError, ToleranceError: steps that the parameters make unreachable (they name the flow, the step
+    # and the residual or error estimate)
+    return (ConfigError, FormatError, PartialMismatchError, ValueError, OSError, KeyError, SolverError,
+            ToleranceError)
 
 
 def _one_line(exc) -> str:
