@@ -20,7 +20,8 @@ import numpy as np
 def main(argv=None):
     from cortexflow.flows import flow_from_name
     from cortexflow.mesh import Mesh
-    from cortexflow.mesh.budget import FLOW_BYTES_PER_NODE_CHANNEL, memory_estimate
+    from cortexflow.mesh.budget import (FLOW_BYTES_PER_NODE_CHANNEL, SEMI_IMPLICIT_BYTES_PER_NODE_CHANNEL,
+                                        memory_estimate)
     from cortexflow.mesh.parts import surface_level_set
     from cortexflow.mesh.smoothing import regularize_vertices
     from data_synth.surfaces import icosphere
@@ -39,13 +40,15 @@ def main(argv=None):
             frames = np.random.default_rng(0).standard_normal((1, len(v), m))
             regularize_vertices(ls, frames, flow_from_name(name), 1.0)  # compiles the kernels first
             tracemalloc.start()
-            regularize_vertices(ls, frames, flow_from_name(name), 1.0)
+            _, (result,) = regularize_vertices(ls, frames, flow_from_name(name), 1.0)
             peak = tracemalloc.get_traced_memory()[1]
             tracemalloc.stop()
             rows.append({"flow": name, "channels": m, "spacing": args.spacing, "nodes": ls.band_size,
                          "nodes_estimated": round(estimate.nodes), "peak_bytes": peak,
                          "bytes_per_node_channel": peak / ls.band_size / m,
-                         "estimate_bytes_per_node_channel": FLOW_BYTES_PER_NODE_CHANNEL})
+                         "scheme": result.scheme,
+                         "estimate_bytes_per_node_channel": SEMI_IMPLICIT_BYTES_PER_NODE_CHANNEL
+                         if result.scheme == "semi-implicit" else FLOW_BYTES_PER_NODE_CHANNEL})
     print(f"{'flow':<10}{'channels':>9}{'nodes':>10}{'estimated':>11}{'B/node/channel':>16}{'estimate':>10}")
     for r in rows:
         print(f"{r['flow']:<10}{r['channels']:>9}{r['nodes']:>10}{r['nodes_estimated']:>11}"

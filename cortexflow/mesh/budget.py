@@ -19,15 +19,18 @@ from ..utils.budget import available_memory, format_bytes
 from .checks import check_units
 
 __all__ = ["MemoryEstimate", "MemoryLimitError", "memory_estimate", "surface_area", "BUILD_BYTES_PER_NODE",
-           "BAND_BYTES_PER_NODE", "FLOW_BYTES_PER_NODE_CHANNEL"]
+           "BAND_BYTES_PER_NODE", "FLOW_BYTES_PER_NODE_CHANNEL", "SEMI_IMPLICIT_BYTES_PER_NODE_CHANNEL"]
 
 #: peak bytes per band node while the level set is built: fsaverage5's pial surface from h = 1 mm to
 #: 0.5 mm, (1886 - 674) MB of peak memory for (2,826,455 - 657,161) more nodes (docs/benchmarks-meshes.md)
 BUILD_BYTES_PER_NODE = 560
 #: bytes per node the finished band keeps (105 MB for 657,161 nodes, the same table)
 BAND_BYTES_PER_NODE = 160
-#: a flow's peak bytes per node and channel (benchmarks/bench_memory.py measures 154-169)
-FLOW_BYTES_PER_NODE_CHANNEL = 170
+#: a flow's peak bytes per node and channel under the explicit schemes (benchmarks/bench_memory.py
+#: measures 88-106 for heat and Beltrami: the fused kernels keep no (N, n, m) arrays)
+FLOW_BYTES_PER_NODE_CHANNEL = 110
+#: the same under the semi-implicit scheme (the face coefficients and the BiCGStab vectors: 240-248)
+SEMI_IMPLICIT_BYTES_PER_NODE_CHANNEL = 260
 
 
 class MemoryLimitError(ValueError):
@@ -51,13 +54,14 @@ class MemoryEstimate:
     channels: int
     extra_bytes: float
     unit: str
+    bytes_per_channel: float = FLOW_BYTES_PER_NODE_CHANNEL
 
     @property
     def nodes(self) -> float:
         return self.area / self.spacing**2 * 2 * self.half_width
 
     def per_node(self) -> float:
-        return max(BUILD_BYTES_PER_NODE, BAND_BYTES_PER_NODE + FLOW_BYTES_PER_NODE_CHANNEL * self.channels)
+        return max(BUILD_BYTES_PER_NODE, BAND_BYTES_PER_NODE + self.bytes_per_channel * self.channels)
 
     @property
     def bytes(self) -> float:
@@ -97,8 +101,10 @@ class MemoryEstimate:
             f"{advice}, or raise the limit (--max-memory, [run] max_memory){hint}")
 
 
-def memory_estimate(vertices, faces, spacing, *, unit="mm", channels=1, extra_bytes=0, half_width=None):
-    """A :class:`MemoryEstimate` of a run on a mesh at ``spacing`` (nothing is built)."""
+def memory_estimate(vertices, faces, spacing, *, unit="mm", channels=1, extra_bytes=0, half_width=None,
+                    bytes_per_channel=FLOW_BYTES_PER_NODE_CHANNEL):
+    """A :class:`MemoryEstimate` of a run on a mesh at ``spacing`` (nothing is built); ``bytes_per_channel``:
+    the flow's bytes per node and channel (:data:`SEMI_IMPLICIT_BYTES_PER_NODE_CHANNEL` for that scheme)."""
     width = required_half_width(3, 2) if half_width is None else float(half_width)
     return MemoryEstimate(surface_area(vertices, faces), float(spacing), width, int(channels), float(extra_bytes),
-                          unit)
+                          unit, float(bytes_per_channel))

@@ -167,7 +167,8 @@ def _frozen(ls):
 
 
 def surface_level_set(mesh: Mesh, spacing: float | None = None, *, max_memory=None, channels: int = 1,
-                      extra_bytes: float = 0, **options) -> SurfaceLevelSet:
+                      extra_bytes: float = 0, bytes_per_channel: float | None = None,
+                      **options) -> SurfaceLevelSet:
     """One narrow-band level set per closed part of ``mesh`` (see :func:`mesh_parts`).
 
     Parameters
@@ -182,6 +183,9 @@ def surface_level_set(mesh: Mesh, spacing: float | None = None, *, max_memory=No
         ``extra_bytes``, exceeds this many bytes; default: the memory available now.
     channels : int
     extra_bytes : float
+    bytes_per_channel : float, optional
+        The flow's bytes per node and channel (default: the explicit schemes',
+        :data:`~cortexflow.mesh.budget.FLOW_BYTES_PER_NODE_CHANNEL`).
     **options
         Passed on to :func:`~cortexflow.mesh.mesh_level_set` for every part.
 
@@ -191,10 +195,12 @@ def surface_level_set(mesh: Mesh, spacing: float | None = None, *, max_memory=No
         A part that is open, non-manifold or intersects itself, or whose repair would
         change its vertices (per-vertex data would no longer match).
     """
+    per_channel = {} if bytes_per_channel is None else {"bytes_per_channel": bytes_per_channel}
+
     def budget(h):
-        memory_estimate(mesh.vertices, mesh.faces, h, unit=mesh.unit, channels=channels, extra_bytes=extra_bytes,
-                        half_width=options.get("half_width")).check(max_memory, name=mesh.source or "mesh",
-                                                                    vertices=mesh.vertices)
+        estimate = memory_estimate(mesh.vertices, mesh.faces, h, unit=mesh.unit, channels=channels,
+                                   extra_bytes=extra_bytes, half_width=options.get("half_width"), **per_channel)
+        estimate.check(max_memory, name=mesh.source or "mesh", vertices=mesh.vertices)
 
     if spacing is not None:
         budget(spacing)

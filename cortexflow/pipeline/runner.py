@@ -29,6 +29,7 @@ from ..sensors.coregistration import SCALP_MEDIAN_MAX, SCALP_SENSOR_MAX
 from ..sensors.interpolation import EEG_MAP_MEANING
 from ..utils import logger, use_log_level
 from .cache import Cache, hash_key
+from ..mesh.budget import FLOW_BYTES_PER_NODE_CHANNEL, SEMI_IMPLICIT_BYTES_PER_NODE_CHANNEL
 from ..utils.budget import parse_bytes
 from .config import SCHEDULER_ENV, ConfigError, validate_config
 
@@ -243,11 +244,12 @@ def _run(config, key, output, cache, quiet, scheduler):
             channels, held = data.shape[2], data.nbytes
         else:
             sig, truth, montage, sensors = _eeg_inputs(config, mesh, warnings)
-            if reg["coupling"] == "joint":
-                subspace(sig.data, reg["rank_tolerance"], sig.source)
-            channels, held = len(montage.names), sig.data.nbytes + len(mesh.vertices) * len(montage.names) * 8
+            channels = len(montage.names)
+            if reg["coupling"] == "joint":  # the flow runs on the subspace's columns
+                channels = len(subspace(sig.data, reg["rank_tolerance"], sig.source)[1])
+            held = sig.data.nbytes + len(mesh.vertices) * len(montage.names) * 8
     budget = {"max_memory": parse_bytes(run["max_memory"]) if run["max_memory"] else None, "channels": channels,
-              "extra_bytes": held}
+              "extra_bytes": held, "bytes_per_channel": _flow_bytes(reg)}
     with stage("level sets"):
         levelset = _cached_levelset(cache, mesh, config["levelset"]["spacing"] or None, budget)
     logger.info("level sets: %d band nodes at spacing %g %s (%s)", levelset.band_size, levelset.spacing,
@@ -418,6 +420,18 @@ def _cached_operator(cache, config, montage, mesh):
     if hit:
         logger.info("sensor operator: from the cache")
     return arrays["matrix"]
+
+
+def _flow_bytes(reg):
+    """The flow's bytes per node and channel for the memory check: the semi-implicit scheme keeps more."""
+    from ..flows import PHarmonic, flow_from_name
+
+    scheme = reg.get("scheme")
+    if scheme is None and reg["coupling"] != "joint" and reg["constraint"] in (None, "none"):
+        flow = flow_from_name(reg["flow"], reg["beta"], reg["p"], reg["epsilon"])
+        # p < 2 on a band: the compact stencil, whose default scheme is semi-implicit
+        scheme = "semi-implicit" if isinstance(flow, PHarmonic) and flow.p < 2 else None
+    return SEMI_IMPLICIT_BYTES_PER_NODE_CHANNEL if scheme == "semi-implicit" else FLOW_BYTES_PER_NODE_CHANNEL
 
 
 def _cached_levelset(cache, mesh, spacing, budget):

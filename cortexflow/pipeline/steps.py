@@ -230,7 +230,7 @@ def sensor_operator(montage, mesh, *, method="spline"):
     return np.asarray(matrix.toarray() if hasattr(matrix, "toarray") else matrix, dtype=float)
 
 
-def build_levelset(mesh, *, spacing=None, max_memory=None, channels=1, extra_bytes=0):
+def build_levelset(mesh, *, spacing=None, max_memory=None, channels=1, extra_bytes=0, bytes_per_channel=None):
     """The narrow-band level sets of a closed mesh's parts (see :func:`cortexflow.mesh.surface_level_set`).
 
     Parameters
@@ -257,7 +257,8 @@ def build_levelset(mesh, *, spacing=None, max_memory=None, channels=1, extra_byt
         raise ValueError(f"{name}: spacing {spacing:g} {mesh.unit} is too coarse for a surface {extent:.3g} "
                          f"{mesh.unit} across (at most {extent / 10:.3g}: ten grid points across); "
                          f"omit it to have one chosen from the mesh")
-    return surface_level_set(mesh, spacing, max_memory=max_memory, channels=channels, extra_bytes=extra_bytes)
+    return surface_level_set(mesh, spacing, max_memory=max_memory, channels=channels, extra_bytes=extra_bytes,
+                             bytes_per_channel=bytes_per_channel)
 
 
 def fold_warnings(levelset, threshold=0.01):
