@@ -232,7 +232,7 @@ class PHarmonic(_Projected):
     def face_coefficients(self, bm, w, work):
         """The compact stencil's face coefficients k (N, n, m) of data w = E u."""
         shape = (len(bm), len(bm.spacing), w.shape[1])
-        if getattr(work, "faces", None) is None or work.faces.shape != shape:
+        if work.faces is None or work.faces.shape != shape:
             work.faces = np.empty(shape)
         spacing = np.asarray(bm.spacing, dtype=float)
         implicit.face_coefficients(w, bm.neighbors, band_links(bm), bm.normals, 1.0 / spacing, 0.5 / spacing,

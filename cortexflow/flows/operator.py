@@ -47,6 +47,7 @@ class Workspace:
         self.density = np.zeros(N)
         self.extended = np.zeros((N, m))
         self.scratch = None  # the fused kernels' per-thread blocks, sized by the flow
+        self.faces = None  # the compact stencil's face coefficients (N, n, m), when a flow uses it
 
 
 class ClosestPointOperator:

@@ -58,7 +58,7 @@ def clip_to_cells(values, line_start, lines, skip, out):
 
 @nb.njit(parallel=True, cache=True)
 def clip_rows_to_cells(values, targets, nodes, weights, cell_positions, out):
-    """Clip the rows of a tag fallback (:func:`cortexflow.kernels.interpolation.apply_rows`) to the
+    """Clip the rows of a tag fallback (the least-squares rows of :mod:`cortexflow.kernels.extension`) to the
     range of their agreeing nodes (non-zero weight) in the central cell, or in the whole stencil
     where no node of the central cell agrees.
 

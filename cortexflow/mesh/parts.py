@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .budget import memory_estimate
+from .budget import FLOW_BYTES_PER_NODE_CHANNEL, memory_estimate
 from .checks import MeshError, components
 from .io import Mesh
 from .levelset import MeshLevelSet, default_spacing, mesh_level_set, surface_gaps
@@ -167,7 +167,7 @@ def _frozen(ls):
 
 
 def surface_level_set(mesh: Mesh, spacing: float | None = None, *, max_memory=None, channels: int = 1,
-                      extra_bytes: float = 0, bytes_per_channel: float | None = None,
+                      extra_bytes: float = 0, bytes_per_channel: float = FLOW_BYTES_PER_NODE_CHANNEL,
                       **options) -> SurfaceLevelSet:
     """One narrow-band level set per closed part of ``mesh`` (see :func:`mesh_parts`).
 
@@ -183,9 +183,8 @@ def surface_level_set(mesh: Mesh, spacing: float | None = None, *, max_memory=No
         ``extra_bytes``, exceeds this many bytes; default: the memory available now.
     channels : int
     extra_bytes : float
-    bytes_per_channel : float, optional
-        The flow's bytes per node and channel (default: the explicit schemes',
-        :data:`~cortexflow.mesh.budget.FLOW_BYTES_PER_NODE_CHANNEL`).
+    bytes_per_channel : float
+        The flow's bytes per node and channel (default: the explicit schemes').
     **options
         Passed on to :func:`~cortexflow.mesh.mesh_level_set` for every part.
 
@@ -195,11 +194,10 @@ def surface_level_set(mesh: Mesh, spacing: float | None = None, *, max_memory=No
         A part that is open, non-manifold or intersects itself, or whose repair would
         change its vertices (per-vertex data would no longer match).
     """
-    per_channel = {} if bytes_per_channel is None else {"bytes_per_channel": bytes_per_channel}
-
     def budget(h):
         estimate = memory_estimate(mesh.vertices, mesh.faces, h, unit=mesh.unit, channels=channels,
-                                   extra_bytes=extra_bytes, half_width=options.get("half_width"), **per_channel)
+                                   extra_bytes=extra_bytes, half_width=options.get("half_width"),
+                                   bytes_per_channel=bytes_per_channel)
         estimate.check(max_memory, name=mesh.source or "mesh", vertices=mesh.vertices)
 
     if spacing is not None:

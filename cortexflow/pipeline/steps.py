@@ -31,6 +31,7 @@ from ..flows import constraints as _constraints
 from ..flows.stepping import MAX_STEPS
 from ..flows import integrators as _integrators
 from ..io import Writer
+from ..mesh.budget import FLOW_BYTES_PER_NODE_CHANNEL
 from ..io.safety import check_free_space, storage_error
 from ..utils import check_option
 from .backends import run_frames
@@ -230,7 +231,8 @@ def sensor_operator(montage, mesh, *, method="spline"):
     return np.asarray(matrix.toarray() if hasattr(matrix, "toarray") else matrix, dtype=float)
 
 
-def build_levelset(mesh, *, spacing=None, max_memory=None, channels=1, extra_bytes=0, bytes_per_channel=None):
+def build_levelset(mesh, *, spacing=None, max_memory=None, channels=1, extra_bytes=0,
+                   bytes_per_channel=FLOW_BYTES_PER_NODE_CHANNEL):
     """The narrow-band level sets of a closed mesh's parts (see :func:`cortexflow.mesh.surface_level_set`).
 
     Parameters
