@@ -116,6 +116,34 @@ time = 20.0
     assert capsys.readouterr().out.count("up to date") == 2
 
 
+def test_linear_flow_is_the_operator_unless_a_rank_tolerance_asks_for_the_subspace(tmp_path):
+    """Heat of a recording: the operator (V x C) by default; with a rank tolerance, the same operator applied
+    to the kept part of the data, run on the subspace's r columns only."""
+    from cortexflow.mesh.recording import subspace
+    from cortexflow.pipeline.steps import load_montage
+    from cortexflow.sensors import fit_sphere
+
+    centre = fit_sphere(load_montage("fsaverage_1005").positions)[0] * 1000.0  # mm
+    v, f = icosphere(3, radius=60.0, center=centre)
+    write_mesh(tmp_path / "brain.obj", v, f)
+    toml = ('[run]\noutput = "{out}"\n[mesh]\npath = "brain.obj"\n[levelset]\nspacing = 6.0\n'
+            '[sensors]\nmontage = "fsaverage_1005"\nchannels = "biosemi64"\n[synthetic]\nframes = 20\n'
+            'dipoles = 2\n[regularize]\nflow = "heat"\ntime = 50.0\n{extra}')
+    maps = {}
+    for name, extra in (("operator", ""), ("subspace", "rank_tolerance = 0.3\n")):
+        (tmp_path / f"{name}.toml").write_text(toml.format(out=f"{name}.h5", extra=extra))
+        assert cli.main(["run", str(tmp_path / f"{name}.toml"), "--quiet"]) == 0
+        maps[name] = read(tmp_path / f"{name}.h5")
+    op, sub = (maps[k].maps["regularized"] for k in ("operator", "subspace"))
+    assert op.attrs["coupling"] == "operator" and op.factors["spatial"].shape == (len(v), 64)
+    assert sub.attrs["coupling"] == "joint" and 1 <= sub.attrs["rank"] < 20
+    X = maps["operator"].sensors["data"].T  # (C, T)
+    U, S, Vt, _ = subspace(X, 0.3)
+    assert len(S) == sub.attrs["rank"]
+    kept = op.factors["spatial"] @ (U * S) @ Vt  # the operator on the data's kept part
+    np.testing.assert_allclose(sub.data[:, :, 0].T, kept, rtol=0, atol=1e-9 * np.abs(kept).max())
+
+
 def test_bench_delegates(monkeypatch):
     seen = {}
     fake = types.ModuleType("cortexflow.app.bench")

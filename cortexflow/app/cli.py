@@ -194,7 +194,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="how frames are regularized (default joint): " + COUPLINGS.help())
     p.add_argument("--rank-tolerance", type=_number(float, 0.0, exclusive=False, maximum=1.0),
                    help="joint coupling: drop the signals' singular values below this fraction of the largest "
-                        "(default 0: keep the numerical rank)")
+                        "(default 0: keep the numerical rank); a linear flow (heat) given one runs on the subspace's "
+                        "columns instead of the operator's")
     p.add_argument("--out", required=True, metavar="OUT.h5")
     _add_flow(p)
     _add_execution(p)

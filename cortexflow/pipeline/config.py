@@ -155,7 +155,8 @@ SCHEMA = {
                              "frame: each frame its own (default for [values])"),
         "rank_tolerance": Key(_NUM, 0.0, minimum=0.0, maximum=1.0,
                               help="joint coupling: drop the signals' singular values below this fraction of "
-                                   "the largest (0: keep the numerical rank)"),
+                                   "the largest (0: keep the numerical rank); a linear flow given one runs on the "
+                                   "subspace's columns instead of the operator's"),
         "constraint": Key(str, "none", choices=CONSTRAINTS.names, help="tangent: vectors tangent to the surface "
                                                                   "(3 channels); unit: unit vectors"),
         "tolerance": Key(_NUM, None, minimum=0.0, exclusive_minimum=True,
