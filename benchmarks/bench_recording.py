@@ -5,7 +5,8 @@ three dipoles in MNE's four-shell sphere head, 0.25 uV noise) of ``--frames`` fr
 fsaverage5 hemispheres (each on its own band) at ``--spacing`` (default: the surface's own,
 0.75 mm), through the whole pipeline (simulate, interpolate, level sets, flow, write):
 
-- ``heat``: the heat flow (t = 100 mm^2) as an operator on the 64 sensor columns;
+- ``heat``: the heat flow (t = 100 mm^2) as an operator on the 64 sensor columns (with
+  ``--rank-tolerance``: on the signals' subspace, r columns);
 - ``joint``: the joint Beltrami flow (beta 1e6, t = 100 mm^2) in the signals' subspace;
 - ``frame``: the same Beltrami flow frame by frame on ``--frame-count`` frames, for the ratio
   of seconds per frame.
@@ -18,6 +19,7 @@ are printed with every timing; compare the ratios of one run.
     python benchmarks/bench_recording.py --cases heat --frames 2000 --spacing 1.0
     python benchmarks/bench_recording.py --cases heat --heat-scheme chebyshev   # exp(t A), one step
     python benchmarks/bench_recording.py --cases joint --rank-tolerance 0.2     # above the noise floor
+    python benchmarks/bench_recording.py --cases heat --rank-tolerance 0.2      # heat on the same subspace
 """
 from __future__ import annotations
 
@@ -34,8 +36,8 @@ from pathlib import Path
 CASES = ("heat", "joint", "frame")
 
 
-def _config(case, out, frames, spacing, frame_count, heat_scheme=None, rank_tolerance=0.0):
-    cfg = {"run": {"output": str(out), "report": False, "figures": False, "cache": False},
+def _config(case, out, frames, spacing, frame_count, heat_scheme=None, rank_tolerance=0.0, dtype="float64"):
+    cfg = {"run": {"output": str(out), "report": False, "figures": False, "cache": False, "dtype": dtype},
            "mesh": {"path": "fsaverage5:pial"},
            "sensors": {"montage": "fsaverage_1005", "channels": "biosemi64"},
            "synthetic": {"dipoles": 3, "frames": frames if case != "frame" else frame_count, "sfreq": 250.0,
@@ -46,12 +48,12 @@ def _config(case, out, frames, spacing, frame_count, heat_scheme=None, rank_tole
         cfg["levelset"] = {"spacing": spacing}
     if case == "heat" and heat_scheme:
         cfg["regularize"]["scheme"] = heat_scheme
-    if case == "joint" and rank_tolerance:
+    if case in ("heat", "joint") and rank_tolerance:
         cfg["regularize"]["rank_tolerance"] = rank_tolerance
     return cfg
 
 
-def run_case(case, frames, spacing, frame_count, heat_scheme=None, rank_tolerance=0.0) -> dict:
+def run_case(case, frames, spacing, frame_count, heat_scheme=None, rank_tolerance=0.0, dtype="float64") -> dict:
     """One case in this process: the pipeline's stage times, rank, band size, peak memory."""
     import numba
 
@@ -60,7 +62,7 @@ def run_case(case, frames, spacing, frame_count, heat_scheme=None, rank_toleranc
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / f"{case}.h5"
         start = time.perf_counter()
-        cfg = _config(case, out, frames, spacing, frame_count, heat_scheme, rank_tolerance)
+        cfg = _config(case, out, frames, spacing, frame_count, heat_scheme, rank_tolerance, dtype)
         res = run_pipeline(validate_config(cfg, source=case))
         seconds = time.perf_counter() - start
         size = out.stat().st_size
@@ -103,17 +105,19 @@ def main(argv=None) -> int:
     parser.add_argument("--heat-scheme", choices=["rkl2", "chebyshev"], default=None,
                         help="integrator of the heat case (default: the flow's, rkl2)")
     parser.add_argument("--rank-tolerance", type=float, default=0.0,
-                        help="the joint case's rank tolerance (default 0: every singular value above rounding)")
+                        help="the heat and joint cases' rank tolerance (default 0: every singular value above "
+                             "rounding; heat then runs as the 64-column operator)")
+    parser.add_argument("--dtype", choices=["float64", "float32"], default="float64", help="storage of the maps")
     parser.add_argument("--one", help=argparse.SUPPRESS)  # a single case in this process (the workers)
     args = parser.parse_args(argv)
     if args.one:
         print(json.dumps(run_case(args.one, args.frames, args.spacing, args.frame_count, args.heat_scheme,
-                                  args.rank_tolerance)))
+                                  args.rank_tolerance, args.dtype)))
         return 0
     rows = []
     for case in args.cases:
         cmd = [sys.executable, __file__, "--one", case, "--frames", str(args.frames), "--frame-count",
-               str(args.frame_count), "--rank-tolerance", str(args.rank_tolerance)] \
+               str(args.frame_count), "--rank-tolerance", str(args.rank_tolerance), "--dtype", args.dtype] \
             + (["--spacing", str(args.spacing)] if args.spacing else []) \
             + (["--heat-scheme", args.heat_scheme] if args.heat_scheme else [])
         done = subprocess.run(cmd, capture_output=True, text=True)
