@@ -106,6 +106,21 @@ def band_links(domain) -> np.ndarray:
     return memo[min_dot]
 
 
+def heat_links(domain) -> np.ndarray:
+    """The heat Laplacian's link bits: :func:`band_links` with the axes along which a node meets another
+    sheet of its own label dropped (:func:`cortexflow.kernels.sheets.drop_contact_axes`); a region's
+    border stays a closed face. Cached per domain."""
+    links = band_links(domain)
+    memo = _LINKS[domain]
+    key = ("heat", float(domain.tag_min_dot))
+    if key not in memo:
+        labels = domain.labels if domain.labels is not None else np.zeros(0, dtype=np.int32)
+        out = np.empty_like(links)
+        sheets.drop_contact_axes(links, domain.neighbors, labels, out)
+        memo[key] = out
+    return memo[key]
+
+
 def _scratch(work, domain, m):
     """The fused kernels' per-thread block buffers, kept on the workspace across evaluations."""
     shape = fused.scratch_shape(len(domain), m, domain.normals.shape[1], len(domain.spacing),
@@ -151,6 +166,9 @@ class Heat(Flow):
     The fast path for isotropic diffusion: for data constant along the normal
     space the ambient (2n+1)-point Laplacian equals the Laplace-Beltrami
     operator on M (the closest point principle), so no projection is needed.
+    Along an axis that meets another sheet of the surface (two banks of a fold)
+    the second difference is dropped; a region's border is a closed face
+    (:func:`heat_links`).
     """
 
     hops = 1
@@ -158,7 +176,7 @@ class Heat(Flow):
     is_linear = True
 
     def penalized_velocity(self, domain, u, w, work, penalty, out):
-        fused.heat_velocity(u, w, domain.neighbors, band_links(domain),
+        fused.heat_velocity(u, w, domain.neighbors, heat_links(domain),
                             1.0 / np.asarray(domain.spacing, dtype=float) ** 2, float(penalty), out)
         return out
 

@@ -8,8 +8,14 @@ mean "no tags" and "no labels".
 The flow kernels do not repeat the test per channel: :func:`neighbour_links` packs, per
 node, which axis neighbours are on its sheet, which faces a flux may cross, and the
 node's stencil masks into one uint32, computed once per band.
+
+A face cut by the test is one of two things: a contact of two sheets of one surface (tags
+disagree, labels agree: the banks of a sulcus), or a border of a region (labels differ: a
+mask's edge, where the flow's condition is Neumann, no flux). The heat Laplacian treats
+them differently (:func:`drop_contact_axes`).
 """
 import numba as nb
+import numpy as np
 
 from ._parallel import chunk_bounds
 
@@ -59,4 +65,35 @@ def neighbour_links(nbr, full, interior, tags, labels, min_dot, out):
                 f |= FULL
             if interior[i]:
                 f |= INTERIOR
+            out[i] = f
+
+
+@nb.njit(parallel=True, cache=True)
+def drop_contact_axes(links, nbr, labels, out):
+    """out = links with both neighbour bits (and face bits) of every axis cleared along which the node
+    meets another sheet of its own label (a contact of two sheets, not a region's border).
+
+    For the heat Laplacian: a closed face stands for the node's own value (a zero flux, the
+    Neumann condition, right at a region's border). At a contact the surface goes on, and the
+    linear extrapolation of the node's own sheet, 2 w_i - w_opposite, stands in for the
+    neighbour: the second difference along that axis is then zero, so the axis drops out
+    (an error of order |d2 w| instead of |grad w| / h). Every row keeps non-negative
+    neighbour weights summing to minus the diagonal: no mode can grow.
+
+    links (N,) from :func:`neighbour_links`, nbr (N, 2n), labels (N,) or (0,) int32: an existing
+    neighbour off the node's sheet with the node's label is across a contact.
+    """
+    n_pts, n_links = nbr.shape
+    n_chunks, size = chunk_bounds(n_pts)
+    for c in nb.prange(n_chunks):
+        for i in range(c * size, min(n_pts, (c + 1) * size)):
+            f = np.int64(links[i])
+            for e in range(n_links):
+                j = nbr[i, e]
+                if j < 0 or (f & (1 << e)) != 0:
+                    continue
+                if labels.size != 0 and labels[i] != labels[j]:
+                    continue  # a region's border: stays closed (Neumann)
+                axis = (1 << (e - e % 2)) | (1 << (e - e % 2 + 1))
+                f &= ~(axis | (axis << FACE))
             out[i] = f
