@@ -15,15 +15,20 @@ initial function; the coarser subdivisions are reported against it (refine 0 is 
 cotangent Laplacian on the input mesh gives, and refine - 1 vs refine shows how converged
 the reference is).
 
-Error: relative L2 norm over the vertices of u - u_ref, divided by that of the reference's
-change u_ref - u0. Per case also: the round trip (mesh -> band -> mesh, no flow) relative to
-the same change; the sampling error (the reference solution put on the band at its closest
-points and sampled back at the vertices); the band error (E u at the closest points of the
-nodes within one spacing of the surface against the reference there), which is the flow's
-error before any transfer back; and, for heat, the leak across sulci
-(``data_synth.surfaces.sulcal_probe``: the largest value on the opposite banks above the
-reference's). Every reference and every band case runs in a fresh process (peak memory is
-its own); a table, then one JSON line per case.
+Every case runs the user's path, ``mesh.regularize_vertices``: the input vertex values plus
+the band's change sampled at the vertices (``mesh.transfer.change_to_vertices``). Error:
+relative L2 norm over the vertices of u - u_ref, divided by that of the reference's change
+u_ref - u0. Per case also, relative to the same change: the transfer (the reference's change
+put on the band at its closest points and carried back the same way: the transfer's error
+alone); the band error (E u at the closest points of the nodes within one spacing of the
+surface against the reference there, over the reference's change there), which is the flow's
+error before any transfer back; the field's round trip (mesh -> band -> mesh of u0 itself, no
+flow: what the transfer would add if the field, not its change, were carried back); the error's
+distribution over the distance to the opposite bank (``by_gap``: per bin of the nearer of the
+two normal rays' gaps, the fraction of the vertices and their share of the squared error);
+and, for heat, the leak across sulci (``data_synth.surfaces.sulcal_probe``: the largest value
+on the opposite banks above the reference's). Every reference and every band case runs in a
+fresh process (peak memory is its own); a table, then one JSON line per case.
 """
 from __future__ import annotations
 
@@ -115,10 +120,23 @@ def _rel(out, ref, u0):
     return float(np.linalg.norm(out - ref) / np.linalg.norm(ref - u0))
 
 
+GAP_BINS = (0.0, 2.0, 5.0, 10.0, np.inf)  # mm, distance to the opposite bank (the nearer of the two rays)
+
+
+def _by_gap(err, gap):
+    """Per bin of ``GAP_BINS``: the fraction of the vertices and their share of the squared error."""
+    total = float(err @ err)
+    out = {}
+    for lo, hi in zip(GAP_BINS[:-1], GAP_BINS[1:]):
+        sel = (gap >= lo) & (gap < hi)
+        out[f"{lo:g}-{hi:g}"] = [round(float(sel.mean()), 3), round(float(err[sel] @ err[sel]) / total, 3)]
+    return out
+
+
 def _case(surface, spacing, flow, reference, normal_subdivisions):
-    from cortexflow import Beltrami, Heat, TotalVariation, regularize
-    from cortexflow.mesh import mesh_level_set
-    from cortexflow.mesh.transfer import band_to_vertices, vertex_to_band
+    from cortexflow import Beltrami, Heat, TotalVariation
+    from cortexflow.mesh import mesh_level_set, regularize_vertices
+    from cortexflow.mesh.transfer import band_to_vertices, change_to_vertices, vertex_to_band
     from data_synth.surfaces import sulcal_probe
 
     v, f, sphere = _surface(surface)
@@ -132,40 +150,43 @@ def _case(surface, spacing, flow, reference, normal_subdivisions):
     top = max(levels)
     m = u0.shape[1]
     ref = levels[top][:, :m]
-    b0 = vertex_to_band(ls, u0)
     t0 = time.perf_counter()
-    # nonlinear flows act on each channel alone: one run per field
-    runs = [regularize(ls.manifold, b0, flow_obj, FLOW_TIME[flow], record_energy=False)] if flow == "heat" else \
-        [regularize(ls.manifold, b0[:, j], flow_obj, FLOW_TIME[flow], record_energy=False) for j in range(m)]
-    ub = runs[0].u if flow == "heat" else np.column_stack([r.u[:, 0] for r in runs])
-    out = band_to_vertices(ls, ub)
+    # the user's path (mesh.regularize_vertices); nonlinear flows act on each field alone: one frame per field
+    frames = u0[None] if flow == "heat" else u0.T[:, :, None]
+    out, runs = regularize_vertices(ls, frames, flow_obj, FLOW_TIME[flow])
+    out = out[0] if flow == "heat" else out[:, :, 0].T
     seconds_flow = time.perf_counter() - t0
+    ub = runs[0].u  # (N, m): the fields' columns in order either way
+    b0 = vertex_to_band(ls, u0)
     back = band_to_vertices(ls, b0)
     near = np.abs(ls.distance) <= ls.spacing
     ref_band = sol.at(ls.closest_face[near], ls.barycentric[near])[:, :m]
     eu = ls.manifold.extend(ub)[near]
-    sampled = band_to_vertices(ls, sol.at(ls.closest_face, ls.barycentric)[:, :m])
+    # the reference's change put on the band at the closest points and carried back as the flow's is
+    transferred = change_to_vertices(ls, u0, b0, sol.at(ls.closest_face, ls.barycentric)[:, :m], runs[0].limited)
+    gap = np.minimum(ls.folds.gap_outside, ls.folds.gap_inside)
     row = {"surface": surface, "spacing_mm": spacing, "flow": flow, "time_mm2": FLOW_TIME[flow],
            **_flow_parameters(flow), "band_nodes": len(ls.band), "normal_subdivisions": ls.normal_subdivisions,
            "n_polyhedral": ls.n_polyhedral, "reference_refine": top,
            "seconds_level_set": round(seconds_ls, 1), "seconds_flow": round(seconds_flow, 1),
-           "steps": [r.steps for r in runs], "stages": [r.stages for r in runs],
+           "steps": [r.steps for r in runs], "stages": [r.stages for r in runs], "limited": runs[0].limited,
            "peak_rss_MB": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
            "threads": os.environ.get("NUMBA_NUM_THREADS", str(os.cpu_count())), "load_average": os.getloadavg()[0]}
     for j, name in enumerate(FIELDS):
         r, a = ref[:, j], u0[:, j]
+        change = float(np.linalg.norm(r - a))
         row[name] = {
             "error": round(_rel(out[:, j], r, a), 4),
-            "round_trip": round(float(np.linalg.norm(back[:, j] - a) / np.linalg.norm(r - a)), 4),
-            "sampling": round(float(np.linalg.norm(sampled[:, j] - r) / np.linalg.norm(r - a)), 4),
+            "round_trip_field": round(float(np.linalg.norm(back[:, j] - a)) / change, 4),
+            "transfer": round(float(np.linalg.norm(transferred[:, j] - r)) / change, 4),
             "band": round(float(np.linalg.norm(eu[:, j] - ref_band[:, j])
                                 / np.linalg.norm(ref_band[:, j] - b0[near, j])), 4),
             "amplitude": round(float((out[:, j] - a) @ (r - a) / ((r - a) @ (r - a))), 4),
+            "by_gap": _by_gap(out[:, j] - r, gap),
             **{f"mesh_refine{k}": round(_rel(levels[k][:, j], r, a), 4) for k in range(top)}}
     if flow == "heat":
         bumps, opposite, seeds = sulcal_probe(v, f, ls.folds.gap_outside)
-        leak = band_to_vertices(ls, regularize(ls.manifold, vertex_to_band(ls, bumps), Heat(), FLOW_TIME[flow],
-                                               record_energy=False).u)[:, 0]
+        leak = regularize_vertices(ls, bumps[None, :, None], Heat(), FLOW_TIME[flow])[0][0, :, 0]
         leak_ref = levels[top][:, m]
         row.update({"leak_seeds": len(seeds), "leak_max_band": round(float(leak[opposite].max()), 4),
                     "leak_max_reference": round(float(leak_ref[opposite].max()), 4),
@@ -200,7 +221,7 @@ def main(argv=None):
                 row["seconds_reference"] = reference["seconds"]
                 rows.append(row)
                 print(json.dumps(row), flush=True)
-    cols = ["error", "round_trip", "sampling", "band", "amplitude", "mesh_refine0", "mesh_refine1"]
+    cols = ["error", "transfer", "band", "round_trip_field", "amplitude", "mesh_refine0", "mesh_refine1"]
     print("surface | h (mm) | flow | field | " + " | ".join(cols) + " | reference refine-1 vs refine | "
           "leak excess | level set (s) | flow (s)")
     for r in rows:
