@@ -7,7 +7,7 @@ from .levelset import (FoldReport, MeshLevelSet, default_spacing, fold_report, m
 from .masks import read_mask
 from .parts import Part, SurfaceLevelSet, mesh_parts, surface_level_set
 from .smoothing import VALUE_LAYOUTS, as_frames, flow_and_time, fwhm_to_time, regularize_vertices, smooth_vertex_values
-from .transfer import band_to_vertices, change_to_vertices, vertex_to_band
+from .transfer import band_to_vertices, vertex_to_band
 
 __all__ = ["MeshError", "MeshReport", "check_mesh", "check_units", "components", "inspect_mesh", "repair_mesh",
            "untangle", "read_mask",
@@ -15,5 +15,4 @@ __all__ = ["MeshError", "MeshReport", "check_mesh", "check_units", "components",
            "Mesh", "convert_length", "read_mesh", "read_vertex_values", "write_mesh",
            "FoldReport", "MeshLevelSet", "default_spacing", "fold_report", "mesh_level_set", "surface_gaps",
            "vertex_normals",
-           "as_frames", "fwhm_to_time", "smooth_vertex_values", "band_to_vertices", "change_to_vertices",
-           "vertex_to_band", "VALUE_LAYOUTS"]
+           "as_frames", "fwhm_to_time", "smooth_vertex_values", "band_to_vertices", "vertex_to_band", "VALUE_LAYOUTS"]

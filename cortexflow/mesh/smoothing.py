@@ -2,10 +2,9 @@
 
 :func:`regularize_vertices` is the one path from vertex values to regularized vertex
 values on a mesh's level set: it carries the values onto the band (constant along
-normals), runs :func:`cortexflow.regularize` and adds the band's change, interpolated at
-the vertices, to the input values (:func:`cortexflow.mesh.transfer.change_to_vertices`).
-:func:`smooth_vertex_values` (``cortexflow smooth``) builds the level set and calls it; so does
-the pipelines' :class:`cortexflow.pipeline.Regularizer`, frame by frame.
+normals), runs :func:`cortexflow.regularize` and interpolates the result back to the
+vertices. :func:`smooth_vertex_values` (``cortexflow smooth``) builds the level set and
+calls it; so does the pipelines' :class:`cortexflow.pipeline.Regularizer`, frame by frame.
 """
 from __future__ import annotations
 
@@ -20,7 +19,7 @@ from ..utils import Registry, check_number
 from .checks import validate_arrays
 from .io import Mesh
 from .parts import SurfaceLevelSet, surface_level_set
-from .transfer import change_to_vertices, vertex_to_band
+from .transfer import band_to_vertices, vertex_to_band
 
 __all__ = ["smooth_vertex_values", "regularize_vertices", "flow_and_time", "fwhm_to_time", "as_frames",
            "VALUE_LAYOUTS"]
@@ -153,8 +152,7 @@ def regularize_vertices(levelset, frames, flow, time: float, *, constraint=None,
         Steps chosen for this time-integration error (see :func:`cortexflow.regularize`).
     limiter : bool, optional
         The maximum-principle limiter (:func:`cortexflow.regularize`; default: the flow's);
-        a limited run's change is sampled at the vertices with the bounded interpolation and
-        the result clipped to each frame's and channel's input range.
+        a limited run is sampled at the vertices with the bounded interpolation.
     scheme : str or Integrator, optional
         The time integrator (:func:`cortexflow.regularize`; default: the flow's).
 
@@ -184,18 +182,17 @@ def regularize_vertices(levelset, frames, flow, time: float, *, constraint=None,
         return np.array(frames, dtype=float), []
     batched = _batched(flow, constraint, m)
     if batched is not None:  # every frame's channels in one run
-        start = frames.transpose(1, 0, 2).reshape(V, T * m)
-        u0 = vertex_to_band(levelset, start)
-        result = regularize(levelset.manifold, u0, batched, time, progress=progress, max_steps=max_steps,
-                            tolerance=tolerance, limiter=limiter, scheme=scheme)
-        regularized = change_to_vertices(levelset, start, u0, result.u, result.limited)
-        return _keep_outside(levelset, frames, regularized.reshape(V, T, m).transpose(1, 0, 2)), [result]
+        result = regularize(levelset.manifold, vertex_to_band(levelset, frames.transpose(1, 0, 2).reshape(V, T * m)),
+                            batched, time, progress=progress, max_steps=max_steps, tolerance=tolerance,
+                            limiter=limiter, scheme=scheme)
+        regularized = band_to_vertices(levelset, result.u, result.limited).reshape(V, T, m).transpose(1, 0, 2)
+        return _keep_outside(levelset, frames, regularized), [result]
     out, results = [], []
     for frame in frames:
-        u0 = vertex_to_band(levelset, frame)
-        result = regularize(levelset.manifold, u0, flow, time, constraint=constraint, progress=progress,
-                            max_steps=max_steps, tolerance=tolerance, limiter=limiter, scheme=scheme)
-        out.append(change_to_vertices(levelset, frame, u0, result.u, result.limited))
+        result = regularize(levelset.manifold, vertex_to_band(levelset, frame), flow, time, constraint=constraint,
+                            progress=progress, max_steps=max_steps, tolerance=tolerance, limiter=limiter,
+                            scheme=scheme)
+        out.append(band_to_vertices(levelset, result.u, result.limited))
         results.append(result)
     return _keep_outside(levelset, frames, np.stack(out)), results
 

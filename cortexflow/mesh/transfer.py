@@ -6,12 +6,6 @@ the normals: exactly the closest-point extension of the piecewise-linear mesh
 function. Band to vertices: the band manifold's cubic interpolation at the
 vertices, with the vertex normals as tags so that a vertex never reads nodes of the
 opposite bank of a sulcus. A round trip is exact up to O(h^2) (tests).
-
-A flow's result goes back as its change (:func:`change_to_vertices`): the input vertex
-values plus the sampled change ``u(t) - u(0)`` of the band data. The round trip's error of
-the input field (order h^2 of the field, large against the small change of a short flow) then
-never enters the result: a flow that changes nothing returns its input exactly, and the
-transfer's error scales with the change.
 """
 from __future__ import annotations
 
@@ -19,7 +13,7 @@ import numpy as np
 
 from .levelset import MeshLevelSet
 
-__all__ = ["vertex_to_band", "band_to_vertices", "change_to_vertices"]
+__all__ = ["vertex_to_band", "band_to_vertices"]
 
 
 def _as_2d(values, length, what):
@@ -52,23 +46,3 @@ def band_to_vertices(level_set: MeshLevelSet, u, bounded: bool = False) -> np.nd
     u = _as_2d(u, len(level_set.band), "band_to_vertices: u")
     return level_set.manifold.sample(u, level_set.vertices, point_tags=level_set.vertex_tags(),
                                      point_labels=level_set.vertex_labels, bounded=bounded)
-
-
-def change_to_vertices(level_set: MeshLevelSet, start, u0, u, bounded: bool = False) -> np.ndarray:
-    """A flow's result at the vertices: ``start + band_to_vertices(u - u0)``.
-
-    ``start`` (V,) or (V, m) are the input vertex values, ``u0`` = ``vertex_to_band(start)``
-    the band data the flow started from and ``u`` its result. ``bounded`` (limited flows):
-    the change is sampled with the bounded interpolation and the result clipped to each
-    column's range of ``start`` (the maximum principle; the sum of two bounded terms is not).
-    """
-    start = _as_2d(start, len(level_set.vertices), "change_to_vertices: start")
-    u0 = _as_2d(u0, len(level_set.band), "change_to_vertices: u0")
-    u = _as_2d(u, len(level_set.band), "change_to_vertices: u")
-    if u0.shape != u.shape or u.shape[1:] != start.shape[1:]:
-        raise ValueError(f"change_to_vertices: start {start.shape}, u0 {u0.shape} and u {u.shape} must have the "
-                         f"same number of columns (and u0 the shape of u)")
-    out = start + band_to_vertices(level_set, u - u0, bounded)
-    if bounded:
-        out = np.clip(out, start.min(axis=0), start.max(axis=0))
-    return out
