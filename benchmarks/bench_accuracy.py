@@ -15,20 +15,21 @@ initial function; the coarser subdivisions are reported against it (refine 0 is 
 cotangent Laplacian on the input mesh gives, and refine - 1 vs refine shows how converged
 the reference is).
 
-Every case runs the user's path, ``mesh.regularize_vertices``: the input vertex values plus
-the band's change sampled at the vertices (``mesh.transfer.change_to_vertices``). Error:
-relative L2 norm over the vertices of u - u_ref, divided by that of the reference's change
-u_ref - u0. Per case also, relative to the same change: the transfer (the reference's change
-put on the band at its closest points and carried back the same way: the transfer's error
-alone); the band error (E u at the closest points of the nodes within one spacing of the
-surface against the reference there, over the reference's change there), which is the flow's
-error before any transfer back; the field's round trip (mesh -> band -> mesh of u0 itself, no
-flow: what the transfer would add if the field, not its change, were carried back); the error's
-distribution over the distance to the opposite bank (``by_gap``: per bin of the nearer of the
-two normal rays' gaps, the fraction of the vertices and their share of the squared error);
-and, for heat, the leak across sulci (``data_synth.surfaces.sulcal_probe``: the largest value
-on the opposite banks above the reference's). Every reference and every band case runs in a
-fresh process (peak memory is its own); a table, then one JSON line per case.
+Every case runs the user's path, ``mesh.regularize_vertices`` (the band result sampled at the
+vertices). Error: relative L2 norm over the vertices of u - u_ref, divided by that of the
+reference's change u_ref - u0. Per case also, relative to the same change: the error of the
+other way back (``error_change_route``: the input plus the band's change sampled, under which a
+zero-time flow is the identity); the sampling (the reference put on the band at its closest
+points and sampled back at the vertices: the transfer's error alone) and the same for the
+reference's change (``transfer_change``); the band error (E u at the closest points of the
+nodes within one spacing of the surface against the reference there, over the reference's
+change there), which is the flow's error before any transfer back; the round trip (mesh ->
+band -> mesh of u0 itself, no flow); the error's distribution over the distance to the opposite
+bank (``by_gap``: per bin of the nearer of the two normal rays' gaps, the fraction of the
+vertices and their share of the squared error); and, for heat, the leak across sulci
+(``data_synth.surfaces.sulcal_probe``: the largest value on the opposite banks above the
+reference's). Every reference and every band case runs in a fresh process (peak memory is its
+own); a table, then one JSON line per case.
 """
 from __future__ import annotations
 
@@ -136,7 +137,7 @@ def _by_gap(err, gap):
 def _case(surface, spacing, flow, reference, normal_subdivisions):
     from cortexflow import Beltrami, Heat, TotalVariation
     from cortexflow.mesh import mesh_level_set, regularize_vertices
-    from cortexflow.mesh.transfer import band_to_vertices, change_to_vertices, vertex_to_band
+    from cortexflow.mesh.transfer import band_to_vertices, vertex_to_band
     from data_synth.surfaces import sulcal_probe
 
     v, f, sphere = _surface(surface)
@@ -162,14 +163,19 @@ def _case(surface, spacing, flow, reference, normal_subdivisions):
     near = np.abs(ls.distance) <= ls.spacing
     ref_band = sol.at(ls.closest_face[near], ls.barycentric[near])[:, :m]
     eu = ls.manifold.extend(ub)[near]
-    # the reference's change put on the band at the closest points and carried back as the flow's is
-    transferred = change_to_vertices(ls, u0, b0, sol.at(ls.closest_face, ls.barycentric)[:, :m], runs[0].limited)
+    limited = runs[0].limited
+    # the other way back: the input plus the band's change sampled (a zero-time flow is then the identity)
+    out_change = u0 + band_to_vertices(ls, ub - b0, limited)
+    # the reference put on the band at its closest points and sampled back, as the field and as its change
+    ref_cp = sol.at(ls.closest_face, ls.barycentric)[:, :m]
+    sampled = band_to_vertices(ls, ref_cp, limited)
+    transferred = u0 + band_to_vertices(ls, ref_cp - b0, limited)
     gap = np.minimum(ls.folds.gap_outside, ls.folds.gap_inside)
     row = {"surface": surface, "spacing_mm": spacing, "flow": flow, "time_mm2": FLOW_TIME[flow],
            **_flow_parameters(flow), "band_nodes": len(ls.band), "normal_subdivisions": ls.normal_subdivisions,
            "n_polyhedral": ls.n_polyhedral, "reference_refine": top,
            "seconds_level_set": round(seconds_ls, 1), "seconds_flow": round(seconds_flow, 1),
-           "steps": [r.steps for r in runs], "stages": [r.stages for r in runs], "limited": runs[0].limited,
+           "steps": [r.steps for r in runs], "stages": [r.stages for r in runs], "limited": limited,
            "peak_rss_MB": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
            "threads": os.environ.get("NUMBA_NUM_THREADS", str(os.cpu_count())), "load_average": os.getloadavg()[0]}
     for j, name in enumerate(FIELDS):
@@ -177,8 +183,10 @@ def _case(surface, spacing, flow, reference, normal_subdivisions):
         change = float(np.linalg.norm(r - a))
         row[name] = {
             "error": round(_rel(out[:, j], r, a), 4),
-            "round_trip_field": round(float(np.linalg.norm(back[:, j] - a)) / change, 4),
-            "transfer": round(float(np.linalg.norm(transferred[:, j] - r)) / change, 4),
+            "error_change_route": round(_rel(out_change[:, j], r, a), 4),
+            "sampling": round(float(np.linalg.norm(sampled[:, j] - r)) / change, 4),
+            "transfer_change": round(float(np.linalg.norm(transferred[:, j] - r)) / change, 4),
+            "round_trip": round(float(np.linalg.norm(back[:, j] - a)) / change, 4),
             "band": round(float(np.linalg.norm(eu[:, j] - ref_band[:, j])
                                 / np.linalg.norm(ref_band[:, j] - b0[near, j])), 4),
             "amplitude": round(float((out[:, j] - a) @ (r - a) / ((r - a) @ (r - a))), 4),
@@ -221,7 +229,8 @@ def main(argv=None):
                 row["seconds_reference"] = reference["seconds"]
                 rows.append(row)
                 print(json.dumps(row), flush=True)
-    cols = ["error", "transfer", "band", "round_trip_field", "amplitude", "mesh_refine0", "mesh_refine1"]
+    cols = ["error", "error_change_route", "sampling", "transfer_change", "band", "round_trip", "amplitude",
+            "mesh_refine0", "mesh_refine1"]
     print("surface | h (mm) | flow | field | " + " | ".join(cols) + " | reference refine-1 vs refine | "
           "leak excess | level set (s) | flow (s)")
     for r in rows:
