@@ -4,6 +4,7 @@
     python benchmarks/bench_accuracy.py --surfaces pial_left --spacing 1.0 0.75 0.5
     python benchmarks/bench_accuracy.py --flows beltrami tv --surfaces pial_left
     python benchmarks/bench_accuracy.py --normal-subdivisions 0           # the projection's earlier normal field
+    python benchmarks/bench_accuracy.py --surfaces pial_right --allow-self-intersections   # 4 faces intersect
 
 Fields (range about 3): ``space``, products of cosines of wavelength 45-60 mm in the
 coordinates of space (nearly equal on the two banks of a sulcus); ``sphere`` and
@@ -134,7 +135,7 @@ def _by_gap(err, gap):
     return out
 
 
-def _case(surface, spacing, flow, reference, normal_subdivisions):
+def _case(surface, spacing, flow, reference, normal_subdivisions, allow_self_intersections=False):
     from cortexflow import Beltrami, Heat, TotalVariation
     from cortexflow.mesh import mesh_level_set, regularize_vertices
     from cortexflow.mesh.transfer import band_to_vertices, vertex_to_band
@@ -144,7 +145,8 @@ def _case(surface, spacing, flow, reference, normal_subdivisions):
     u0 = _fields(v, sphere)
     t0 = time.perf_counter()
     kwargs = {} if normal_subdivisions is None else {"normal_subdivisions": normal_subdivisions}
-    ls = mesh_level_set(v, f, spacing, name=f"fsaverage5 {surface}", **kwargs)
+    ls = mesh_level_set(v, f, spacing, name=f"fsaverage5 {surface}",
+                        allow_self_intersections=allow_self_intersections, **kwargs)
     seconds_ls = time.perf_counter() - t0
     flow_obj = {"heat": Heat(), "beltrami": Beltrami(BELTRAMI_BETA), "tv": TotalVariation(TV_EPSILON)}[flow]
     sol, levels = reference["solution"], reference["levels"]
@@ -212,6 +214,8 @@ def main(argv=None):
     parser.add_argument("--steps", type=int, default=80, help="Crank-Nicolson steps of the reference")
     parser.add_argument("--normal-subdivisions", type=int, default=None,
                         help="passed to mesh_level_set (default: its own choice)")
+    parser.add_argument("--allow-self-intersections", action="store_true",
+                        help="build level sets of meshes with intersecting faces (fsaverage5's right pial has 4)")
     parser.add_argument("--cache", default=None,
                         help="directory where references are kept between runs (computed if missing)")
     args = parser.parse_args(argv)
@@ -225,7 +229,8 @@ def main(argv=None):
                   f"peak RSS {reference['peak_rss_MB']:.0f} MB", flush=True)
             for h in args.spacing:
                 with ctx.Pool(1) as pool:
-                    row = pool.apply(_case, (surface, h, flow, reference, args.normal_subdivisions))
+                    row = pool.apply(_case, (surface, h, flow, reference, args.normal_subdivisions,
+                                             args.allow_self_intersections))
                 row["seconds_reference"] = reference["seconds"]
                 rows.append(row)
                 print(json.dumps(row), flush=True)

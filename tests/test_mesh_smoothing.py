@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from cortexflow import BandedManifold, Heat, regularize
-from cortexflow.mesh import mesh_level_set
+from cortexflow.mesh import mesh_level_set, regularize_vertices
 from cortexflow.mesh.smoothing import as_frames, fwhm_to_time, smooth_vertex_values
 from cortexflow.mesh.transfer import band_to_vertices, vertex_to_band
 from data_synth.surfaces import (folded_sphere, icosphere, mesh_heat_reference, real_spherical_harmonic,
@@ -117,7 +117,7 @@ def test_fsaverage5_no_leak_across_sulci(fsaverage5_heat):
     v, f, _, ls = fsaverage5_heat
     bumps, opposite, seeds = sulcal_probe(v, f, ls.folds.gap_outside)
     assert len(seeds) >= 10 and opposite.sum() > 0
-    out = band_to_vertices(ls, regularize(ls.manifold, vertex_to_band(ls, bumps), Heat(), 4.0).u)[:, 0]
+    out = regularize_vertices(ls, bumps[None, :, None], Heat(), 4.0)[0][0, :, 0]
     ref = mesh_heat_reference(v, f, bumps, 4.0, refine=2)
     assert np.max(out[opposite] - ref[opposite]) <= 0.02 * np.ptp(bumps)
 
@@ -134,10 +134,11 @@ def test_fsaverage5_heat_matches_mesh_reference(fsaverage5_heat):
                 + 0.5 * np.cos(2 * np.pi * (x[:, 2] - c[2]) / 45))
 
     u0 = np.column_stack([cosines(sphere), cosines(v)])
-    out = band_to_vertices(ls, regularize(ls.manifold, vertex_to_band(ls, u0), Heat(), 4.0).u)
+    out = regularize_vertices(ls, u0[None], Heat(), 4.0)[0][0]
     ref = mesh_heat_reference(v, f, u0, 4.0, refine=2)
     errors = np.linalg.norm(out - ref, axis=0) / np.linalg.norm(ref - u0, axis=0)
-    # measured 11.0% and 5.8% against the reference refined three times (bench_accuracy); the
-    # issue's goal at 0.5 mm, 3%, is not reached
-    assert errors[0] <= 0.12
-    assert errors[1] <= 0.065
+    # measured 8.4% and 5.5% here (refine 2; 8.3% and 5.2% against refine 3 in bench_accuracy), with the
+    # axes at contacts of two banks dropped (11.0% and 5.8% when those faces were closed); the bounds
+    # leave half a point for the reference and the platform. The goal at 0.5 mm, 3%, is not reached
+    assert errors[0] <= 0.09
+    assert errors[1] <= 0.06
