@@ -19,7 +19,7 @@ from ..kernels import fused, fused3, implicit, sheets
 from ..utils import Registry
 
 __all__ = ["Flow", "Heat", "Beltrami", "PHarmonic", "TotalVariation", "Isotropic", "JointBeltrami", "JointPHarmonic",
-           "JointTotalVariation", "FLOWS", "CHANNEL_COUPLINGS", "flow_from_name", "band_links"]
+           "JointTotalVariation", "FLOWS", "CHANNEL_COUPLINGS", "flow_from_name", "band_links", "heat_links"]
 
 # beta^2 must stay finite (and leave room for |grad u|^2)
 _BETA_MAX = 1e150
