@@ -268,7 +268,11 @@ def test_default_steps_damp_grid_scale_noise_like_the_exact_flow(sphere_band):
 
 def test_labels_never_mix_regions_and_cut_like_tags():
     """A region label on the sphere (z > 0.2): data constant on each region stay constant under heat and
-    Beltrami (no value crosses), and the same cut made by tags gives the same bits."""
+    Beltrami (no value crosses), and the same cut made by tags gives the same bits, except for heat at the
+    cut: a label is a region's border (closed face, Neumann), differing tags a contact of two sheets
+    (the axis drops out, kernels.sheets.drop_contact_axes)."""
+    from cortexflow.flows.models import band_links, heat_links
+
     base = cf.BandedManifold.from_implicit(SPHERE, 0.1, [-1] * 3, [1] * 3)
     region = base.closest[:, 2] > 0.2
     by_labels = cf.BandedManifold(base.band, base.closest, base.normals, labels=region.astype(np.int32))
@@ -278,7 +282,13 @@ def test_labels_never_mix_regions_and_cut_like_tags():
     for flow in (cf.Heat(), cf.Beltrami(2.0), cf.JointBeltrami(2.0)):
         res = cf.regularize(by_labels, u0, flow, 0.05, record_energy=False)
         assert np.max(np.abs(res.u - u0)) < 1e-10, flow
-        assert np.array_equal(_velocity(by_labels, flow, u0 + 0.1 * base.closest[:, :2]),
-                              _velocity(by_tags, flow, u0 + 0.1 * base.closest[:, :2]))
+        v_labels = _velocity(by_labels, flow, u0 + 0.1 * base.closest[:, :2])
+        v_tags = _velocity(by_tags, flow, u0 + 0.1 * base.closest[:, :2])
+        if isinstance(flow, cf.Heat):
+            same = heat_links(by_tags) == band_links(by_tags)
+            assert np.array_equal(heat_links(by_labels), band_links(by_labels)) and not same.all()
+            assert np.array_equal(v_labels[same], v_tags[same]) and not np.allclose(v_labels, v_tags)
+        else:
+            assert np.array_equal(v_labels, v_tags)
     # without the label the regions mix
     assert np.max(np.abs(cf.regularize(base, u0, cf.Heat(), 0.05, record_energy=False).u - u0)) > 0.1
