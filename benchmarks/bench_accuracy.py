@@ -4,6 +4,7 @@
     python benchmarks/bench_accuracy.py --surfaces pial_left --spacing 1.0 0.75 0.5
     python benchmarks/bench_accuracy.py --flows beltrami tv --surfaces pial_left
     python benchmarks/bench_accuracy.py --normal-subdivisions 0           # the projection's earlier normal field
+    python benchmarks/bench_accuracy.py --surfaces pial_right --allow-self-intersections   # 4 faces intersect
 
 Fields (range about 3): ``space``, products of cosines of wavelength 45-60 mm in the
 coordinates of space (nearly equal on the two banks of a sulcus); ``sphere`` and
@@ -15,15 +16,21 @@ initial function; the coarser subdivisions are reported against it (refine 0 is 
 cotangent Laplacian on the input mesh gives, and refine - 1 vs refine shows how converged
 the reference is).
 
-Error: relative L2 norm over the vertices of u - u_ref, divided by that of the reference's
-change u_ref - u0. Per case also: the round trip (mesh -> band -> mesh, no flow) relative to
-the same change; the sampling error (the reference solution put on the band at its closest
-points and sampled back at the vertices); the band error (E u at the closest points of the
-nodes within one spacing of the surface against the reference there), which is the flow's
-error before any transfer back; and, for heat, the leak across sulci
+Every case runs the user's path, ``mesh.regularize_vertices`` (the band result sampled at the
+vertices). Error: relative L2 norm over the vertices of u - u_ref, divided by that of the
+reference's change u_ref - u0. Per case also, relative to the same change: the error of the
+other way back (``error_change_route``: the input plus the band's change sampled, under which a
+zero-time flow is the identity); the sampling (the reference put on the band at its closest
+points and sampled back at the vertices: the transfer's error alone) and the same for the
+reference's change (``transfer_change``); the band error (E u at the closest points of the
+nodes within one spacing of the surface against the reference there, over the reference's
+change there), which is the flow's error before any transfer back; the round trip (mesh ->
+band -> mesh of u0 itself, no flow); the error's distribution over the distance to the opposite
+bank (``by_gap``: per bin of the nearer of the two normal rays' gaps, the fraction of the
+vertices and their share of the squared error); and, for heat, the leak across sulci
 (``data_synth.surfaces.sulcal_probe``: the largest value on the opposite banks above the
-reference's). Every reference and every band case runs in a fresh process (peak memory is
-its own); a table, then one JSON line per case.
+reference's). Every reference and every band case runs in a fresh process (peak memory is its
+own); a table, then one JSON line per case.
 """
 from __future__ import annotations
 
@@ -115,9 +122,22 @@ def _rel(out, ref, u0):
     return float(np.linalg.norm(out - ref) / np.linalg.norm(ref - u0))
 
 
-def _case(surface, spacing, flow, reference, normal_subdivisions):
-    from cortexflow import Beltrami, Heat, TotalVariation, regularize
-    from cortexflow.mesh import mesh_level_set
+GAP_BINS = (0.0, 2.0, 5.0, 10.0, np.inf)  # mm, distance to the opposite bank (the nearer of the two rays)
+
+
+def _by_gap(err, gap):
+    """Per bin of ``GAP_BINS``: the fraction of the vertices and their share of the squared error."""
+    total = float(err @ err)
+    out = {}
+    for lo, hi in zip(GAP_BINS[:-1], GAP_BINS[1:]):
+        sel = (gap >= lo) & (gap < hi)
+        out[f"{lo:g}-{hi:g}"] = [round(float(sel.mean()), 3), round(float(err[sel] @ err[sel]) / total, 3)]
+    return out
+
+
+def _case(surface, spacing, flow, reference, normal_subdivisions, allow_self_intersections=False):
+    from cortexflow import Beltrami, Heat, TotalVariation
+    from cortexflow.mesh import mesh_level_set, regularize_vertices
     from cortexflow.mesh.transfer import band_to_vertices, vertex_to_band
     from data_synth.surfaces import sulcal_probe
 
@@ -125,47 +145,58 @@ def _case(surface, spacing, flow, reference, normal_subdivisions):
     u0 = _fields(v, sphere)
     t0 = time.perf_counter()
     kwargs = {} if normal_subdivisions is None else {"normal_subdivisions": normal_subdivisions}
-    ls = mesh_level_set(v, f, spacing, name=f"fsaverage5 {surface}", **kwargs)
+    ls = mesh_level_set(v, f, spacing, name=f"fsaverage5 {surface}",
+                        allow_self_intersections=allow_self_intersections, **kwargs)
     seconds_ls = time.perf_counter() - t0
     flow_obj = {"heat": Heat(), "beltrami": Beltrami(BELTRAMI_BETA), "tv": TotalVariation(TV_EPSILON)}[flow]
     sol, levels = reference["solution"], reference["levels"]
     top = max(levels)
     m = u0.shape[1]
     ref = levels[top][:, :m]
-    b0 = vertex_to_band(ls, u0)
     t0 = time.perf_counter()
-    # nonlinear flows act on each channel alone: one run per field
-    runs = [regularize(ls.manifold, b0, flow_obj, FLOW_TIME[flow], record_energy=False)] if flow == "heat" else \
-        [regularize(ls.manifold, b0[:, j], flow_obj, FLOW_TIME[flow], record_energy=False) for j in range(m)]
-    ub = runs[0].u if flow == "heat" else np.column_stack([r.u[:, 0] for r in runs])
-    out = band_to_vertices(ls, ub)
+    # the user's path (mesh.regularize_vertices); nonlinear flows act on each field alone: one frame per field
+    frames = u0[None] if flow == "heat" else u0.T[:, :, None]
+    out, runs = regularize_vertices(ls, frames, flow_obj, FLOW_TIME[flow])
+    out = out[0] if flow == "heat" else out[:, :, 0].T
     seconds_flow = time.perf_counter() - t0
+    ub = runs[0].u  # (N, m): the fields' columns in order either way
+    b0 = vertex_to_band(ls, u0)
     back = band_to_vertices(ls, b0)
     near = np.abs(ls.distance) <= ls.spacing
     ref_band = sol.at(ls.closest_face[near], ls.barycentric[near])[:, :m]
     eu = ls.manifold.extend(ub)[near]
-    sampled = band_to_vertices(ls, sol.at(ls.closest_face, ls.barycentric)[:, :m])
+    limited = runs[0].limited
+    # the other way back: the input plus the band's change sampled (a zero-time flow is then the identity)
+    out_change = u0 + band_to_vertices(ls, ub - b0, limited)
+    # the reference put on the band at its closest points and sampled back, as the field and as its change
+    ref_cp = sol.at(ls.closest_face, ls.barycentric)[:, :m]
+    sampled = band_to_vertices(ls, ref_cp, limited)
+    transferred = u0 + band_to_vertices(ls, ref_cp - b0, limited)
+    gap = np.minimum(ls.folds.gap_outside, ls.folds.gap_inside)
     row = {"surface": surface, "spacing_mm": spacing, "flow": flow, "time_mm2": FLOW_TIME[flow],
            **_flow_parameters(flow), "band_nodes": len(ls.band), "normal_subdivisions": ls.normal_subdivisions,
            "n_polyhedral": ls.n_polyhedral, "reference_refine": top,
            "seconds_level_set": round(seconds_ls, 1), "seconds_flow": round(seconds_flow, 1),
-           "steps": [r.steps for r in runs], "stages": [r.stages for r in runs],
+           "steps": [r.steps for r in runs], "stages": [r.stages for r in runs], "limited": limited,
            "peak_rss_MB": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
            "threads": os.environ.get("NUMBA_NUM_THREADS", str(os.cpu_count())), "load_average": os.getloadavg()[0]}
     for j, name in enumerate(FIELDS):
         r, a = ref[:, j], u0[:, j]
+        change = float(np.linalg.norm(r - a))
         row[name] = {
             "error": round(_rel(out[:, j], r, a), 4),
-            "round_trip": round(float(np.linalg.norm(back[:, j] - a) / np.linalg.norm(r - a)), 4),
-            "sampling": round(float(np.linalg.norm(sampled[:, j] - r) / np.linalg.norm(r - a)), 4),
+            "error_change_route": round(_rel(out_change[:, j], r, a), 4),
+            "sampling": round(float(np.linalg.norm(sampled[:, j] - r)) / change, 4),
+            "transfer_change": round(float(np.linalg.norm(transferred[:, j] - r)) / change, 4),
+            "round_trip": round(float(np.linalg.norm(back[:, j] - a)) / change, 4),
             "band": round(float(np.linalg.norm(eu[:, j] - ref_band[:, j])
                                 / np.linalg.norm(ref_band[:, j] - b0[near, j])), 4),
             "amplitude": round(float((out[:, j] - a) @ (r - a) / ((r - a) @ (r - a))), 4),
+            "by_gap": _by_gap(out[:, j] - r, gap),
             **{f"mesh_refine{k}": round(_rel(levels[k][:, j], r, a), 4) for k in range(top)}}
     if flow == "heat":
         bumps, opposite, seeds = sulcal_probe(v, f, ls.folds.gap_outside)
-        leak = band_to_vertices(ls, regularize(ls.manifold, vertex_to_band(ls, bumps), Heat(), FLOW_TIME[flow],
-                                               record_energy=False).u)[:, 0]
+        leak = regularize_vertices(ls, bumps[None, :, None], Heat(), FLOW_TIME[flow])[0][0, :, 0]
         leak_ref = levels[top][:, m]
         row.update({"leak_seeds": len(seeds), "leak_max_band": round(float(leak[opposite].max()), 4),
                     "leak_max_reference": round(float(leak_ref[opposite].max()), 4),
@@ -183,6 +214,8 @@ def main(argv=None):
     parser.add_argument("--steps", type=int, default=80, help="Crank-Nicolson steps of the reference")
     parser.add_argument("--normal-subdivisions", type=int, default=None,
                         help="passed to mesh_level_set (default: its own choice)")
+    parser.add_argument("--allow-self-intersections", action="store_true",
+                        help="build level sets of meshes with intersecting faces (fsaverage5's right pial has 4)")
     parser.add_argument("--cache", default=None,
                         help="directory where references are kept between runs (computed if missing)")
     args = parser.parse_args(argv)
@@ -196,11 +229,13 @@ def main(argv=None):
                   f"peak RSS {reference['peak_rss_MB']:.0f} MB", flush=True)
             for h in args.spacing:
                 with ctx.Pool(1) as pool:
-                    row = pool.apply(_case, (surface, h, flow, reference, args.normal_subdivisions))
+                    row = pool.apply(_case, (surface, h, flow, reference, args.normal_subdivisions,
+                                             args.allow_self_intersections))
                 row["seconds_reference"] = reference["seconds"]
                 rows.append(row)
                 print(json.dumps(row), flush=True)
-    cols = ["error", "round_trip", "sampling", "band", "amplitude", "mesh_refine0", "mesh_refine1"]
+    cols = ["error", "error_change_route", "sampling", "transfer_change", "band", "round_trip", "amplitude",
+            "mesh_refine0", "mesh_refine1"]
     print("surface | h (mm) | flow | field | " + " | ".join(cols) + " | reference refine-1 vs refine | "
           "leak excess | level set (s) | flow (s)")
     for r in rows:
