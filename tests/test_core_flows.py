@@ -232,6 +232,33 @@ def test_three_axis_fast_path_equals_the_general_kernel_and_ignores_the_block_si
         assert np.array_equal(v_small, v_fast), (kind, group)
 
 
+@pytest.mark.parametrize("beta", [1e-2, 1.0, 1e2, 1e6])
+def test_three_axis_channel_groups_equal_the_general_tangent_space_kernel_for_any_beta(domains, beta):
+    """fused3's Beltrami fluxes of channel groups, vectorised over chunks of faces (groups of a few
+    channels) or over the channels (groups of one, of LANES and more), against the general kernel's
+    Householder tangent-space form, to rounding, from near-heat to near-TV beta."""
+    from cortexflow.flows.models import band_links
+    from cortexflow.kernels import fused, fused3
+
+    bm = domains["cut sphere"]
+    h = bm.band.grid.spacing
+    rng = np.random.default_rng(5)
+    for kind, group, m in ((fused.BELTRAMI, 2, 2), (fused.BELTRAMI, 3, 3), (fused.BELTRAMI_JOINT, 3, 3),
+                           (fused.BELTRAMI, 3, 6), (fused.BELTRAMI, 1, 3), (fused.BELTRAMI_JOINT, fused.LANES,
+                                                                           fused.LANES)):
+        u = rng.standard_normal((len(bm), m)) * rng.uniform(0.1, 10.0, m)
+        w = bm.extend(u)
+        shape = fused.scratch_shape(len(bm), m, 3, 3, 2)
+        results = []
+        for kernels in (fused, fused3):
+            out = np.empty_like(u)
+            kernels.velocity(u, w, bm.band.neighbors, band_links(bm), bm.normals, 1 / h, 0.5 / h, kind, group, beta,
+                             2.0, 0.0, 600.0, np.empty(shape), out)
+            results.append(out)
+        general, fast = results
+        assert np.max(np.abs(fast - general)) <= 1e-12 * np.max(np.abs(general)), (kind, group, m)
+
+
 def test_frames_batched_equal_frames_one_at_a_time(domains):
     """Beltrami(beta, group=1) on B channels: every frame its own metric, as if run alone."""
     bm = domains["cut sphere"]

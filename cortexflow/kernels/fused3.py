@@ -57,10 +57,181 @@ def _tangent_sums(W0, W1, j0, j1, s00, s01, s11, part):
     return _lane_sum(s00, j0, j1, part), _lane_sum(s01, j0, j1, part), _lane_sum(s11, j0, j1, part)
 
 
+FACES = 64  # faces per chunk of the Beltrami fluxes: the loops over a chunk's faces vectorise
+
+# Rows of a chunk's per-face quantities (fq): the tangent basis b1, b2 of _tangent_basis (at the
+# face's level-set gradient g), |b1|^2, |g|^2 and row d of the basis.
+_B10, _P1, _G0F, _BD1, _BD2, N_FACE_ROWS = 0, 6, 7, 8, 9, 10
+
+
 @nb.njit(inline="always", cache=True)
-def _face3(w, G, lo, hi, d, grads, r_lo, r_hi, inv_hd, kind, group, b2, p, eps, A0, A1, S0, S1, S2, part,
-           fluxes, l, side):
-    """Row d of the flux through the face lo -> hi = lo + e_d, every channel, into fluxes[l, side, d].
+def _face_x(w, glo, ghi, lo, hi, d, j, inv_hd):
+    """Channel j's gradient at the face lo -> hi = lo + e_d: the difference along e_d, across it
+    the mean of the nodes' central gradients (glo, ghi)."""
+    diff = (w[hi, j] - w[lo, j]) * inv_hd
+    x0 = diff if d == 0 else 0.5 * (glo[0, j] + ghi[0, j])
+    x1 = diff if d == 1 else 0.5 * (glo[1, j] + ghi[1, j])
+    x2 = diff if d == 2 else 0.5 * (glo[2, j] + ghi[2, j])
+    return x0, x1, x2
+
+
+@nb.njit(inline="always", cache=True)
+def _frame_flux(g0, g1, g2, x0, x1, x2, d, b2):
+    """Row d of the flux of one channel, its own metric: sqrt(g0 gamma) J_d / (1 + beta^2 |J|^2) with
+    J = P x, written with g0 |J|^2 = |g ^ x|^2 (no cancellation) and g0 J = g0 x - (g . x) g:
+    one square root and one division."""
+    g0f = g0 * g0 + g1 * g1 + g2 * g2
+    w01 = g0 * x1 - g1 * x0
+    w02 = g0 * x2 - g2 * x0
+    w12 = g1 * x2 - g2 * x1
+    t = g0 * x0 + g1 * x1 + g2 * x2
+    xd = x0 if d == 0 else (x1 if d == 1 else x2)
+    gd = g0 if d == 0 else (g1 if d == 1 else g2)
+    return (g0f * xd - gd * t) / np.sqrt(g0f + b2 * (w01 * w01 + w02 * w02 + w12 * w12))
+
+
+@nb.njit(inline="always", cache=True)
+def _tangent_solve(p1, g0f, k00, k01, k11, b2):
+    """M = Gram + beta^2 K (Gram = diag(p1, g0f p1)) and sqrt(g0 gamma) / det M with
+    gamma = det M / det Gram: one root, one division."""
+    m00 = p1 + b2 * k00
+    m01 = b2 * k01
+    m11 = g0f * p1 + b2 * k11
+    return m00, m01, m11, np.sqrt(g0f / (p1 * (g0f * p1) * (m00 * m11 - m01 * m01)))
+
+
+@nb.njit(inline="always", cache=True)
+def _tangent_z(m00, m01, m11, scale, bd1, bd2):
+    """z = sqrt(g0 gamma) M^-1 b_d (b_d: row d of the basis); the flux of a channel is z . W_j."""
+    return (m11 * bd1 - m01 * bd2) * scale, (m00 * bd2 - m01 * bd1) * scale
+
+
+@nb.njit(inline="always", cache=True)
+def _gather_face(w, G, lo, hi, d, grads, r_lo, r_hi, inv_hd, l, side, fq, fx, fdst, f):
+    """Column f of a chunk: the face lo -> hi = lo + e_d's geometry fq[:, f], every channel's face
+    gradient fx[:, :, f] (the difference along e_d, the mean of the nodes' central gradients
+    across), and where its flux goes (fbuf[l, side, d])."""
+    C = w.shape[1]
+    glo = grads[r_lo]
+    ghi = grads[r_hi]
+    for a in range(3):
+        if a == d:
+            for j in range(C):
+                fx[a, j, f] = (w[hi, j] - w[lo, j]) * inv_hd
+        else:
+            for j in range(C):
+                fx[a, j, f] = 0.5 * (glo[a, j] + ghi[a, j])
+    fdst[0, f] = l
+    fdst[1, f] = side
+    fdst[2, f] = d
+    g0 = 0.5 * (G[lo, 0, 0] + G[hi, 0, 0])
+    g1 = 0.5 * (G[lo, 1, 0] + G[hi, 1, 0])
+    g2 = 0.5 * (G[lo, 2, 0] + G[hi, 2, 0])
+    b = _tangent_basis(g0, g1, g2)
+    for r in range(6):
+        fq[_B10 + r, f] = b[r]
+    fq[_P1, f] = b[6]
+    fq[_G0F, f] = g0 * g0 + g1 * g1 + g2 * g2
+    fq[_BD1, f] = b[d]
+    fq[_BD2, f] = b[3 + d]
+
+
+@nb.njit(inline="always", cache=True)
+def _beltrami_faces(n_f, group, b2, fq, fx, fdst, fw, fk, fout):
+    """Row d (fdst[2]) of the Beltrami flux through each of the chunk's first n_f faces, every
+    channel, into fout (C, FACES).
+
+    Every loop runs over the faces and writes one row: the compiler vectorises it (each written
+    row costs run-time overlap checks against the rows read). The sums over a group's channels
+    run in order, face by face.
+    """
+    C = fx.shape[1]
+    # tangent coordinates W = B^T x, K = W W^T over the group, M = Gram + beta^2 K, and
+    # sqrt(g0 gamma) b_d^T M^-1 W with gamma = det M / (p1 p2)
+    for c in range(2):
+        for j in range(C):
+            for f in range(n_f):
+                fw[c, j, f] = (fq[_B10 + 3 * c, f] * fx[0, j, f] + fq[_B10 + 3 * c + 1, f] * fx[1, j, f]
+                               + fq[_B10 + 3 * c + 2, f] * fx[2, j, f])
+    for j0 in range(0, C, group):
+        for r, (c1, c2) in enumerate(((0, 0), (0, 1), (1, 1))):
+            for f in range(n_f):
+                fk[r, f] = 0.0
+            for j in range(j0, j0 + group):
+                for f in range(n_f):
+                    fk[r, f] += fw[c1, j, f] * fw[c2, j, f]
+        # three loops of one written row each (one root and one division per face)
+        for f in range(n_f):
+            fk[3, f] = _tangent_solve(fq[_P1, f], fq[_G0F, f], fk[0, f], fk[1, f], fk[2, f], b2)[3]
+        for f in range(n_f):
+            m00, m01, m11, _ = _tangent_solve(fq[_P1, f], fq[_G0F, f], fk[0, f], fk[1, f], fk[2, f], b2)
+            fk[4, f] = _tangent_z(m00, m01, m11, fk[3, f], fq[_BD1, f], fq[_BD2, f])[0]
+        for f in range(n_f):
+            m00, m01, m11, _ = _tangent_solve(fq[_P1, f], fq[_G0F, f], fk[0, f], fk[1, f], fk[2, f], b2)
+            fk[5, f] = _tangent_z(m00, m01, m11, fk[3, f], fq[_BD1, f], fq[_BD2, f])[1]
+        for j in range(j0, j0 + group):
+            for f in range(n_f):
+                fout[j, f] = fk[4, f] * fw[0, j, f] + fk[5, f] * fw[1, j, f]
+
+
+@nb.njit(inline="always", cache=True)
+def _flush_faces(n_f, group, b2, fq, fx, fdst, fw, fk, fout, fbuf):
+    """The chunk's Beltrami fluxes into their places in the block's face buffer."""
+    _beltrami_faces(n_f, group, b2, fq, fx, fdst, fw, fk, fout)
+    C = fx.shape[1]
+    for f in range(n_f):
+        l = fdst[0, f]
+        side = fdst[1, f]
+        d = fdst[2, f]
+        for j in range(C):
+            fbuf[l, side, d, j] = fout[j, f]
+
+
+@nb.njit(inline="always", cache=True)
+def _over_channels(group):
+    """Vectorise the Beltrami fluxes over the channels (groups of one: a loop over all channels; groups
+    of LANES and more) rather than over a chunk of faces (groups of a few channels)."""
+    return group == 1 or group >= LANES
+
+
+@nb.njit(inline="always", cache=True)
+def _beltrami_face(w, G, lo, hi, d, grads, r_lo, r_hi, inv_hd, group, b2, A0, A1, S0, S1, S2, part, fluxes, l,
+                   side):
+    """Row d of the Beltrami flux through the face lo -> hi = lo + e_d for many channels (groups of
+    one, or of LANES and more: see _over_channels), into fluxes[l, side, d].
+
+    The nodes' gradients are rows r_lo, r_hi of grads: one buffer, so that the compiler sees
+    affine addresses in the channel loops (and vectorises them).
+    """
+    C = w.shape[1]
+    glo = grads[r_lo]
+    ghi = grads[r_hi]
+    out = fluxes[l, side, d]
+    g0 = 0.5 * (G[lo, 0, 0] + G[hi, 0, 0])
+    g1 = 0.5 * (G[lo, 1, 0] + G[hi, 1, 0])
+    g2 = 0.5 * (G[lo, 2, 0] + G[hi, 2, 0])
+    if group == 1:
+        for j in range(C):
+            x0, x1, x2 = _face_x(w, glo, ghi, lo, hi, d, j, inv_hd)
+            out[j] = _frame_flux(g0, g1, g2, x0, x1, x2, d, b2)
+        return
+    b = _tangent_basis(g0, g1, g2)
+    for j in range(C):
+        x0, x1, x2 = _face_x(w, glo, ghi, lo, hi, d, j, inv_hd)
+        A0[j] = b[0] * x0 + b[1] * x1 + b[2] * x2
+        A1[j] = b[3] * x0 + b[4] * x1 + b[5] * x2
+    g0f = g0 * g0 + g1 * g1 + g2 * g2
+    for j0 in range(0, C, group):
+        k00, k01, k11 = _tangent_sums(A0, A1, j0, j0 + group, S0, S1, S2, part)
+        m00, m01, m11, scale = _tangent_solve(b[6], g0f, k00, k01, k11, b2)
+        z0, z1 = _tangent_z(m00, m01, m11, scale, b[d], b[3 + d])
+        for j in range(j0, j0 + group):
+            out[j] = z0 * A0[j] + z1 * A1[j]
+
+
+@nb.njit(inline="always", cache=True)
+def _pharmonic_face(w, G, lo, hi, d, grads, r_lo, r_hi, inv_hd, group, p, eps, A0, S0, part, fluxes, l, side):
+    """Row d of the p-harmonic flux through the face lo -> hi = lo + e_d, every channel, into fluxes[l, side, d].
 
     The nodes' gradients are rows r_lo, r_hi of grads: one buffer, so that the compiler sees
     affine addresses in the channel loops (and vectorises them).
@@ -73,88 +244,28 @@ def _face3(w, G, lo, hi, d, grads, r_lo, r_hi, inv_hd, kind, group, b2, p, eps, 
     g1 = 0.5 * (G[lo, 1, 0] + G[hi, 1, 0])
     g2 = 0.5 * (G[lo, 2, 0] + G[hi, 2, 0])
     g0f = g0 * g0 + g1 * g1 + g2 * g2
-    if kind != PHARMONIC and group == 1:
-        # sqrt(g0 gamma) J_d / (1 + beta^2 |J|^2) with J = P x, written with g0 |J|^2 = |g ^ x|^2
-        # (no cancellation) and g0 J = g0 x - (g . x) g: one square root and one division.
-        for j in range(C):
-            diff = (w[hi, j] - w[lo, j]) * inv_hd
-            x0 = diff if d == 0 else 0.5 * (glo[0, j] + ghi[0, j])
-            x1 = diff if d == 1 else 0.5 * (glo[1, j] + ghi[1, j])
-            x2 = diff if d == 2 else 0.5 * (glo[2, j] + ghi[2, j])
-            w01 = g0 * x1 - g1 * x0
-            w02 = g0 * x2 - g2 * x0
-            w12 = g1 * x2 - g2 * x1
-            t = g0 * x0 + g1 * x1 + g2 * x2
-            xd = x0 if d == 0 else (x1 if d == 1 else x2)
-            gd = g0 if d == 0 else (g1 if d == 1 else g2)
-            out[j] = (g0f * xd - gd * t) / np.sqrt(g0f + b2 * (w01 * w01 + w02 * w02 + w12 * w12))
-        return
-    if kind == PHARMONIC:
-        inv = 1.0 / g0f
-        root = np.sqrt(g0f)
-        expo = 0.5 * p - 1.0
-        for j in range(C):
-            diff = (w[hi, j] - w[lo, j]) * inv_hd
-            x0 = diff if d == 0 else 0.5 * (glo[0, j] + ghi[0, j])
-            x1 = diff if d == 1 else 0.5 * (glo[1, j] + ghi[1, j])
-            x2 = diff if d == 2 else 0.5 * (glo[2, j] + ghi[2, j])
-            t = (g0 * x0 + g1 * x1 + g2 * x2) * inv
-            x0 -= t * g0
-            x1 -= t * g1
-            x2 -= t * g2
-            xd = x0 if d == 0 else (x1 if d == 1 else x2)
-            if p == 2.0:
-                out[j] = root * xd
-            elif group == 1:
-                out[j] = root * xd * (eps * eps + x0 * x0 + x1 * x1 + x2 * x2) ** expo
-            else:
-                A0[j] = xd
-                S0[j] = x0 * x0 + x1 * x1 + x2 * x2
-        if p != 2.0 and group != 1:
-            for j0 in range(0, C, group):
-                factor = (eps * eps + _lane_sum(S0, j0, j0 + group, part)) ** expo
-                for j in range(j0, j0 + group):
-                    out[j] = root * A0[j] * factor
-        return
-    # Beltrami, groups of two or more: tangent coordinates W = B^T x in the basis of _tangent_basis.
-    b10, b11, b12, b20, b21, b22, p1 = _tangent_basis(g0, g1, g2)
-    p2 = g0f * p1
-    bd1 = b10 if d == 0 else (b11 if d == 1 else b12)
-    bd2 = b20 if d == 0 else (b21 if d == 1 else b22)
-    if group >= LANES:
-        for j in range(C):
-            diff = (w[hi, j] - w[lo, j]) * inv_hd
-            x0 = diff if d == 0 else 0.5 * (glo[0, j] + ghi[0, j])
-            x1 = diff if d == 1 else 0.5 * (glo[1, j] + ghi[1, j])
-            x2 = diff if d == 2 else 0.5 * (glo[2, j] + ghi[2, j])
-            A0[j] = b10 * x0 + b11 * x1 + b12 * x2
-            A1[j] = b20 * x0 + b21 * x1 + b22 * x2
-    for j0 in range(0, C, group):
-        if group >= LANES:
-            k00, k01, k11 = _tangent_sums(A0, A1, j0, j0 + group, S0, S1, S2, part)
-        else:  # a few channels: the coordinates and their sums in one pass, summed in order
-            k00 = k01 = k11 = 0.0
+    inv = 1.0 / g0f
+    root = np.sqrt(g0f)
+    expo = 0.5 * p - 1.0
+    for j in range(C):
+        x0, x1, x2 = _face_x(w, glo, ghi, lo, hi, d, j, inv_hd)
+        t = (g0 * x0 + g1 * x1 + g2 * x2) * inv
+        x0 -= t * g0
+        x1 -= t * g1
+        x2 -= t * g2
+        xd = x0 if d == 0 else (x1 if d == 1 else x2)
+        if p == 2.0:
+            out[j] = root * xd
+        elif group == 1:
+            out[j] = root * xd * (eps * eps + x0 * x0 + x1 * x1 + x2 * x2) ** expo
+        else:
+            A0[j] = xd
+            S0[j] = x0 * x0 + x1 * x1 + x2 * x2
+    if p != 2.0 and group != 1:
+        for j0 in range(0, C, group):
+            factor = (eps * eps + _lane_sum(S0, j0, j0 + group, part)) ** expo
             for j in range(j0, j0 + group):
-                diff = (w[hi, j] - w[lo, j]) * inv_hd
-                x0 = diff if d == 0 else 0.5 * (glo[0, j] + ghi[0, j])
-                x1 = diff if d == 1 else 0.5 * (glo[1, j] + ghi[1, j])
-                x2 = diff if d == 2 else 0.5 * (glo[2, j] + ghi[2, j])
-                c0 = b10 * x0 + b11 * x1 + b12 * x2
-                c1 = b20 * x0 + b21 * x1 + b22 * x2
-                A0[j] = c0
-                A1[j] = c1
-                k00 += c0 * c0
-                k01 += c0 * c1
-                k11 += c1 * c1
-        m00 = p1 + b2 * k00
-        m01 = b2 * k01
-        m11 = p2 + b2 * k11
-        # sqrt(g0 gamma) b_d^T M^-1 W with gamma = det M / (p1 p2): one root, one division
-        scale = np.sqrt(g0f / (p1 * p2 * (m00 * m11 - m01 * m01)))
-        z0 = (m11 * bd1 - m01 * bd2) * scale
-        z1 = (m00 * bd2 - m01 * bd1) * scale
-        for j in range(j0, j0 + group):
-            out[j] = z0 * A0[j] + z1 * A1[j]
+                out[j] = root * A0[j] * factor
 
 
 @nb.njit(inline="always", cache=True)
@@ -256,7 +367,7 @@ def _node3(G, i, grad, kind, group, b2, p, eps, want_energy, A0, A1, S0, S1, S2,
 
 @nb.njit(cache=True, fastmath={"contract"}, error_model="numpy", _nrt=False)
 def _velocity_body(a0, a1, u, w, nbr, links, G, inv_h, inv_2h, kind, group, beta, p, eps, penalty, out,
-                   gbuf, fbuf, A0, A1, S0, S1, S2, part, inv_sg, coef):
+                   gbuf, fbuf, A0, A1, S0, S1, S2, part, inv_sg, coef, fq, fx, fdst, fw, fk, fout):
     # No reference counting here (_nrt=False, scratch allocated by the caller): the array
     # arguments of the inlined helpers otherwise cost atomic increments per face.
     C = w.shape[1]
@@ -267,6 +378,8 @@ def _velocity_body(a0, a1, u, w, nbr, links, G, inv_h, inv_2h, kind, group, beta
         _gradient(w, nbr, links, inv_2h, i, gbuf[i - a0])
     # fbuf[l, 0, d]: flux through the -e_d face of node a0 + l; fbuf[l, 1, d]: through its +e_d
     # face where that neighbour lies outside the block (else it is the neighbour's -e_d face).
+    # Beltrami faces are gathered into chunks of FACES and evaluated chunk by chunk.
+    n_f = 0
     for i in range(a0, a1):
         l = i - a0
         f = np.int64(links[i])
@@ -286,8 +399,20 @@ def _velocity_body(a0, a1, u, w, nbr, links, G, inv_h, inv_2h, kind, group, beta
                     _gradient(w, nbr, links, inv_2h, other, gbuf[count])
                     r_other = count
                 lo, hi, r_lo, r_hi = (other, i, r_other, l) if side == 0 else (i, other, l, r_other)
-                _face3(w, G, lo, hi, d, gbuf, r_lo, r_hi, inv_h[d], kind, group, b2, p, eps, A0, A1, S0, S1, S2,
-                       part, fbuf, l, side)
+                if kind == PHARMONIC:
+                    _pharmonic_face(w, G, lo, hi, d, gbuf, r_lo, r_hi, inv_h[d], group, p, eps, A0, S0, part,
+                                    fbuf, l, side)
+                    continue
+                if _over_channels(group):
+                    _beltrami_face(w, G, lo, hi, d, gbuf, r_lo, r_hi, inv_h[d], group, b2, A0, A1, S0, S1, S2, part,
+                                   fbuf, l, side)
+                    continue
+                _gather_face(w, G, lo, hi, d, gbuf, r_lo, r_hi, inv_h[d], l, side, fq, fx, fdst, n_f)
+                n_f += 1
+                if n_f == FACES:
+                    _flush_faces(n_f, group, b2, fq, fx, fdst, fw, fk, fout, fbuf)
+                    n_f = 0
+    _flush_faces(n_f, group, b2, fq, fx, fdst, fw, fk, fout, fbuf)
     for i in range(a0, a1):
         l = i - a0
         f = np.int64(links[i])
@@ -342,7 +467,9 @@ def velocity(u, w, nbr, links, G, inv_h, inv_2h, kind, group, beta, p, eps, pena
         gbuf, fbuf, vectors = _carve(scratch[nb.get_thread_id()], a1 - a0, 3, n_axes, C)
         _velocity_body(a0, a1, u, w, nbr, links, G, inv_h, inv_2h, kind, group, beta, p, eps, penalty, out,
                        gbuf, fbuf, vectors[0], vectors[1], vectors[2], vectors[3], vectors[4], vectors[5, :LANES],
-                       vectors[6], vectors[7])
+                       vectors[6], vectors[7], np.empty((N_FACE_ROWS, FACES)),
+                       np.empty((3, C, FACES)), np.empty((3, FACES), dtype=np.int64), np.empty((2, C, FACES)),
+                       np.empty((6, FACES)), np.empty((C, FACES)))
 
 
 @nb.njit(cache=True, fastmath={"contract"}, error_model="numpy", _nrt=False)
