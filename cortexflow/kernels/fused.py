@@ -57,7 +57,12 @@ def _gradient(w, nbr, links, inv_2h, i, out):
     Zero where the node lacks a neighbour, and on the rows past the stencil axes (the height
     axis of a graph domain).
     """
-    C = w.shape[1]
+    _gradient_c(w, nbr, links, inv_2h, i, out, w.shape[1])
+
+
+@nb.njit(inline="always", cache=True)
+def _gradient_c(w, nbr, links, inv_2h, i, out, C):
+    """:func:`_gradient` of the first C channels (C a compile-time constant where the caller fixes it)."""
     f = np.int64(links[i])
     first_zero = inv_2h.size if (f & FULL) != 0 else 0
     for a in range(first_zero, out.shape[0]):

@@ -7,7 +7,7 @@ many. Kinds and groups as in :mod:`.fused`; the Gram-Schmidt form is only there.
 import numba as nb
 import numpy as np
 
-from .fused import BELTRAMI_JOINT, LANES, PHARMONIC, _block_size, _carve, _gradient, block_size
+from .fused import BELTRAMI_JOINT, LANES, PHARMONIC, _block_size, _carve, _gradient, _gradient_c, block_size
 from .sheets import FACE, FULL, INTERIOR
 
 
@@ -107,11 +107,69 @@ def _tangent_z(m00, m01, m11, scale, bd1, bd2):
 
 
 @nb.njit(inline="always", cache=True)
-def _gather_face(w, G, lo, hi, d, grads, r_lo, r_hi, inv_hd, l, side, fq, fx, fdst, f):
+def _node_gamma(p1, norm2, k00, k01, k11, b2):
+    """M = Gram + beta^2 K at a node and gamma = det M / det Gram."""
+    m00 = p1 + b2 * k00
+    m01 = b2 * k01
+    m11 = norm2 * p1 + b2 * k11
+    return m00, m01, m11, (m00 * m11 - m01 * m01) / (p1 * (norm2 * p1))
+
+
+@nb.njit(inline="always", cache=True)
+def _joint_coef(p1, norm2, k00, k11, b2, root):
+    """BELTRAMI_JOINT's penalty coefficient 1 / ((1 + beta^2 |J|_F^2) sqrt(gamma)), |J|_F^2 = trace(Gram^-1 K)."""
+    return 1.0 / ((1.0 + b2 * (k00 / p1 + k11 / (norm2 * p1))) * root)
+
+
+@nb.njit(inline="always", cache=True)
+def _channel_coef(m00, m01, m11, c0, c1, b2, root):
+    """BELTRAMI's penalty coefficient of the channel with tangent coordinates (c0, c1):
+    [(I + beta^2 A)^-1]_jj / sqrt(gamma) with [(I + beta^2 A)^-1]_jj = 1 / (1 + beta^2 W_j^T
+    (M - beta^2 W_j W_j^T)^-1 W_j) (Sherman-Morrison: a sum of positive terms)."""
+    a00 = m00 - b2 * c0 * c0
+    a01 = m01 - b2 * c0 * c1
+    a11 = m11 - b2 * c1 * c1
+    q = (a11 * c0 * c0 - 2.0 * a01 * c0 * c1 + a00 * c1 * c1) / (a00 * a11 - a01 * a01)
+    return 1.0 / ((1.0 + b2 * q) * root)
+
+
+@nb.njit(inline="always", cache=True)
+def _chunk_basis(g0, g1, g2, fq, f):
+    """Column f of fq: the tangent basis at the level-set gradient g, |b1|^2 and |g|^2."""
+    b = _tangent_basis(g0, g1, g2)
+    for r in range(6):
+        fq[_B10 + r, f] = b[r]
+    fq[_P1, f] = b[6]
+    fq[_G0F, f] = g0 * g0 + g1 * g1 + g2 * g2
+    return b
+
+
+@nb.njit(inline="always", cache=True)
+def _chunk_coordinates(C, n_f, fq, fx, fw):
+    """Tangent coordinates fw[c, j, f] = b_c . x_j of every channel at the chunk's columns."""
+    for c in range(2):
+        for j in range(C):
+            for f in range(n_f):
+                fw[c, j, f] = (fq[_B10 + 3 * c, f] * fx[0, j, f] + fq[_B10 + 3 * c + 1, f] * fx[1, j, f]
+                               + fq[_B10 + 3 * c + 2, f] * fx[2, j, f])
+
+
+@nb.njit(inline="always", cache=True)
+def _chunk_sums(n_f, j0, group, fw, fk):
+    """fk[0..2] = K = W W^T over the group's channels j0.., in order, column by column."""
+    for r, (c1, c2) in enumerate(((0, 0), (0, 1), (1, 1))):
+        for f in range(n_f):
+            fk[r, f] = 0.0
+        for j in range(j0, j0 + group):
+            for f in range(n_f):
+                fk[r, f] += fw[c1, j, f] * fw[c2, j, f]
+
+
+@nb.njit(inline="always", cache=True)
+def _gather_face(C, w, G, lo, hi, d, grads, r_lo, r_hi, inv_hd, l, side, fq, fx, fdst, f):
     """Column f of a chunk: the face lo -> hi = lo + e_d's geometry fq[:, f], every channel's face
     gradient fx[:, :, f] (the difference along e_d, the mean of the nodes' central gradients
     across), and where its flux goes (fbuf[l, side, d])."""
-    C = w.shape[1]
     glo = grads[r_lo]
     ghi = grads[r_hi]
     for a in range(3):
@@ -127,17 +185,13 @@ def _gather_face(w, G, lo, hi, d, grads, r_lo, r_hi, inv_hd, l, side, fq, fx, fd
     g0 = 0.5 * (G[lo, 0, 0] + G[hi, 0, 0])
     g1 = 0.5 * (G[lo, 1, 0] + G[hi, 1, 0])
     g2 = 0.5 * (G[lo, 2, 0] + G[hi, 2, 0])
-    b = _tangent_basis(g0, g1, g2)
-    for r in range(6):
-        fq[_B10 + r, f] = b[r]
-    fq[_P1, f] = b[6]
-    fq[_G0F, f] = g0 * g0 + g1 * g1 + g2 * g2
+    b = _chunk_basis(g0, g1, g2, fq, f)
     fq[_BD1, f] = b[d]
     fq[_BD2, f] = b[3 + d]
 
 
 @nb.njit(inline="always", cache=True)
-def _beltrami_faces(n_f, group, b2, fq, fx, fdst, fw, fk, fout):
+def _beltrami_faces(C, n_f, group, b2, fq, fx, fdst, fw, fk, fout):
     """Row d (fdst[2]) of the Beltrami flux through each of the chunk's first n_f faces, every
     channel, into fout (C, FACES).
 
@@ -145,21 +199,11 @@ def _beltrami_faces(n_f, group, b2, fq, fx, fdst, fw, fk, fout):
     row costs run-time overlap checks against the rows read). The sums over a group's channels
     run in order, face by face.
     """
-    C = fx.shape[1]
     # tangent coordinates W = B^T x, K = W W^T over the group, M = Gram + beta^2 K, and
     # sqrt(g0 gamma) b_d^T M^-1 W with gamma = det M / (p1 p2)
-    for c in range(2):
-        for j in range(C):
-            for f in range(n_f):
-                fw[c, j, f] = (fq[_B10 + 3 * c, f] * fx[0, j, f] + fq[_B10 + 3 * c + 1, f] * fx[1, j, f]
-                               + fq[_B10 + 3 * c + 2, f] * fx[2, j, f])
+    _chunk_coordinates(C, n_f, fq, fx, fw)
     for j0 in range(0, C, group):
-        for r, (c1, c2) in enumerate(((0, 0), (0, 1), (1, 1))):
-            for f in range(n_f):
-                fk[r, f] = 0.0
-            for j in range(j0, j0 + group):
-                for f in range(n_f):
-                    fk[r, f] += fw[c1, j, f] * fw[c2, j, f]
+        _chunk_sums(n_f, j0, group, fw, fk)
         # three loops of one written row each (one root and one division per face)
         for f in range(n_f):
             fk[3, f] = _tangent_solve(fq[_P1, f], fq[_G0F, f], fk[0, f], fk[1, f], fk[2, f], b2)[3]
@@ -175,10 +219,41 @@ def _beltrami_faces(n_f, group, b2, fq, fx, fdst, fw, fk, fout):
 
 
 @nb.njit(inline="always", cache=True)
-def _flush_faces(n_f, group, b2, fq, fx, fdst, fw, fk, fout, fbuf):
+def _node_chunk(C, G, grads, l0, n_f, i0, kind, group, b2, fq, fx, fw, fk, fsg, fcoef):
+    """1 / volume element (fsg) and penalty coefficient (fcoef) (C, FACES) of every channel at the
+    nodes i0 .. i0 + n_f (gradients: rows l0.. of grads), Beltrami groups of a few channels, in
+    loops over the nodes as for the faces. Meaningless at nodes without all their neighbours."""
+    for n in range(n_f):
+        i = i0 + n
+        _chunk_basis(G[i, 0, 0], G[i, 1, 0], G[i, 2, 0], fq, n)
+        for a in range(3):
+            for j in range(C):
+                fx[a, j, n] = grads[l0 + n, a, j]
+    _chunk_coordinates(C, n_f, fq, fx, fw)
+    for j0 in range(0, C, group):
+        _chunk_sums(n_f, j0, group, fw, fk)
+        for n in range(n_f):
+            fk[3, n] = _node_gamma(fq[_P1, n], fq[_G0F, n], fk[0, n], fk[1, n], fk[2, n], b2)[3]
+        for n in range(n_f):
+            fk[4, n] = np.sqrt(fk[3, n])
+        for j in range(j0, j0 + group):
+            for n in range(n_f):
+                fsg[j, n] = 1.0 / np.sqrt(fq[_G0F, n] * fk[3, n])
+        if kind == BELTRAMI_JOINT:
+            for j in range(j0, j0 + group):
+                for n in range(n_f):
+                    fcoef[j, n] = _joint_coef(fq[_P1, n], fq[_G0F, n], fk[0, n], fk[2, n], b2, fk[4, n])
+            continue
+        for j in range(j0, j0 + group):
+            for n in range(n_f):
+                m00, m01, m11, _ = _node_gamma(fq[_P1, n], fq[_G0F, n], fk[0, n], fk[1, n], fk[2, n], b2)
+                fcoef[j, n] = _channel_coef(m00, m01, m11, fw[0, j, n], fw[1, j, n], b2, fk[4, n])
+
+
+@nb.njit(inline="always", cache=True)
+def _flush_faces(C, n_f, group, b2, fq, fx, fdst, fw, fk, fout, fbuf):
     """The chunk's Beltrami fluxes into their places in the block's face buffer."""
-    _beltrami_faces(n_f, group, b2, fq, fx, fdst, fw, fk, fout)
-    C = fx.shape[1]
+    _beltrami_faces(C, n_f, group, b2, fq, fx, fdst, fw, fk, fout)
     for f in range(n_f):
         l = fdst[0, f]
         side = fdst[1, f]
@@ -195,7 +270,7 @@ def _over_channels(group):
 
 
 @nb.njit(inline="always", cache=True)
-def _beltrami_face(w, G, lo, hi, d, grads, r_lo, r_hi, inv_hd, group, b2, A0, A1, S0, S1, S2, part, fluxes, l,
+def _beltrami_face(C, w, G, lo, hi, d, grads, r_lo, r_hi, inv_hd, group, b2, A0, A1, S0, S1, S2, part, fluxes, l,
                    side):
     """Row d of the Beltrami flux through the face lo -> hi = lo + e_d for many channels (groups of
     one, or of LANES and more: see _over_channels), into fluxes[l, side, d].
@@ -203,7 +278,6 @@ def _beltrami_face(w, G, lo, hi, d, grads, r_lo, r_hi, inv_hd, group, b2, A0, A1
     The nodes' gradients are rows r_lo, r_hi of grads: one buffer, so that the compiler sees
     affine addresses in the channel loops (and vectorises them).
     """
-    C = w.shape[1]
     glo = grads[r_lo]
     ghi = grads[r_hi]
     out = fluxes[l, side, d]
@@ -230,13 +304,12 @@ def _beltrami_face(w, G, lo, hi, d, grads, r_lo, r_hi, inv_hd, group, b2, A0, A1
 
 
 @nb.njit(inline="always", cache=True)
-def _pharmonic_face(w, G, lo, hi, d, grads, r_lo, r_hi, inv_hd, group, p, eps, A0, S0, part, fluxes, l, side):
+def _pharmonic_face(C, w, G, lo, hi, d, grads, r_lo, r_hi, inv_hd, group, p, eps, A0, S0, part, fluxes, l, side):
     """Row d of the p-harmonic flux through the face lo -> hi = lo + e_d, every channel, into fluxes[l, side, d].
 
     The nodes' gradients are rows r_lo, r_hi of grads: one buffer, so that the compiler sees
     affine addresses in the channel loops (and vectorises them).
     """
-    C = w.shape[1]
     glo = grads[r_lo]
     ghi = grads[r_hi]
     out = fluxes[l, side, d]
@@ -269,10 +342,9 @@ def _pharmonic_face(w, G, lo, hi, d, grads, r_lo, r_hi, inv_hd, group, p, eps, A
 
 
 @nb.njit(inline="always", cache=True)
-def _node3(G, i, grad, kind, group, b2, p, eps, want_energy, A0, A1, S0, S1, S2, part, inv_sg, coef):
+def _node3(C, G, i, grad, kind, group, b2, p, eps, want_energy, A0, A1, S0, S1, S2, part, inv_sg, coef):
     """1 / volume element (inv_sg) and penalty coefficient (coef) of every channel at a node
     with all its neighbours; returns the energy density there if want_energy (else 0)."""
-    C = grad.shape[1]
     g0 = G[i, 0, 0]
     g1 = G[i, 1, 0]
     g2 = G[i, 2, 0]
@@ -323,7 +395,6 @@ def _node3(G, i, grad, kind, group, b2, p, eps, want_energy, A0, A1, S0, S1, S2,
                 energy += ((a + eps * eps) ** (0.5 * p) - eps ** p) / p
         return energy
     b10, b11, b12, b20, b21, b22, p1 = _tangent_basis(g0, g1, g2)
-    p2 = norm2 * p1
     for j in range(C):
         x0 = grad[0, j]
         x1 = grad[1, j]
@@ -339,110 +410,121 @@ def _node3(G, i, grad, kind, group, b2, p, eps, want_energy, A0, A1, S0, S1, S2,
                 k00 += A0[j] * A0[j]
                 k01 += A0[j] * A1[j]
                 k11 += A1[j] * A1[j]
-        m00 = p1 + b2 * k00
-        m01 = b2 * k01
-        m11 = p2 + b2 * k11
-        gamma = (m00 * m11 - m01 * m01) / (p1 * p2)
+        m00, m01, m11, gamma = _node_gamma(p1, norm2, k00, k01, k11, b2)
         root = np.sqrt(gamma)
         isg = 1.0 / np.sqrt(norm2 * gamma)
         if want_energy:
             energy += (root - 1.0) / b2
         if kind == BELTRAMI_JOINT:
-            # |J|_F^2 = trace(Gram^-1 W W^T)
-            c_node = 1.0 / ((1.0 + b2 * (k00 / p1 + k11 / p2)) * root)
+            c_node = _joint_coef(p1, norm2, k00, k11, b2, root)
             for j in range(j0, j0 + group):
                 inv_sg[j] = isg
                 coef[j] = c_node
             continue
-        # [(I + beta^2 A)^-1]_jj = 1 / (1 + beta^2 W_j^T (M - beta^2 W_j W_j^T)^-1 W_j) (Sherman-Morrison)
         for j in range(j0, j0 + group):
-            a00 = m00 - b2 * A0[j] * A0[j]
-            a01 = m01 - b2 * A0[j] * A1[j]
-            a11 = m11 - b2 * A1[j] * A1[j]
-            q = (a11 * A0[j] * A0[j] - 2.0 * a01 * A0[j] * A1[j] + a00 * A1[j] * A1[j]) / (a00 * a11 - a01 * a01)
             inv_sg[j] = isg
-            coef[j] = 1.0 / ((1.0 + b2 * q) * root)
+            coef[j] = _channel_coef(m00, m01, m11, A0[j], A1[j], b2, root)
     return energy
 
 
-@nb.njit(cache=True, fastmath={"contract"}, error_model="numpy", _nrt=False)
-def _velocity_body(a0, a1, u, w, nbr, links, G, inv_h, inv_2h, kind, group, beta, p, eps, penalty, out,
-                   gbuf, fbuf, A0, A1, S0, S1, S2, part, inv_sg, coef, fq, fx, fdst, fw, fk, fout):
-    # No reference counting here (_nrt=False, scratch allocated by the caller): the array
-    # arguments of the inlined helpers otherwise cost atomic increments per face.
-    C = w.shape[1]
-    n_axes = inv_h.size
-    b2 = beta * beta
-    count = a1 - a0  # gbuf row `count` holds a gradient recomputed for a node outside the block
-    for i in range(a0, a1):
-        _gradient(w, nbr, links, inv_2h, i, gbuf[i - a0])
-    # fbuf[l, 0, d]: flux through the -e_d face of node a0 + l; fbuf[l, 1, d]: through its +e_d
-    # face where that neighbour lies outside the block (else it is the neighbour's -e_d face).
-    # Beltrami faces are gathered into chunks of FACES and evaluated chunk by chunk.
-    n_f = 0
-    for i in range(a0, a1):
-        l = i - a0
-        f = np.int64(links[i])
-        for d in range(n_axes):
-            for side in range(2):
-                e_bit = 2 * d + side
-                other = np.int64(nbr[i, e_bit])
-                inside = a0 <= other < a1
-                if side == 1 and inside:
-                    continue  # that face is the -e_d face of another node of the block
-                if (f & (1 << (FACE + e_bit))) == 0:
-                    for j in range(C):
-                        fbuf[l, side, d, j] = 0.0
-                    continue
-                r_other = other - a0
-                if not inside:
-                    _gradient(w, nbr, links, inv_2h, other, gbuf[count])
-                    r_other = count
-                lo, hi, r_lo, r_hi = (other, i, r_other, l) if side == 0 else (i, other, l, r_other)
-                if kind == PHARMONIC:
-                    _pharmonic_face(w, G, lo, hi, d, gbuf, r_lo, r_hi, inv_h[d], group, p, eps, A0, S0, part,
-                                    fbuf, l, side)
-                    continue
-                if _over_channels(group):
-                    _beltrami_face(w, G, lo, hi, d, gbuf, r_lo, r_hi, inv_h[d], group, b2, A0, A1, S0, S1, S2, part,
-                                   fbuf, l, side)
-                    continue
-                _gather_face(w, G, lo, hi, d, gbuf, r_lo, r_hi, inv_h[d], l, side, fq, fx, fdst, n_f)
-                n_f += 1
-                if n_f == FACES:
-                    _flush_faces(n_f, group, b2, fq, fx, fdst, fw, fk, fout, fbuf)
-                    n_f = 0
-    _flush_faces(n_f, group, b2, fq, fx, fdst, fw, fk, fout, fbuf)
-    for i in range(a0, a1):
-        l = i - a0
-        f = np.int64(links[i])
-        if (f & FULL) != 0:
-            _node3(G, i, gbuf[l], kind, group, b2, p, eps, False, A0, A1, S0, S1, S2, part, inv_sg, coef)
-        else:
-            for j in range(C):
-                inv_sg[j] = 1.0
-                coef[j] = 1.0
-        if (f & INTERIOR) == 0:
-            for j in range(C):
-                out[i, j] = 0.0 - penalty * coef[j] * (u[i, j] - w[i, j])
-            continue
-        # the +e_d face: the neighbour's -e_d face if it is in the block, else this node's own
-        r0, s0 = _plus_face(nbr, i, 0, a0, a1, l)
-        r1, s1 = _plus_face(nbr, i, 1, a0, a1, l)
-        if n_axes == 3:
-            r2, s2 = _plus_face(nbr, i, 2, a0, a1, l)
-            for j in range(C):
-                acc = 0.0
-                acc += (fbuf[r0, s0, 0, j] - fbuf[l, 0, 0, j]) * inv_h[0]
-                acc += (fbuf[r1, s1, 1, j] - fbuf[l, 0, 1, j]) * inv_h[1]
-                acc += (fbuf[r2, s2, 2, j] - fbuf[l, 0, 2, j]) * inv_h[2]
-                out[i, j] = acc * inv_sg[j] - penalty * coef[j] * (u[i, j] - w[i, j])
-        else:
-            for j in range(C):
-                acc = 0.0
-                acc += (fbuf[r0, s0, 0, j] - fbuf[l, 0, 0, j]) * inv_h[0]
-                acc += (fbuf[r1, s1, 1, j] - fbuf[l, 0, 1, j]) * inv_h[1]
-                out[i, j] = acc * inv_sg[j] - penalty * coef[j] * (u[i, j] - w[i, j])
+def _velocity_body_for(channels):
+    """The block pass of :func:`velocity` for ``channels`` channels (a constant of the compiled code:
+    a single channel's loops become straight-line code), or any count (0)."""
+
+    @nb.njit(cache=True, fastmath={"contract"}, error_model="numpy", _nrt=False)
+    def body(a0, a1, u, w, nbr, links, G, inv_h, inv_2h, kind, group, beta, p, eps, penalty, out,
+             gbuf, fbuf, A0, A1, S0, S1, S2, part, inv_sg, coef, fq, fx, fdst, fw, fk, fout, fsg, fcoef):
+        # No reference counting here (_nrt=False, scratch allocated by the caller): the array
+        # arguments of the inlined helpers otherwise cost atomic increments per face.
+        C = channels if channels else w.shape[1]
+        n_axes = inv_h.size
+        b2 = beta * beta
+        count = a1 - a0  # gbuf row `count` holds a gradient recomputed for a node outside the block
+        for i in range(a0, a1):
+            _gradient_c(w, nbr, links, inv_2h, i, gbuf[i - a0], C)
+        # fbuf[l, 0, d]: flux through the -e_d face of node a0 + l; fbuf[l, 1, d]: through its +e_d
+        # face where that neighbour lies outside the block (else it is the neighbour's -e_d face).
+        # Beltrami faces are gathered into chunks of FACES and evaluated chunk by chunk.
+        n_f = 0
+        for i in range(a0, a1):
+            l = i - a0
+            f = np.int64(links[i])
+            for d in range(n_axes):
+                for side in range(2):
+                    e_bit = 2 * d + side
+                    other = np.int64(nbr[i, e_bit])
+                    inside = a0 <= other < a1
+                    if side == 1 and inside:
+                        continue  # that face is the -e_d face of another node of the block
+                    if (f & (1 << (FACE + e_bit))) == 0:
+                        for j in range(C):
+                            fbuf[l, side, d, j] = 0.0
+                        continue
+                    r_other = other - a0
+                    if not inside:
+                        _gradient_c(w, nbr, links, inv_2h, other, gbuf[count], C)
+                        r_other = count
+                    lo, hi, r_lo, r_hi = (other, i, r_other, l) if side == 0 else (i, other, l, r_other)
+                    if kind == PHARMONIC:
+                        _pharmonic_face(C, w, G, lo, hi, d, gbuf, r_lo, r_hi, inv_h[d], group, p, eps, A0, S0, part,
+                                        fbuf, l, side)
+                        continue
+                    if _over_channels(group):
+                        _beltrami_face(C, w, G, lo, hi, d, gbuf, r_lo, r_hi, inv_h[d], group, b2, A0, A1, S0, S1,
+                                       S2, part, fbuf, l, side)
+                        continue
+                    _gather_face(C, w, G, lo, hi, d, gbuf, r_lo, r_hi, inv_h[d], l, side, fq, fx, fdst, n_f)
+                    n_f += 1
+                    if n_f == FACES:
+                        _flush_faces(C, n_f, group, b2, fq, fx, fdst, fw, fk, fout, fbuf)
+                        n_f = 0
+        _flush_faces(C, n_f, group, b2, fq, fx, fdst, fw, fk, fout, fbuf)
+        # metric at the nodes: chunks of FACES nodes for Beltrami groups of a few channels
+        chunked = kind != PHARMONIC and not _over_channels(group)
+        for i in range(a0, a1):
+            l = i - a0
+            f = np.int64(links[i])
+            n = l % FACES
+            if chunked and n == 0:
+                _node_chunk(C, G, gbuf, l, min(FACES, a1 - i), i, kind, group, b2, fq, fx, fw, fk, fsg, fcoef)
+            if (f & FULL) == 0:
+                for j in range(C):
+                    inv_sg[j] = 1.0
+                    coef[j] = 1.0
+            elif chunked:
+                for j in range(C):
+                    inv_sg[j] = fsg[j, n]
+                    coef[j] = fcoef[j, n]
+            else:
+                _node3(C, G, i, gbuf[l], kind, group, b2, p, eps, False, A0, A1, S0, S1, S2, part, inv_sg, coef)
+            if (f & INTERIOR) == 0:
+                for j in range(C):
+                    out[i, j] = 0.0 - penalty * coef[j] * (u[i, j] - w[i, j])
+                continue
+            # the +e_d face: the neighbour's -e_d face if it is in the block, else this node's own
+            r0, s0 = _plus_face(nbr, i, 0, a0, a1, l)
+            r1, s1 = _plus_face(nbr, i, 1, a0, a1, l)
+            if n_axes == 3:
+                r2, s2 = _plus_face(nbr, i, 2, a0, a1, l)
+                for j in range(C):
+                    acc = 0.0
+                    acc += (fbuf[r0, s0, 0, j] - fbuf[l, 0, 0, j]) * inv_h[0]
+                    acc += (fbuf[r1, s1, 1, j] - fbuf[l, 0, 1, j]) * inv_h[1]
+                    acc += (fbuf[r2, s2, 2, j] - fbuf[l, 0, 2, j]) * inv_h[2]
+                    out[i, j] = acc * inv_sg[j] - penalty * coef[j] * (u[i, j] - w[i, j])
+            else:
+                for j in range(C):
+                    acc = 0.0
+                    acc += (fbuf[r0, s0, 0, j] - fbuf[l, 0, 0, j]) * inv_h[0]
+                    acc += (fbuf[r1, s1, 1, j] - fbuf[l, 0, 1, j]) * inv_h[1]
+                    out[i, j] = acc * inv_sg[j] - penalty * coef[j] * (u[i, j] - w[i, j])
+
+    return body
+
+
+_velocity_body = _velocity_body_for(0)
+_velocity_body_1 = _velocity_body_for(1)
+_velocity_body_3 = _velocity_body_for(3)
 
 
 @nb.njit(inline="always", cache=True)
@@ -465,23 +547,30 @@ def velocity(u, w, nbr, links, G, inv_h, inv_2h, kind, group, beta, p, eps, pena
         a0 = blk * size
         a1 = min(n_pts, a0 + size)
         gbuf, fbuf, vectors = _carve(scratch[nb.get_thread_id()], a1 - a0, 3, n_axes, C)
-        _velocity_body(a0, a1, u, w, nbr, links, G, inv_h, inv_2h, kind, group, beta, p, eps, penalty, out,
-                       gbuf, fbuf, vectors[0], vectors[1], vectors[2], vectors[3], vectors[4], vectors[5, :LANES],
-                       vectors[6], vectors[7], np.empty((N_FACE_ROWS, FACES)),
-                       np.empty((3, C, FACES)), np.empty((3, FACES), dtype=np.int64), np.empty((2, C, FACES)),
-                       np.empty((6, FACES)), np.empty((C, FACES)))
+        args = (a0, a1, u, w, nbr, links, G, inv_h, inv_2h, kind, group, beta, p, eps, penalty, out, gbuf, fbuf,
+                vectors[0], vectors[1], vectors[2], vectors[3], vectors[4], vectors[5, :LANES], vectors[6], vectors[7],
+                np.empty((N_FACE_ROWS, FACES)), np.empty((3, C, FACES)), np.empty((3, FACES), dtype=np.int64),
+                np.empty((2, C, FACES)), np.empty((6, FACES)), np.empty((C, FACES)), np.empty((C, FACES)),
+                np.empty((C, FACES)))
+        if C == 1:
+            _velocity_body_1(*args)
+        elif C == 3:
+            _velocity_body_3(*args)
+        else:
+            _velocity_body(*args)
 
 
 @nb.njit(cache=True, fastmath={"contract"}, error_model="numpy", _nrt=False)
 def _energy_body(a0, a1, w, nbr, links, G, inv_2h, kind, group, beta, p, eps, out,
                  grad, A0, A1, S0, S1, S2, part, inv_sg, coef):
+    C = w.shape[1]
     b2 = beta * beta
     for i in range(a0, a1):
         if (np.int64(links[i]) & FULL) == 0:
             out[i] = 0.0
             continue
         _gradient(w, nbr, links, inv_2h, i, grad)
-        out[i] = _node3(G, i, grad, kind, group, b2, p, eps, True, A0, A1, S0, S1, S2, part, inv_sg, coef)
+        out[i] = _node3(C, G, i, grad, kind, group, b2, p, eps, True, A0, A1, S0, S1, S2, part, inv_sg, coef)
 
 
 @nb.njit(parallel=True, cache=True)
