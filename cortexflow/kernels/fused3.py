@@ -429,7 +429,9 @@ def _node3(C, G, i, grad, kind, group, b2, p, eps, want_energy, A0, A1, S0, S1, 
 
 def _velocity_body_for(channels):
     """The block pass of :func:`velocity` for ``channels`` channels (a constant of the compiled code:
-    a single channel's loops become straight-line code), or any count (0)."""
+    a single channel's loops become straight-line code), or any count (0). The compiler may order a
+    constant count's arithmetic differently: frames (groups of one) run in the generic pass, so that
+    a batch of frames keeps the bits of each frame run alone (the one-channel pass agrees with it)."""
 
     @nb.njit(cache=True, fastmath={"contract"}, error_model="numpy", _nrt=False)
     def body(a0, a1, u, w, nbr, links, G, inv_h, inv_2h, kind, group, beta, p, eps, penalty, out,
@@ -554,7 +556,7 @@ def velocity(u, w, nbr, links, G, inv_h, inv_2h, kind, group, beta, p, eps, pena
                 np.empty((C, FACES)))
         if C == 1:
             _velocity_body_1(*args)
-        elif C == 3:
+        elif C == 3 and group == 3:  # not frames (group 1): those keep the bits of a frame run alone
             _velocity_body_3(*args)
         else:
             _velocity_body(*args)
