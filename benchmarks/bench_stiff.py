@@ -1,6 +1,6 @@
 """The stiff flows: semi-implicit TV and p-harmonic against Beltrami, the explicit scheme and a flat-grid TV solver.
 
-    python benchmarks/bench_stiff.py --case cortex [--spacing 0.75] [--time 4]
+    python benchmarks/bench_stiff.py --case cortex [--spacing 0.75] [--time 4] [--preconditioner multigrid]
     python benchmarks/bench_stiff.py --case sphere
     python benchmarks/bench_stiff.py --case linear [--spacing 0.75] [--time 100] [--channels 4]
     python benchmarks/bench_stiff.py --case range [--spacing 1.5] [--time 4]
@@ -12,7 +12,8 @@ cortex
     against a converged reference of the same flow: fine explicit RKL2 steps (4 stages per
     step, at least 8 times the run's steps), or, with --implicit-reference, semi-implicit steps
     eight times shorter with a 1e-8 solver tolerance (for epsilon 1e-3 at fine spacings, where
-    the explicit run takes hours). Accuracy: relative L2 at the vertices of (result -
+    the explicit run takes hours). --preconditioner: BiCGStab's, for the semi-implicit runs and
+    their references (default Jacobi). Accuracy: relative L2 at the vertices of (result -
     reference) over the change (reference - input). Range: the output's minimum and maximum
     against the input's, and the vertex that moved most below the input's minimum.
 sphere
@@ -73,7 +74,7 @@ def _warm_up():
         cf.regularize(bm, u0, flow, 0.001, scheme="rkl2", max_stages=4)
 
 
-def cortex(spacing=0.75, time_=4.0, implicit_reference=False):
+def cortex(spacing=0.75, time_=4.0, implicit_reference=False, preconditioner="jacobi"):
     from nilearn import datasets
 
     from cortexflow.mesh import mesh_level_set
@@ -92,10 +93,12 @@ def cortex(spacing=0.75, time_=4.0, implicit_reference=False):
     cases = [("beltrami beta=1", cf.Beltrami(1.0)), ("tv eps=1e-2", cf.TotalVariation(1e-2)),
              ("tv eps=1e-3", cf.TotalVariation(1e-3)), ("p=1.5 eps=1e-2", cf.PHarmonic(1.5, 1e-2))]
     for label, flow in cases:
-        seconds, res = _timed(cf.regularize, bm, u0, flow, time_, record_energy=True)
+        semi = flow.default_scheme == "semi-implicit"
+        pre = {"preconditioner": preconditioner} if semi else {}
+        seconds, res = _timed(cf.regularize, bm, u0, flow, time_, record_energy=True, **pre)
         out = band_to_vertices(ls, res.u, bounded=res.limited)[:, 0]
         if implicit_reference and res.scheme == "semi-implicit":
-            ref_kw = dict(min_steps=8 * res.steps, solver_tol=1e-8)
+            ref_kw = dict(min_steps=8 * res.steps, solver_tol=1e-8, **pre)
             ref_label = f"semi-implicit x{8 * res.steps}"
         else:
             ref_kw = dict(scheme="rkl2", max_stages=4, min_steps=8 * res.steps)
@@ -105,8 +108,8 @@ def cortex(spacing=0.75, time_=4.0, implicit_reference=False):
         worst = int(np.argmin(out))
         rows.append({
             "case": "cortex", "flow": label, "spacing": spacing, "time": time_, "band_points": len(bm),
-            "scheme": res.scheme, "steps": res.steps, "stages": res.stages,
-            "krylov_iterations": _krylov(res), "seconds": seconds,
+            "scheme": res.scheme, "preconditioner": preconditioner if semi else None, "steps": res.steps,
+            "stages": res.stages, "krylov_iterations": _krylov(res), "seconds": seconds,
             "error_vs_reference": float(np.linalg.norm(out - ref_out) / np.linalg.norm(ref_out - thickness)),
             "reference": ref_label, "reference_steps": ref.steps, "reference_seconds": ref_seconds,
             "energy_monotone": bool(np.all(np.diff(res.energies) <= 0)),
@@ -274,11 +277,13 @@ def main(argv=None):
     parser.add_argument("--channels", type=int, default=4, help="linear case: channels of heat")
     parser.add_argument("--spacing", type=float, default=0.75, help="grid spacing in mm (range case: 1.5)")
     parser.add_argument("--time", type=float, default=None, help="flow time (default 4, linear case 100)")
+    parser.add_argument("--preconditioner", choices=["jacobi", "multigrid"], default="jacobi",
+                        help="cortex case: BiCGStab's preconditioner in the semi-implicit runs")
     parser.add_argument("--implicit-reference", action="store_true",
                         help="reference of the semi-implicit flows: 8x shorter semi-implicit steps (see the docstring)")
     args = parser.parse_args(argv)
     if args.case == "cortex":
-        rows = cortex(args.spacing, args.time or 4.0, args.implicit_reference)
+        rows = cortex(args.spacing, args.time or 4.0, args.implicit_reference, args.preconditioner)
     elif args.case == "range":
         rows = value_range(args.spacing, args.time or 4.0)
     elif args.case == "linear":

@@ -95,6 +95,44 @@ def test_solver_cost_does_not_grow_with_one_over_epsilon(sphere_band):
     assert runs[1e-3].dt_euler < 0.2 * runs[1e-2].dt_euler
 
 
+@pytest.mark.parametrize("preconditioner", ["jacobi", "multigrid"])
+def test_a_step_solves_the_frozen_system_to_the_solver_tolerance(preconditioner):
+    """One implicit Euler step of TV against a dense direct solve of the same frozen system."""
+    from cortexflow.flows.semi_implicit import LaggedDiffusivity
+
+    bm = cf.BandedManifold.from_implicit(SPHERE, 0.25, [-1.5] * 3, [1.5] * 3)
+    u = _noisy_cap(bm)[:, None]
+    solver = LaggedDiffusivity(ClosestPointOperator(bm, cf.TotalVariation(1e-3), 1), 1e-6, 300, preconditioner)
+    dt = 0.01
+    x, its = solver.euler(u, dt, 1)
+    n = len(bm)
+    system, e, column = np.empty((n, n)), np.zeros((n, 1)), np.empty((n, 1))
+    for j in range(n):  # the frozen coefficients of that step are still held
+        e[:] = 0.0
+        e[j] = 1.0
+        system[:, j] = solver._apply(e, dt, column)[:, 0]
+    exact = np.linalg.solve(system, u[:, 0])
+    assert its > 1
+    assert np.linalg.norm(system @ x[:, 0] - u[:, 0]) <= 1e-6 * np.linalg.norm(u)
+    assert np.max(np.abs(x[:, 0] - exact)) <= 1e-4 * np.max(np.abs(exact))
+
+
+def test_multigrid_iterations_grow_little_with_one_over_epsilon_where_flat_data_meet_edges(sphere_band):
+    """A cap on a field that is exactly flat on a third of the sphere (the medial wall's case): the
+    face coefficients there are 1/epsilon. Jacobi's iterations grow with it; multigrid's much less."""
+    bm = sphere_band
+    u0 = bm.extend(bm.extend_function(lambda x: (x[:, 2] > 0.3).astype(float) + np.where(
+        x[:, 2] < -0.2, 0.0, 0.2 * np.sin(7 * x[:, 0]) * np.cos(5 * x[:, 1]))))
+    its = {}
+    for pre in ("jacobi", "multigrid"):
+        for eps in (1e-2, 1e-4):
+            res = cf.regularize(bm, u0, cf.TotalVariation(eps), 0.02, record_energy=False, preconditioner=pre,
+                                max_iterations=1000)
+            its[pre, eps] = res.diagnostics["iterations"].sum()
+    growth = {pre: its[pre, 1e-4] / its[pre, 1e-2] for pre in ("jacobi", "multigrid")}
+    assert growth["multigrid"] <= 2.5 < growth["jacobi"], its  # measured: 2.0 and 4.2
+
+
 def test_compact_tv_keeps_a_sharp_edge_in_range_without_the_safety_clip(sphere_band):
     bm = sphere_band
     u0 = bm.extend_function(lambda x: (x[:, 2] > 0.3).astype(float))
@@ -150,6 +188,8 @@ def test_errors_name_the_flow_the_step_and_the_residual(sphere_band):
         cf.regularize(bm, u0, cf.Heat(), 0.01, scheme="semi-implicit")
     with pytest.raises(ValueError, match="needs a flow on the compact stencil"):
         cf.regularize(bm, u0, cf.TotalVariation(stencil="projected"), 0.01, scheme="semi-implicit")
+    with pytest.raises(ValueError, match=r"preconditioner must be one of jacobi, multigrid; got 'ilu'"):
+        cf.regularize(bm, u0, cf.TotalVariation(), 0.01, preconditioner="ilu")
     with pytest.raises(ValueError, match=r"solver_tol must be a finite number > 0 and <= 1"):
         cf.regularize(bm, u0, cf.TotalVariation(), 0.01, solver_tol=0.0)
     with pytest.raises(ValueError, match="stencil must be 'compact' or 'projected'"):

@@ -264,23 +264,26 @@ class SemiImplicit(Integrator):
         BiCGStab iterations allowed per solve before :class:`~.semi_implicit.SolverError`.
     max_stages : int >= 2
         Sets the default step (above).
+    preconditioner : {"jacobi", "multigrid"}
+        BiCGStab's preconditioner (:mod:`.semi_implicit`).
     """
 
     name = "semi-implicit"
 
     def __init__(self, tol: float = DEFAULT_TOLERANCE, max_iterations: int = DEFAULT_MAX_ITERATIONS,
-                 max_stages: int = 12):
+                 max_stages: int = 12, preconditioner: str = "jacobi"):
         self.tol = check_number("solver_tol", tol, minimum=0.0, maximum=1.0, exclusive_minimum=True,
                                 where="regularize")
         self.max_iterations = check_number("max_iterations", max_iterations, minimum=1, integer=True,
                                            where="regularize")
         self.max_stages = check_number("max_stages", max_stages, minimum=2, integer=True, where="regularize")
+        self.preconditioner = preconditioner
 
     def bind(self, op):
         if op.constraint is not None:
             raise ValueError("regularize: scheme='semi-implicit' cannot project its implicit steps onto a value "
                              "constraint's tangent space; use scheme='rkl2' (the default under a constraint)")
-        self._solver = LaggedDiffusivity(op, self.tol, self.max_iterations)
+        self._solver = LaggedDiffusivity(op, self.tol, self.max_iterations, self.preconditioner)
         self._stiffness = op.flow.stiffness()
 
     def schedule(self, time, dt, dt_euler, min_steps):
@@ -307,7 +310,7 @@ class SemiImplicit(Integrator):
             over = op.limiter.excess(x) > self.tol if op.limiter is not None else np.zeros(x.shape[1], bool)
             if np.any(over):
                 self.iterations.append(its)
-                euler, its = self._solver.euler(u, dt, number)
+                euler, its = self._solver.euler(u, dt, number, guess=x)  # O(dt^2) from the result
                 x[:, over] = euler[:, over]
                 self.euler_steps.append(number)
         self.iterations.append(its)

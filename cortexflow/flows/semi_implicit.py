@@ -13,8 +13,14 @@ then BDF2 steps with the coefficients of the extrapolated state ``2 u^n - u^{n-1
 
     (I - 2/3 dt A(k*)) u^{n+1} = (4 u^n - u^{n-1}) / 3,
 
-solved matrix-free by BiCGStab (the operator is not symmetric: the extension E is not)
-with the Jacobi preconditioner ``(I + tau D)^-1``, channel by channel. Both are
+solved matrix-free by BiCGStab (the operator is not symmetric: the extension E is not),
+channel by channel, with one of two preconditioners: Jacobi, ``(I + tau D)^-1`` (the default),
+or an algebraic multigrid V-cycle (pyamg's Ruge-Stuben, ``preconditioner="multigrid"``) of the
+system with E replaced by the identity, ``I + tau (D - K)``: a symmetric M-matrix, the graph
+Laplacian of the face coefficients, whose contrast (``epsilon^(p-2)`` on flat data against O(1)
+at edges) multigrid absorbs and Jacobi does not. Its hierarchy is built for every solve: the
+lagged coefficients of TV change by large factors from step to step where the data are nearly
+flat, and a reused hierarchy lost what multigrid gains. Both schemes are
 unconditionally stable. Implicit Euler decreases the energy when solved exactly for
 p <= 2 (``(s + eps^2)^(p/2)`` is concave in ``s = |Du|^2``: the frozen quadratic energy
 majorises the true one) and, with a bounded extension, keeps the range (its weights are a
@@ -31,13 +37,16 @@ naming the flow, the step and the residual.
 from __future__ import annotations
 
 import numpy as np
+import scipy.sparse as sp
 
 from ..kernels import implicit
 
-__all__ = ["LaggedDiffusivity", "SolverError", "DEFAULT_TOLERANCE", "DEFAULT_MAX_ITERATIONS"]
+__all__ = ["LaggedDiffusivity", "SolverError", "DEFAULT_TOLERANCE", "DEFAULT_MAX_ITERATIONS", "PRECONDITIONERS"]
 
 DEFAULT_TOLERANCE = 1e-4
 DEFAULT_MAX_ITERATIONS = 300
+#: BiCGStab's preconditioners (``regularize(preconditioner=...)``)
+PRECONDITIONERS = ("jacobi", "multigrid")
 
 
 class SolverError(FloatingPointError):
@@ -61,13 +70,20 @@ class LaggedDiffusivity:
         Relative residual ``|b - A x| / |b|`` per channel that ends a solve.
     max_iterations : int
         BiCGStab iterations (two operator applications each) before :class:`SolverError`.
+    preconditioner : {"jacobi", "multigrid"}
+        BiCGStab's preconditioner (above).
     """
 
-    def __init__(self, op, tol: float = DEFAULT_TOLERANCE, max_iterations: int = DEFAULT_MAX_ITERATIONS):
+    def __init__(self, op, tol: float = DEFAULT_TOLERANCE, max_iterations: int = DEFAULT_MAX_ITERATIONS,
+                 preconditioner: str = "jacobi"):
         if getattr(op.flow, "stencil", None) != "compact":
             raise ValueError(f"regularize: scheme='semi-implicit' needs a flow on the compact stencil "
                              f"(PHarmonic(p, epsilon, stencil='compact'), TotalVariation()), got {op.flow!r}")
+        if preconditioner not in PRECONDITIONERS:
+            raise ValueError(f"regularize: preconditioner must be one of {', '.join(PRECONDITIONERS)}; "
+                             f"got {preconditioner!r}")
         self.op, self.tol, self.max_iterations = op, float(tol), int(max_iterations)
+        self.preconditioner = preconditioner
         domain = op.domain
         self.nbr = domain.neighbors
         self.inv_h2 = 1.0 / np.asarray(domain.spacing, dtype=float) ** 2
@@ -76,6 +92,9 @@ class LaggedDiffusivity:
         self.diag = np.empty(shape)
         self.ext = np.empty(shape)
         self.av = np.empty(shape)
+        width = len(domain) * (2 * len(domain.spacing) + 1)
+        self._csr = (np.empty(len(domain) + 1, np.int32), np.empty(width, np.int32), np.empty(width))
+        self._cycles = [None] * shape[1]  # a multigrid V-cycle per channel
 
     def _apply(self, x, tau, out):
         """out = (I - tau A(k)) x, with the plain extension (the bounded one's clip is frozen in b)."""
@@ -84,30 +103,65 @@ class LaggedDiffusivity:
         np.subtract(x, tau * self.av, out=out)
         return out
 
+    def _symmetric_part(self, tau, j):
+        """``I + tau (D - K)`` of channel j in CSR: the system with the extension replaced by the identity."""
+        indptr, indices, data = self._csr
+        nnz = implicit.frozen_matrix(self.nbr, self.inv_h2, self.k, j, tau, indptr, indices, data)
+        n = len(indptr) - 1
+        return sp.csr_matrix((data[:nnz].copy(), indices[:nnz].copy(), indptr.copy()), shape=(n, n))
+
+    def _setup(self, tau):
+        """The preconditioner of the frozen system: Jacobi's diagonal, or a hierarchy per channel."""
+        implicit.frozen_diagonal(self.nbr, self.inv_h2, self.k, self.diag)
+        self.diag *= tau
+        self.diag += 1.0
+        if self.preconditioner == "multigrid":
+            import pyamg  # on first use: the default needs none of it
+
+            for j in range(len(self._cycles)):
+                # Gauss-Seidel forward before and backward after keeps the cycle symmetric at half the
+                # default's sweeps; SuperLU on the coarsest level (no threaded BLAS: deterministic)
+                ml = pyamg.ruge_stuben_solver(self._symmetric_part(tau, j), max_coarse=500, coarse_solver="splu",
+                                              presmoother=("gauss_seidel", {"sweep": "forward"}),
+                                              postsmoother=("gauss_seidel", {"sweep": "backward"}))
+                self._cycles[j] = ml.aspreconditioner(cycle="V").matvec
+
     def solve(self, lagged, b, tau: float, guess, step: int):
         """x with ``(I - tau A(k(lagged))) x = b`` (b is modified), from ``guess``; returns (x, iterations)."""
         op = self.op
         w = op.extend(lagged, op.work.extended)
         self.k[...] = op.flow.face_coefficients(op.domain, w, op.work)
-        implicit.frozen_diagonal(self.nbr, self.inv_h2, self.k, self.diag)
         if op.bounded:
             # the clip of the bounded extension at the lagged state, frozen for the step: E_b(u*) - E(u*)
             clip = w - op.domain.extend(lagged, self.ext)
             implicit.frozen_operator(clip, np.zeros_like(b), self.nbr, self.inv_h2, self.k, self.av)
             b += tau * self.av
+        self._setup(tau)
         x = guess.copy()
-        return x, self._bicgstab(b, x, tau, 1.0 / (1.0 + tau * self.diag), step)
+        return x, self._bicgstab(b, x, tau, step)
 
-    def euler(self, u, dt: float, step: int):
-        """The implicit Euler step from u."""
-        return self.solve(u, u.copy(), dt, u, step)
+    def euler(self, u, dt: float, step: int, guess=None):
+        """The implicit Euler step from u (the solve starts from ``guess``, default u)."""
+        return self.solve(u, u.copy(), dt, u if guess is None else guess, step)
 
     def bdf2(self, u, previous, dt: float, step: int):
-        """The BDF2 step from u = u^n and previous = u^{n-1}."""
-        return self.solve(2.0 * u - previous, (4.0 * u - previous) / 3.0, 2.0 * dt / 3.0, u, step)
+        """The BDF2 step from u = u^n and previous = u^{n-1}; the solve starts from the extrapolation."""
+        extrapolated = 2.0 * u - previous
+        return self.solve(extrapolated, (4.0 * u - previous) / 3.0, 2.0 * dt / 3.0, extrapolated, step)
 
-    def _bicgstab(self, b, x, tau, precond, step):
-        """Right-preconditioned BiCGStab, every channel its own scalars; x holds the guess and the result."""
+    def _precondition(self, z, active, out):
+        """out = the preconditioner applied to z; with multigrid only the active channels' columns
+        (0 elsewhere: their updates are off)."""
+        if self.preconditioner == "jacobi":
+            return np.divide(z, self.diag, out=out)
+        out[...] = 0.0
+        for j in np.flatnonzero(active):
+            out[:, j] = self._cycles[j](z[:, j])
+        return out
+
+    def _bicgstab(self, b, x, tau, step):
+        """Right-preconditioned BiCGStab, every channel its own scalars; x holds the guess and the result.
+        Returns the iterations."""
         m = b.shape[1]
         r = b - self._apply(x, tau, np.empty_like(b))
         r_hat = r.copy()
@@ -117,6 +171,7 @@ class LaggedDiffusivity:
         v = np.zeros_like(b)
         p = np.zeros_like(b)
         t = np.empty_like(b)
+        p_hat, s_hat = np.empty_like(b), np.empty_like(b)
         residual = np.sqrt(_dots(r, r)) / norm_b
         iterations = 0
         while np.any(residual > self.tol) and iterations < self.max_iterations:
@@ -127,12 +182,12 @@ class LaggedDiffusivity:
                 break  # breakdown: reported below with the residual reached
             beta = np.where(active, rho_new * alpha / np.where(active, rho * omega, 1.0), 0.0)
             p = r + beta * (p - omega * v)
-            p_hat = precond * p
+            self._precondition(p, active, p_hat)
             self._apply(p_hat, tau, v)
             rv = _dots(r_hat, v)
             alpha = np.where(active & (rv != 0), rho_new / np.where(rv != 0, rv, 1.0), 0.0)
             s = r - alpha * v
-            s_hat = precond * s
+            self._precondition(s, active, s_hat)
             self._apply(s_hat, tau, t)
             tt = _dots(t, t)
             omega = np.where(active & (tt > 0), _dots(t, s) / np.where(tt > 0, tt, 1.0), 0.0)

@@ -115,7 +115,8 @@ def _parameters(flow):
     return ", ".join(f"{k} = {v:g}" for k, v in flow.parameters().items() if isinstance(v, float))
 
 
-def _integrator(scheme, flow, constraint, max_stages, solver_tol, max_iterations, chebyshev_tol) -> Integrator:
+def _integrator(scheme, flow, constraint, max_stages, solver_tol, max_iterations, preconditioner,
+                chebyshev_tol) -> Integrator:
     if isinstance(scheme, Integrator):
         return scheme
     if scheme is None:  # a constraint projects explicit velocities: RKL2 under one
@@ -124,7 +125,7 @@ def _integrator(scheme, flow, constraint, max_stages, solver_tol, max_iterations
     if cls is RKL2:
         return RKL2(max_stages)
     if cls is SemiImplicit:
-        return SemiImplicit(solver_tol, max_iterations, max_stages)
+        return SemiImplicit(solver_tol, max_iterations, max_stages, preconditioner)
     if cls is Chebyshev:
         return Chebyshev(chebyshev_tol)
     return cls()
@@ -135,7 +136,7 @@ def regularize(domain: Domain, u0, flow: Flow, time: float, *, scheme=None, dt: 
                steady_tol: float | None = None, callback=None, progress: bool | None = None,
                constraint=None, max_steps: int = MAX_STEPS, tolerance: float | None = None,
                limiter: bool | None = None, solver_tol: float = DEFAULT_TOLERANCE,
-               max_iterations: int = DEFAULT_MAX_ITERATIONS,
+               max_iterations: int = DEFAULT_MAX_ITERATIONS, preconditioner: str = "jacobi",
                chebyshev_tol: float = CHEBYSHEV_TOLERANCE) -> FlowResult:
     """Run a flow on domain data for a physical time.
 
@@ -200,6 +201,10 @@ def regularize(domain: Domain, u0, flow: Flow, time: float, *, scheme=None, dt: 
     solver_tol, max_iterations : float, int
         Semi-implicit scheme: relative residual of every step's linear solve, and the
         BiCGStab iterations allowed before :class:`~cortexflow.flows.semi_implicit.SolverError`.
+    preconditioner : {"jacobi", "multigrid"}
+        Semi-implicit scheme: BiCGStab's preconditioner. "multigrid" (an algebraic multigrid
+        V-cycle, pyamg) keeps the iterations from growing with 1/epsilon where flat data meet
+        edges, at a setup per solve; Jacobi is cheaper where its iterations stay few.
     chebyshev_tol : float
         Chebyshev scheme: bound on the neglected coefficients (the error on the spectrum).
 
@@ -216,7 +221,8 @@ def regularize(domain: Domain, u0, flow: Flow, time: float, *, scheme=None, dt: 
     if dt is not None:
         dt = check_number("dt", dt, minimum=0.0, exclusive_minimum=True, where="regularize")
     max_steps = check_number("max_steps", max_steps, minimum=1, integer=True, where="regularize")
-    integrator = _integrator(scheme, flow, constraint, max_stages, solver_tol, max_iterations, chebyshev_tol)
+    integrator = _integrator(scheme, flow, constraint, max_stages, solver_tol, max_iterations, preconditioner,
+                             chebyshev_tol)
     if tolerance is not None:
         tolerance = check_number("tolerance", tolerance, minimum=0.0, exclusive_minimum=True, where="regularize")
         if not isinstance(integrator, RKL2) or dt is not None:

@@ -105,6 +105,55 @@ def frozen_operator(w, u, nbr, inv_h2, k, out):
                 out[i, j] = s - diag * u[i, j]
 
 
+@nb.njit(cache=True)
+def frozen_matrix(nbr, inv_h2, k, j, tau, indptr, indices, data):
+    """CSR rows of ``I + tau (D - K)`` for channel j: the frozen operator with the extension
+    replaced by the identity (a symmetric M-matrix: a face's coefficient serves both its nodes).
+
+    indptr (N + 1,), indices and data (N (2n + 1),) are filled; returns the number of entries.
+    Columns are sorted within a row. Sequential: the entries' order fixes the multigrid setup.
+    """
+    n_pts = nbr.shape[0]
+    n = inv_h2.size
+    cols = np.empty(2 * n + 1, dtype=indices.dtype)
+    vals = np.empty(2 * n + 1)
+    nnz = 0
+    indptr[0] = 0
+    for i in range(n_pts):
+        count = 0
+        diag = 0.0
+        for d in range(n):
+            k_hi = k[i, d, j]
+            k_lo = _low_face(k, nbr, i, d, j)
+            if k_hi != 0.0:
+                cols[count] = nbr[i, 2 * d + 1]
+                vals[count] = -tau * k_hi * inv_h2[d]
+                count += 1
+            if k_lo != 0.0:
+                cols[count] = nbr[i, 2 * d]
+                vals[count] = -tau * k_lo * inv_h2[d]
+                count += 1
+            diag += (k_hi + k_lo) * inv_h2[d]
+        cols[count] = i
+        vals[count] = 1.0 + tau * diag
+        count += 1
+        for a in range(1, count):  # insertion sort of the row by column
+            c, v = cols[a], vals[a]
+            b = a - 1
+            while b >= 0 and cols[b] > c:
+                cols[b + 1] = cols[b]
+                vals[b + 1] = vals[b]
+                b -= 1
+            cols[b + 1] = c
+            vals[b + 1] = v
+        for a in range(count):
+            indices[nnz] = cols[a]
+            data[nnz] = vals[a]
+            nnz += 1
+        indptr[i + 1] = nnz
+    return nnz
+
+
 @nb.njit(parallel=True, cache=True)
 def frozen_diagonal(nbr, inv_h2, k, out):
     """out[i, j] = D_i = sum of node i's face coefficients / h^2 (the Jacobi preconditioner's part)."""
