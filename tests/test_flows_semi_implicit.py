@@ -206,8 +206,9 @@ import hashlib, numpy as np, cortexflow as cf
 bm = cf.BandedManifold.from_implicit(cf.ImplicitManifold.sphere(), 0.1, [-1] * 3, [1] * 3)
 rng = np.random.default_rng(0)
 u0 = bm.extend(bm.extend_function(lambda x: (x[:, 2] > 0.3).astype(float)) + 0.2 * rng.standard_normal(len(bm)))
-res = cf.regularize(bm, u0, cf.TotalVariation(1e-2), 0.01, record_energy=False)
-print(hashlib.sha256(res.u.tobytes()).hexdigest())
+for pre in ("jacobi", "multigrid"):
+    res = cf.regularize(bm, u0, cf.TotalVariation(1e-2), 0.01, record_energy=False, preconditioner=pre)
+    print(hashlib.sha256(res.u.tobytes()).hexdigest())
 """
 
 
@@ -216,7 +217,7 @@ def test_bit_identical_across_processes_and_thread_counts():
 
     digests = set()
     for threads in ("1", "2"):
-        env = dict(os.environ, NUMBA_NUM_THREADS=threads)
+        env = dict(os.environ, NUMBA_NUM_THREADS=threads, OMP_NUM_THREADS=threads, OPENBLAS_NUM_THREADS=threads)
         out = subprocess.run([sys.executable, "-c", _SCRIPT], capture_output=True, text=True, env=env, check=True)
         digests.add(out.stdout.strip())
     assert len(digests) == 1, digests
