@@ -310,7 +310,7 @@ class SemiImplicit(Integrator):
             over = op.limiter.excess(x) > self.tol if op.limiter is not None else np.zeros(x.shape[1], bool)
             if np.any(over):
                 self.iterations.append(its)
-                euler, its = self._solver.euler(u, dt, number, guess=x)  # O(dt^2) from the result
+                euler, its = self._solver.euler(u, dt, number)
                 x[:, over] = euler[:, over]
                 self.euler_steps.append(number)
         self.iterations.append(its)

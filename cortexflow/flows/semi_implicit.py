@@ -140,9 +140,11 @@ class LaggedDiffusivity:
         x = guess.copy()
         return x, self._bicgstab(b, x, tau, step)
 
-    def euler(self, u, dt: float, step: int, guess=None):
-        """The implicit Euler step from u (the solve starts from ``guess``, default u)."""
-        return self.solve(u, u.copy(), dt, u if guess is None else guess, step)
+    def euler(self, u, dt: float, step: int):
+        """The implicit Euler step from u (the solve starts from u: a retake of an overshooting BDF2
+        step started from its result left 2.2e-4 of the jump for the clip in the sharp-edge test of
+        tests/test_flows_semi_implicit.py, against below 1e-4 from u)."""
+        return self.solve(u, u.copy(), dt, u, step)
 
     def bdf2(self, u, previous, dt: float, step: int):
         """The BDF2 step from u = u^n and previous = u^{n-1}; the solve starts from the extrapolation."""
