@@ -177,3 +177,12 @@ def test_map_array_signals(tmp_path, capsys):
     assert res.maps["interpolated"].parameters == {"method": "idw"}
     assert res.maps["regularized"].data.shape == (4, len(v), 1)
     assert not out.with_suffix(".html").exists()
+
+
+def test_channel_costs_floor_is_the_bytes_per_node_and_channel_at_the_bandwidth():
+    from cortexflow.app.bench import channel_costs
+
+    rows = channel_costs(h=0.3, channels=(2,), repeats=1, bandwidth=1e10)
+    for r in rows:
+        assert r["floor_ns_per_node_channel"] == pytest.approx(1e9 * r["floor_bytes_per_node"] / 1e10 / 2)
+        assert r["ratio_to_floor"] == pytest.approx(r["ns_per_node_channel"] / r["floor_ns_per_node_channel"])

@@ -246,7 +246,7 @@ def channel_costs(h=0.05, channels=(1, 3, 16, 64), repeats=10, bandwidth=None):
             fn()  # compile
             seconds, _ = _best_of(repeats, fn)
             per = 1e9 * seconds / (n_pts * m)
-            floor = 1e9 * floor_bytes / bandwidth / (n_pts * m)
+            floor = 1e9 * floor_bytes / bandwidth / m  # floor_bytes are per node
             rows.append({"case": "channels", "part": name, "h": h, "band_points": n_pts, "channels": m,
                          "seconds": seconds, "ns_per_node_channel": per, "floor_ns_per_node_channel": floor,
                          "floor_bytes_per_node": floor_bytes, "bandwidth_GBps": bandwidth / 1e9,
