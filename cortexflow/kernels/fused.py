@@ -189,6 +189,16 @@ def _tangent_row(V, tau, d, t, e):
 
 
 @nb.njit(inline="always", cache=True)
+def _channel_squares(X, n, C, start, scale, out):
+    """out[j] = start + the sum over the n rows of scale X[a, j]^2 for the C channels (vectorised over channels)."""
+    for j in range(C):
+        out[j] = start
+    for a in range(n):
+        for j in range(C):
+            out[j] += scale * X[a, j] * X[a, j]
+
+
+@nb.njit(inline="always", cache=True)
 def _group_dot(X, r1, r2, j0, j1, part):
     """sum_{j0 <= j < j1} X[r1, j] X[r2, j]: LANES interleaved partial sums, then the rest in order."""
     n_full = (j1 - j0) // LANES
@@ -285,11 +295,7 @@ def _face_flux(w, G, lo, hi, d, glo, ghi, inv_h, kind, group, beta, p, eps,
         g0 = _project(Gf, X, Q, dots)
         if kind != PHARMONIC:
             # gamma_j = 1 + beta^2 |J_j|^2, channel by channel (vectorised over channels)
-            for j in range(C):
-                out[j] = 1.0
-            for a in range(n):
-                for j in range(C):
-                    out[j] += b2 * X[a, j] * X[a, j]
+            _channel_squares(X, n, C, 1.0, b2, out)
             for j in range(C):
                 out[j] = X[d, j] * np.sqrt(g0 / out[j])
             return
@@ -300,11 +306,7 @@ def _face_flux(w, G, lo, hi, d, glo, ghi, inv_h, kind, group, beta, p, eps,
             return
         expo = 0.5 * p - 1.0
         if group == 1:
-            for j in range(C):
-                out[j] = eps * eps
-            for a in range(n):
-                for j in range(C):
-                    out[j] += X[a, j] * X[a, j]
+            _channel_squares(X, n, C, eps * eps, 1.0, out)
             for j in range(C):
                 out[j] = root * X[d, j] * out[j] ** expo
             return
@@ -347,11 +349,7 @@ def _node_metric(Gi, grad, kind, group, beta, p, eps, X, Q, dots, R, V, tau, M, 
     if kind == PHARMONIC or group == 1:
         g0 = _project(Gi, X, Q, dots)
         if kind != PHARMONIC:
-            for j in range(C):
-                coef[j] = 0.0
-            for a in range(n):
-                for j in range(C):
-                    coef[j] += X[a, j] * X[a, j]
+            _channel_squares(X, n, C, 0.0, 1.0, coef)
             for j in range(C):
                 gamma = b2 * coef[j] + 1.0
                 inv_sg[j] = 1.0 / np.sqrt(g0 * gamma)
@@ -366,11 +364,7 @@ def _node_metric(Gi, grad, kind, group, beta, p, eps, X, Q, dots, R, V, tau, M, 
             return
         expo = 0.5 * p - 1.0
         if group == 1:
-            for j in range(C):
-                coef[j] = eps * eps
-            for a in range(n):
-                for j in range(C):
-                    coef[j] += X[a, j] * X[a, j]
+            _channel_squares(X, n, C, eps * eps, 1.0, coef)
             for j in range(C):
                 coef[j] = coef[j] ** expo
             return

@@ -7,7 +7,8 @@ many. Kinds and groups as in :mod:`.fused`; the Gram-Schmidt form is only there.
 import numba as nb
 import numpy as np
 
-from .fused import BELTRAMI_JOINT, LANES, PHARMONIC, _block_size, _carve, _gradient, _gradient_c, block_size
+from .fused import (BELTRAMI_JOINT, LANES, PHARMONIC, _block_size, _carve, _gradient, _gradient_c, _plus_face,
+                    block_size)
 from .sheets import FACE, FULL, INTERIOR
 
 
@@ -527,15 +528,6 @@ def _velocity_body_for(channels):
 _velocity_body = _velocity_body_for(0)
 _velocity_body_1 = _velocity_body_for(1)
 _velocity_body_3 = _velocity_body_for(3)
-
-
-@nb.njit(inline="always", cache=True)
-def _plus_face(nbr, i, d, a0, a1, l):
-    """(row, side) of fbuf holding the flux through the +e_d face of node i = a0 + l."""
-    hi = np.int64(nbr[i, 2 * d + 1])
-    if a0 <= hi < a1:
-        return hi - a0, 0
-    return l, 1
 
 
 @nb.njit(parallel=True, cache=True)
