@@ -66,6 +66,13 @@ _B10, _P1, _G0F, _BD1, _BD2, N_FACE_ROWS = 0, 6, 7, 8, 9, 10
 
 
 @nb.njit(inline="always", cache=True)
+def _face_gradient(G, lo, hi):
+    """The level set's gradient at the face lo -> hi: the mean of the two nodes'."""
+    return (0.5 * (G[lo, 0, 0] + G[hi, 0, 0]), 0.5 * (G[lo, 1, 0] + G[hi, 1, 0]),
+            0.5 * (G[lo, 2, 0] + G[hi, 2, 0]))
+
+
+@nb.njit(inline="always", cache=True)
 def _face_x(w, glo, ghi, lo, hi, d, j, inv_hd):
     """Channel j's gradient at the face lo -> hi = lo + e_d: the difference along e_d, across it
     the mean of the nodes' central gradients (glo, ghi)."""
@@ -183,9 +190,7 @@ def _gather_face(C, w, G, lo, hi, d, grads, r_lo, r_hi, inv_hd, l, side, fq, fx,
     fdst[0, f] = l
     fdst[1, f] = side
     fdst[2, f] = d
-    g0 = 0.5 * (G[lo, 0, 0] + G[hi, 0, 0])
-    g1 = 0.5 * (G[lo, 1, 0] + G[hi, 1, 0])
-    g2 = 0.5 * (G[lo, 2, 0] + G[hi, 2, 0])
+    g0, g1, g2 = _face_gradient(G, lo, hi)
     b = _chunk_basis(g0, g1, g2, fq, f)
     fq[_BD1, f] = b[d]
     fq[_BD2, f] = b[3 + d]
@@ -282,9 +287,7 @@ def _beltrami_face(C, w, G, lo, hi, d, grads, r_lo, r_hi, inv_hd, group, b2, A0,
     glo = grads[r_lo]
     ghi = grads[r_hi]
     out = fluxes[l, side, d]
-    g0 = 0.5 * (G[lo, 0, 0] + G[hi, 0, 0])
-    g1 = 0.5 * (G[lo, 1, 0] + G[hi, 1, 0])
-    g2 = 0.5 * (G[lo, 2, 0] + G[hi, 2, 0])
+    g0, g1, g2 = _face_gradient(G, lo, hi)
     if group == 1:
         for j in range(C):
             x0, x1, x2 = _face_x(w, glo, ghi, lo, hi, d, j, inv_hd)
@@ -314,9 +317,7 @@ def _pharmonic_face(C, w, G, lo, hi, d, grads, r_lo, r_hi, inv_hd, group, p, eps
     glo = grads[r_lo]
     ghi = grads[r_hi]
     out = fluxes[l, side, d]
-    g0 = 0.5 * (G[lo, 0, 0] + G[hi, 0, 0])
-    g1 = 0.5 * (G[lo, 1, 0] + G[hi, 1, 0])
-    g2 = 0.5 * (G[lo, 2, 0] + G[hi, 2, 0])
+    g0, g1, g2 = _face_gradient(G, lo, hi)
     g0f = g0 * g0 + g1 * g1 + g2 * g2
     inv = 1.0 / g0f
     root = np.sqrt(g0f)
