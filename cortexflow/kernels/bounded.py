@@ -24,6 +24,16 @@ def central_lines(ndim: int) -> np.ndarray:
     return np.asarray(lines, dtype=np.int64)
 
 
+@nb.njit(inline="always", cache=True)
+def _clamp(out, q, j, lo, hi):
+    """out[q, j] clipped to [lo, hi] (NaN stays NaN)."""
+    x = out[q, j]
+    if x < lo:
+        out[q, j] = lo
+    elif x > hi:
+        out[q, j] = hi
+
+
 @nb.njit(parallel=True, cache=True)
 def clip_to_cells(values, line_start, lines, skip, out):
     """Clip ``out[q]`` to the range of ``values`` over the central cell of q's stencil.
@@ -49,11 +59,7 @@ def clip_to_cells(values, line_start, lines, skip, out):
                         v = values[s + k, j]
                         lo = min(lo, v)
                         hi = max(hi, v)
-                x = out[q, j]
-                if x < lo:
-                    out[q, j] = lo
-                elif x > hi:
-                    out[q, j] = hi
+                _clamp(out, q, j, lo, hi)
 
 
 @nb.njit(parallel=True, cache=True)
@@ -66,6 +72,7 @@ def clip_rows_to_cells(values, targets, nodes, weights, cell_positions, out):
     """
     n_rows, width = nodes.shape
     m = values.shape[1]
+    every = np.arange(width).astype(cell_positions.dtype)
     n_chunks, size = chunk_bounds(n_rows)
     for c in nb.prange(n_chunks):
         for b in range(c * size, min(n_rows, (c + 1) * size)):
@@ -74,24 +81,15 @@ def clip_rows_to_cells(values, targets, nodes, weights, cell_positions, out):
             for k in cell_positions:
                 if weights[b, k] != 0.0:
                     in_cell = True
+            positions = cell_positions if in_cell else every
             for j in range(m):
                 lo = np.inf
                 hi = -np.inf
-                if in_cell:
-                    for k in cell_positions:
-                        if weights[b, k] != 0.0:
-                            lo = min(lo, values[nodes[b, k], j])
-                            hi = max(hi, values[nodes[b, k], j])
-                else:
-                    for k in range(width):
-                        if weights[b, k] != 0.0:
-                            lo = min(lo, values[nodes[b, k], j])
-                            hi = max(hi, values[nodes[b, k], j])
-                x = out[q, j]
-                if x < lo:
-                    out[q, j] = lo
-                elif x > hi:
-                    out[q, j] = hi
+                for k in positions:
+                    if weights[b, k] != 0.0:
+                        lo = min(lo, values[nodes[b, k], j])
+                        hi = max(hi, values[nodes[b, k], j])
+                _clamp(out, q, j, lo, hi)
 
 
 @nb.njit(parallel=True, cache=True)
