@@ -3,9 +3,10 @@ import numpy as np
 import pytest
 
 from cortexflow import BandedManifold, Heat, regularize
-from cortexflow.mesh import mesh_level_set, regularize_vertices
+from cortexflow.mesh import default_spacing, mesh_level_set, regularize_vertices
 from cortexflow.mesh.smoothing import as_frames, fwhm_to_time, smooth_vertex_values
 from cortexflow.mesh.transfer import band_to_vertices, vertex_to_band
+from cortexflow.pipeline.steps import load_mesh
 from data_synth.surfaces import (folded_sphere, icosphere, mesh_heat_reference, real_spherical_harmonic,
                                  sulcal_probe)
 
@@ -142,3 +143,27 @@ def test_fsaverage5_heat_matches_mesh_reference(fsaverage5_heat):
     # leave half a point for the reference and the platform. The issue's goal at 0.5 mm, 3%, is not reached
     assert errors[0] <= 0.09
     assert errors[1] <= 0.06
+
+
+def test_heat_on_fsaverage5_pial_at_its_default_spacing_has_no_growing_mode():
+    """Noise decays under the heat flow on the whole band, for a long time: the closest-point operator of
+    a folded cortex has no growing mode. With every axis dropped at the nodes between two banks (before
+    those nodes kept their links) 1e-6 noise grew to 0.07 by t = 60 mm^2 here, and recordings' heat
+    runs of t = 100 mm^2 returned values a million times their data."""
+    left, right = (load_mesh(f"fsaverage5:pial_{h}") for h in ("left", "right"))
+    # the whole cortex's default spacing (the finer of the hemispheres', 0.718 mm), on the left hemisphere
+    spacing = min(default_spacing(m.vertices, m.faces) for m in (left, right))
+    ls = mesh_level_set(left.vertices, left.faces, spacing=spacing, unit="mm")
+    noise = 1e-6 * np.random.default_rng(0).standard_normal(len(ls.manifold))
+    result = regularize(ls.manifold, noise, Heat(), 60.0, limiter=False, record_energy=False)
+    assert np.abs(result.u).max() < 0.1 * np.abs(noise).max()
+
+
+def test_a_growing_mode_is_an_error_not_a_result():
+    """Banks 0.4 spacings apart: the band cannot tell them apart and its operator has a growing mode;
+    the run stops with the reason instead of returning values far outside the data's."""
+    fs = folded_sphere(gap=0.02, depth=0.4, spacing=0.02)
+    ls = mesh_level_set(fs.vertices, fs.faces, spacing=0.05, unit="m")
+    noise = 1e-6 * np.random.default_rng(0).standard_normal(len(ls.manifold))
+    with pytest.raises(FloatingPointError, match="grew to .* times the data's largest value .* use a finer spacing"):
+        regularize(ls.manifold, noise, Heat(), 2.0, limiter=False, record_energy=False)

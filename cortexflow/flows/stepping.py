@@ -30,6 +30,10 @@ __all__ = ["regularize", "FlowResult", "MAX_STEPS"]
 #: default bound on the time steps of one run (``regularize(max_steps=...)``, ``--max-steps``): a run
 #: beyond it is refused before it starts, not left running until killed
 MAX_STEPS = 100_000
+# Every flow here keeps its data within its range (heat, Beltrami, TV, p-harmonic) or near it
+# (coupled channels, constraints): a state ten times larger than the data is a growing mode of the
+# discrete operator (between the banks of folds the grid does not resolve), never a result.
+GROWTH_LIMIT = 10.0
 
 
 @dataclass
@@ -268,6 +272,8 @@ def _run(op, integrator: Integrator, plan: Schedule, u, time, dt_euler, record_e
     energies = [op.energy(u)] if record_energy else []
     (control or integrator).prepare(u)
     y_new = np.empty_like(u)
+    scale = max(float(np.max(np.abs(u), initial=0.0)), np.finfo(float).tiny)
+    bound = GROWTH_LIMIT * scale
     bar = progress_bar(plan.steps if control is None else None, f"{flow.name} flow", "step", show=progress)
     stop_reason = "time reached"
     start = _time.perf_counter()
@@ -284,10 +290,17 @@ def _run(op, integrator: Integrator, plan: Schedule, u, time, dt_euler, record_e
                 residuals.append(constraint.reproject(domain, y_new))
             if op.limiter is not None:
                 op.limiter.clip(y_new)
-            if not np.all(np.isfinite(y_new)):
+            largest = float(np.max(np.abs(y_new)))
+            if not np.isfinite(largest):
                 raise FloatingPointError(
                     f"regularize: the {flow.name} flow became unstable at t={t:.3g} (step {k + 1}, "
                     f"dt={t_new - t:.3g}); use a smaller dt")
+            if largest > bound:
+                raise FloatingPointError(
+                    f"regularize: the {flow.name} flow grew to {largest / scale:.3g} times the data's largest value "
+                    f"by t={t_new:.3g} (step {k + 1}): the closest-point operator has a growing mode on this band, "
+                    f"which a shorter step does not remove; it comes from folds whose banks are closer than the "
+                    f"grid resolves (see the level set's fold report): use a finer spacing")
             change = float(np.max(np.abs(y_new - u))) / (t_new - t) if steady_tol is not None else np.inf
             u, y_new = y_new, u
             t = t_new

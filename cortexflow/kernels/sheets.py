@@ -71,19 +71,27 @@ def neighbour_links(nbr, full, interior, tags, labels, min_dot, out):
 @nb.njit(parallel=True, cache=True)
 def drop_contact_axes(links, nbr, labels, out):
     """out = links with both neighbour bits (and face bits) of every axis cleared along which the node
-    meets another sheet of its own label (a contact of two sheets, not a region's border).
+    meets another sheet of its own label (a contact of two sheets, not a region's border), unless that
+    would clear them all.
 
     For the heat Laplacian: a closed face stands for the node's own value (a zero flux, the
     Neumann condition, right at a region's border). At a contact the surface goes on, and the
     linear extrapolation of the node's own sheet, 2 w_i - w_opposite, stands in for the
     neighbour: the second difference along that axis is then zero, so the axis drops out
-    (an error of order |d2 w| instead of |grad w| / h). Every row keeps non-negative
-    neighbour weights summing to minus the diagonal: no mode can grow.
+    (an error of order |d2 w| instead of |grad w| / h).
+
+    A node that meets another sheet along every axis with a neighbour (between the banks of a
+    fold narrower than about two spacings) keeps its links, closed faces and all: with no axis
+    left its value would follow only the penalty's pull toward its extension, whose
+    least-squares rows there extrapolate (gains above 1), and the closest-point operator of
+    fsaverage5's pial surfaces at their default spacing then has a growing mode (measured:
+    1e-6 noise grows to 0.07 by t = 60 mm^2 on the left hemisphere; with the links kept it decays).
 
     links (N,) from :func:`neighbour_links`, nbr (N, 2n), labels (N,) or (0,) int32: an existing
     neighbour off the node's sheet with the node's label is across a contact.
     """
     n_pts, n_links = nbr.shape
+    every = (1 << n_links) - 1
     n_chunks, size = chunk_bounds(n_pts)
     for c in nb.prange(n_chunks):
         for i in range(c * size, min(n_pts, (c + 1) * size)):
@@ -96,4 +104,4 @@ def drop_contact_axes(links, nbr, labels, out):
                     continue  # a region's border: stays closed (Neumann)
                 axis = (1 << (e - e % 2)) | (1 << (e - e % 2 + 1))
                 f &= ~(axis | (axis << FACE))
-            out[i] = f
+            out[i] = f if (f & every) != 0 or (np.int64(links[i]) & every) == 0 else links[i]
