@@ -20,6 +20,7 @@ are printed with every timing; compare the ratios of one run.
     python benchmarks/bench_recording.py --cases heat --heat-scheme chebyshev   # exp(t A), one step
     python benchmarks/bench_recording.py --cases joint --rank-tolerance 0.2     # above the noise floor
     python benchmarks/bench_recording.py --cases heat --rank-tolerance 0.2      # heat on the same subspace
+    python benchmarks/bench_recording.py --cases heat --rank-tolerance 0.2 --max-stages 20 --dtype float32
 """
 from __future__ import annotations
 
@@ -36,7 +37,8 @@ from pathlib import Path
 CASES = ("heat", "joint", "frame")
 
 
-def _config(case, out, frames, spacing, frame_count, heat_scheme=None, rank_tolerance=0.0, dtype="float64"):
+def _config(case, out, frames, spacing, frame_count, heat_scheme=None, rank_tolerance=0.0, dtype="float64",
+            max_stages=None):
     cfg = {"run": {"output": str(out), "report": False, "figures": False, "cache": False, "dtype": dtype},
            "mesh": {"path": "fsaverage5:pial"},
            "sensors": {"montage": "fsaverage_1005", "channels": "biosemi64"},
@@ -50,10 +52,13 @@ def _config(case, out, frames, spacing, frame_count, heat_scheme=None, rank_tole
         cfg["regularize"]["scheme"] = heat_scheme
     if case in ("heat", "joint") and rank_tolerance:
         cfg["regularize"]["rank_tolerance"] = rank_tolerance
+    if case == "heat" and max_stages:
+        cfg["regularize"]["max_stages"] = max_stages
     return cfg
 
 
-def run_case(case, frames, spacing, frame_count, heat_scheme=None, rank_tolerance=0.0, dtype="float64") -> dict:
+def run_case(case, frames, spacing, frame_count, heat_scheme=None, rank_tolerance=0.0, dtype="float64",
+             max_stages=None) -> dict:
     """One case in this process: the pipeline's stage times, rank, band size, peak memory."""
     import numba
 
@@ -62,7 +67,7 @@ def run_case(case, frames, spacing, frame_count, heat_scheme=None, rank_toleranc
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / f"{case}.h5"
         start = time.perf_counter()
-        cfg = _config(case, out, frames, spacing, frame_count, heat_scheme, rank_tolerance, dtype)
+        cfg = _config(case, out, frames, spacing, frame_count, heat_scheme, rank_tolerance, dtype, max_stages)
         res = run_pipeline(validate_config(cfg, source=case))
         seconds = time.perf_counter() - start
         size = out.stat().st_size
@@ -108,18 +113,21 @@ def main(argv=None) -> int:
                         help="the heat and joint cases' rank tolerance (default 0: every singular value above "
                              "rounding; heat then runs as the 64-column operator)")
     parser.add_argument("--dtype", choices=["float64", "float32"], default="float64", help="storage of the maps")
+    parser.add_argument("--max-stages", type=int, default=None,
+                        help="the heat case's most RKL2 stages per step (default 12: regularize.max_stages)")
     parser.add_argument("--one", help=argparse.SUPPRESS)  # a single case in this process (the workers)
     args = parser.parse_args(argv)
     if args.one:
         print(json.dumps(run_case(args.one, args.frames, args.spacing, args.frame_count, args.heat_scheme,
-                                  args.rank_tolerance, args.dtype)))
+                                  args.rank_tolerance, args.dtype, args.max_stages)))
         return 0
     rows = []
     for case in args.cases:
         cmd = [sys.executable, __file__, "--one", case, "--frames", str(args.frames), "--frame-count",
                str(args.frame_count), "--rank-tolerance", str(args.rank_tolerance), "--dtype", args.dtype] \
             + (["--spacing", str(args.spacing)] if args.spacing else []) \
-            + (["--heat-scheme", args.heat_scheme] if args.heat_scheme else [])
+            + (["--heat-scheme", args.heat_scheme] if args.heat_scheme else []) \
+            + (["--max-stages", str(args.max_stages)] if args.max_stages else [])
         done = subprocess.run(cmd, capture_output=True, text=True)
         if done.returncode:
             sys.stderr.write(done.stderr)

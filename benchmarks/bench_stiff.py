@@ -2,7 +2,7 @@
 
     python benchmarks/bench_stiff.py --case cortex [--spacing 0.75] [--time 4] [--preconditioner multigrid]
     python benchmarks/bench_stiff.py --case sphere
-    python benchmarks/bench_stiff.py --case linear [--spacing 0.75] [--time 100] [--channels 4]
+    python benchmarks/bench_stiff.py --case linear [--spacing 0.75] [--time 100] [--channels 4] [--max-stages 20 30]
     python benchmarks/bench_stiff.py --case range [--spacing 1.5] [--time 4]
 
 cortex
@@ -23,10 +23,12 @@ sphere
     default stopping rule) as a cost-per-node anchor.
 
 linear
-    Heat for a long time (default t = 100 mm^2) of a few channels (random vertex data) on the
-    same level set: the Chebyshev polynomial of exp(t A) against the default RKL2 steps and
-    against RKL2 with 4 times the steps (its time error): operator evaluations and seconds,
-    and the relative L-infinity gaps between them. First, the spectrum of the heat flow's
+    Heat for a long time (default t = 100 mm^2, a recording's) of a few channels (plane waves
+    of 50 mm in the spherical registration's coordinates) on the same level set: the Chebyshev
+    polynomial of exp(t A), the default RKL2 steps (12 stages), RKL2 with ``--max-stages``
+    stages (fewer, longer steps) and RKL2 with 4 times the default's steps (the reference):
+    operator evaluations and seconds, and the error at the vertices relative to the change
+    (L2 of result - reference over reference - input). First, the spectrum of the heat flow's
     closest-point operator on the unit sphere at h = 0.25 (dense, 2,301 nodes): its extent,
     the largest imaginary part, and the power-iteration estimate of its radius.
 
@@ -214,33 +216,42 @@ def spectrum(h=0.25):
     return row
 
 
-def linear(spacing=0.75, time_=100.0, channels=4):
+def linear(spacing=0.75, time_=100.0, channels=4, stages=(20, 30)):
     from nilearn import datasets
 
     from cortexflow.mesh import mesh_level_set
-    from cortexflow.mesh.transfer import vertex_to_band
+    from cortexflow.mesh.transfer import band_to_vertices, vertex_to_band
 
     fs = datasets.load_fsaverage("fsaverage5")
     pial = fs["pial"].parts["left"]
     v, f = np.asarray(pial.coordinates, float), np.asarray(pial.faces, np.int64)
     ls = mesh_level_set(v, f, spacing, name="fsaverage5 lh.pial")
     bm = ls.manifold
-    u0 = vertex_to_band(ls, np.random.default_rng(0).standard_normal((len(v), channels)))
+    # maps smooth in the surface's own coordinates (the spherical registration, radius 100 mm): plane
+    # waves of 50 mm along random directions, which differ across the banks of a sulcus
+    sphere = np.asarray(fs["sphere"].parts["left"].coordinates, float)
+    directions = np.random.default_rng(0).standard_normal((3, channels))
+    vertex_data = np.cos(2 * np.pi * (sphere @ directions) / np.linalg.norm(directions, axis=0) / 50.0)
+    u0 = vertex_to_band(ls, vertex_data)
     _warm_up()
     rows, results = [spectrum()], {}
-    for label, kw in (("chebyshev", {"scheme": "chebyshev"}), ("rkl2 default", {"limiter": False}),
-                      ("rkl2 4x steps", {"limiter": False, "min_steps": None})):
+    methods = [("chebyshev", {"scheme": "chebyshev"}), ("rkl2 default", {"limiter": False}),
+               *((f"rkl2 {s} stages", {"limiter": False, "max_stages": s}) for s in stages),
+               ("rkl2 4x steps", {"limiter": False, "min_steps": None})]
+    for label, kw in methods:
         if kw.get("min_steps", 0) is None:
             kw["min_steps"] = 4 * rows[2]["steps"]
         seconds, res = _timed(cf.regularize, bm, u0, cf.Heat(), time_, record_energy=False, **kw)
-        results[label] = res.u
+        results[label] = band_to_vertices(ls, res.u)
         rows.append({"case": "linear", "method": label, "spacing": spacing, "time": time_, "band_points": len(bm),
                      "channels": channels, "steps": res.steps, "stages": res.stages,
                      "evaluations": res.steps * res.stages, "seconds": seconds, "load": _load()})
-    scale = np.max(np.abs(results["chebyshev"]))
+    reference = results["rkl2 4x steps"]
+    change = np.linalg.norm(reference - vertex_data)
     for r in rows[1:]:
-        r["gap_to_chebyshev"] = float(np.max(np.abs(results[r["method"]] - results["chebyshev"])) / scale)
-        r["gap_to_rkl2_4x"] = float(np.max(np.abs(results[r["method"]] - results["rkl2 4x steps"])) / scale)
+        out = results[r["method"]]
+        r["error_vs_rkl2_4x"] = float(np.linalg.norm(out - reference) / change)
+        r["error_vs_chebyshev"] = float(np.linalg.norm(out - results["chebyshev"]) / change)
         print(_row(r), flush=True)
     return rows
 
@@ -256,9 +267,9 @@ def _row(r):
                 f"{r['input_range'][1]:.3f}]  largest clip {r['largest_clip']:.3g}  worst vertex "
                 f"{r['worst_vertex'][0]:.2f} -> {r['worst_vertex'][1]:.2f}  {r['seconds']:6.1f} s  load {r['load']}")
     if r["case"] == "linear":
-        return (f"heat {r['method']:<14} {r['steps']:>3} steps x {r['stages']:>3} = {r['evaluations']:>4} evaluations "
-                f"of {r['channels']} channels  {r['seconds']:7.1f} s  gap to chebyshev {r['gap_to_chebyshev']:.2e}  "
-                f"gap to rkl2 4x {r['gap_to_rkl2_4x']:.2e}  load {r['load']}")
+        return (f"heat {r['method']:<16} {r['steps']:>3} steps x {r['stages']:>3} = {r['evaluations']:>4} evaluations "
+                f"of {r['channels']} channels  {r['seconds']:7.1f} s  error of the change vs rkl2 4x "
+                f"{r['error_vs_rkl2_4x']:.2e}, vs chebyshev {r['error_vs_chebyshev']:.2e}  load {r['load']}")
     if r["case"] == "cortex":
         return (f"{r['flow']:<16} {r['scheme']:<13} {r['steps']:>3} steps x {r['stages']:>2} "
                 f"(krylov {r['krylov_iterations']:>4})  {r['seconds']:7.1f} s  error {r['error_vs_reference']:.3f} "
@@ -275,6 +286,8 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--case", choices=["cortex", "sphere", "linear", "range"], default="sphere")
     parser.add_argument("--channels", type=int, default=4, help="linear case: channels of heat")
+    parser.add_argument("--max-stages", type=int, nargs="+", default=[20, 30],
+                        help="linear case: RKL2 runs with these stage caps, next to the default 12")
     parser.add_argument("--spacing", type=float, default=0.75, help="grid spacing in mm (range case: 1.5)")
     parser.add_argument("--time", type=float, default=None, help="flow time (default 4, linear case 100)")
     parser.add_argument("--preconditioner", choices=["jacobi", "multigrid"], default="jacobi",
@@ -287,7 +300,7 @@ def main(argv=None):
     elif args.case == "range":
         rows = value_range(args.spacing, args.time or 4.0)
     elif args.case == "linear":
-        rows = linear(args.spacing, args.time or 100.0, args.channels)
+        rows = linear(args.spacing, args.time or 100.0, args.channels, args.max_stages)
     else:
         rows = sphere()
     if args.case == "cortex":

@@ -67,6 +67,8 @@ def test_smooth_heat_on_a_sphere(sphere, tmp_path, capsys):
     assert read(out).maps["regularized"].parameters["time"] == 100.0
     assert cli.main(argv + ["--overwrite", "--quiet", "--tolerance", "1e-3"]) == 0
     assert read(out).maps["regularized"].parameters["tolerance"] == 1e-3
+    assert cli.main(argv + ["--overwrite", "--quiet", "--max-stages", "30"]) == 0
+    assert read(out).maps["regularized"].parameters["max_stages"] == 30
 
 
 def test_run_synthetic_eeg_pipeline(tmp_path, capsys):

@@ -72,6 +72,21 @@ def test_regularizer_runs_the_scheme_asked_for(sphere_levelset):
         assert np.max(np.abs(values - exact)) < 0.05 * np.max(np.abs(exact))
 
 
+def test_more_stages_take_fewer_longer_steps_of_the_same_flow(sphere_levelset):
+    """max_stages reaches the flow: a long heat run (stability-bound at 12 stages per step) takes fewer,
+    longer steps with 30 stages, never fewer than 10, to nearly the same result."""
+    frame = 1.0 + sphere_levelset.vertices[:, 2:3]  # the degree-1 part decays like exp(-2 t)
+    exact = 1.0 + np.exp(-2 * 8.0) * sphere_levelset.vertices[:, 2:3]
+    with pytest.raises(ValueError, match="max_stages must be an integer >= 2, got 1"):
+        Regularizer(sphere_levelset, "heat", time=8.0, max_stages=1)
+    reg = Regularizer(sphere_levelset, "heat", time=8.0, max_stages=30)
+    assert reg.parameters["max_stages"] == 30
+    fast, fast_diag = reg(frame)
+    default, default_diag = Regularizer(sphere_levelset, "heat", time=8.0)(frame)
+    assert 10 <= fast_diag["steps"] < default_diag["steps"] / 2
+    assert np.max(np.abs(fast - default)) < 1e-3 and np.max(np.abs(fast - exact)) < 0.01
+
+
 def test_tangent_constraint_keeps_vectors_tangent(sphere_levelset):
     v, f = sphere_levelset.vertices, sphere_levelset.faces
     n = vertex_normals(v, f)

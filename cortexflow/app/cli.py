@@ -117,6 +117,9 @@ def _add_flow(p):
     g.add_argument("--tolerance", type=_number(float, 0.0), help="choose the flow's steps for this time-integration "
                                                                  "error, relative to the largest value, e.g. 1e-3 "
                                                                  "(default: fixed steps)")
+    g.add_argument("--max-stages", type=_number(int, 2, exclusive=False),
+                   help="most RKL2 stages per step when the steps are chosen automatically (default 12; more: "
+                        "fewer, longer steps, whose time error grows like the step squared)")
     g.add_argument("--spacing", type=_number(float, 0.0), help="grid spacing in mesh units "
                                                                 "(default: chosen from the mesh)")
     g.add_argument("--unit", default="mm", choices=LENGTH_UNITS.names, help="length unit of the mesh (default mm)")
@@ -268,7 +271,7 @@ def _execution(args, run):
 def _regularize_section(args):
     reg = {"flow": args.flow, "constraint": args.constraint}
     # only what was given: a setting the flow ignores is an error
-    for key in ("time", "fwhm", "beta", "p", "epsilon", "tolerance", "scheme"):
+    for key in ("time", "fwhm", "beta", "p", "epsilon", "tolerance", "scheme", "max_stages"):
         if getattr(args, key) is not None:
             reg[key] = getattr(args, key)
     return reg

@@ -50,7 +50,7 @@ def is_linear(flow: Flow) -> bool:
 
 
 def regularize_operator(levelset, operator, flow: Flow, time: float, *, progress=None, max_steps=MAX_STEPS,
-                        tolerance=None, scheme=None):
+                        tolerance=None, scheme=None, max_stages: int = 12):
     """The regularized operator ``R`` (V x C): the linear flow applied to every column of ``operator``.
 
     Parameters
@@ -67,6 +67,8 @@ def regularize_operator(levelset, operator, flow: Flow, time: float, *, progress
         the same steps for every column, so that R stays one linear map.
     scheme : str, optional
         Time integrator (default: the flow's, RKL2; "chebyshev" takes one polynomial step).
+    max_stages : int
+        Most RKL2 stages per step when the steps are chosen automatically (:func:`cortexflow.regularize`).
 
     Returns
     -------
@@ -82,7 +84,7 @@ def regularize_operator(levelset, operator, flow: Flow, time: float, *, progress
     if op.ndim != 2:
         raise ValueError(f"regularize_operator: operator must be (V, C), got shape {op.shape}")
     out, results = regularize_vertices(levelset, op[None], flow, time, progress=progress, max_steps=max_steps,
-                                       tolerance=tolerance, limiter=False, scheme=scheme)
+                                       tolerance=tolerance, limiter=False, scheme=scheme, max_stages=max_stages)
     return out[0], results
 
 
@@ -169,7 +171,7 @@ def subspace(data, rank_tolerance: float = 0.0, name: str = "signals"):
 
 def regularize_recording(levelset, operator, data, flow: Flow, time: float, *, rank_tolerance: float = 0.0,
                          progress=None, name: str = "signals", max_steps: int = MAX_STEPS,
-                         tolerance=None, scheme=None) -> RecordingFactors:
+                         tolerance=None, scheme=None, max_stages: int = 12) -> RecordingFactors:
     """Regularize every frame of a recording with one flow that couples them (or a linear flow).
 
     The coupled flow runs on the r columns ``operator @ U S`` of the data's sensor subspace
@@ -194,6 +196,8 @@ def regularize_recording(levelset, operator, data, flow: Flow, time: float, *, r
         Steps chosen for this time-integration error (see :func:`cortexflow.regularize`).
     scheme : str, optional
         Time integrator (default: the flow's).
+    max_stages : int
+        Most RKL2 stages per step when the steps are chosen automatically (:func:`cortexflow.regularize`).
 
     Returns
     -------
@@ -209,5 +213,5 @@ def regularize_recording(levelset, operator, data, flow: Flow, time: float, *, r
     columns = op @ (U * S)
     spatial, results = regularize_vertices(levelset, columns[None], flow, time, progress=progress,
                                            max_steps=max_steps, tolerance=tolerance, limiter=False,
-                                           scheme=scheme)
+                                           scheme=scheme, max_stages=max_stages)
     return RecordingFactors(spatial[0], Vt, S, len(S), discarded, results)

@@ -130,7 +130,8 @@ def _batched(flow, constraint, m: int):
 
 
 def regularize_vertices(levelset, frames, flow, time: float, *, constraint=None, progress=None,
-                        max_steps: int = MAX_STEPS, tolerance=None, limiter=None, scheme=None):
+                        max_steps: int = MAX_STEPS, tolerance=None, limiter=None, scheme=None,
+                        max_stages: int = 12):
     """Regularize frames of vertex values on a mesh's level set.
 
     Parameters
@@ -155,6 +156,8 @@ def regularize_vertices(levelset, frames, flow, time: float, *, constraint=None,
         a limited run is sampled at the vertices with the bounded interpolation.
     scheme : str or Integrator, optional
         The time integrator (:func:`cortexflow.regularize`; default: the flow's).
+    max_stages : int
+        Most RKL2 stages per step when the steps are chosen automatically (:func:`cortexflow.regularize`).
 
     Returns
     -------
@@ -164,14 +167,14 @@ def regularize_vertices(levelset, frames, flow, time: float, *, constraint=None,
         independent groups of channels (heat, p-harmonic, Beltrami, without a constraint);
         otherwise (joint flows, constraints) one run per frame.
     """
+    run = {"progress": progress, "max_steps": max_steps, "tolerance": tolerance, "limiter": limiter,
+           "scheme": scheme, "max_stages": max_stages}
     if isinstance(levelset, SurfaceLevelSet):  # each part on its own band
         out = np.empty(frames.shape)
         results = []
         for part, ls in zip(levelset.parts, levelset.levelsets):
             out[:, part.vertices], part_results = regularize_vertices(ls, frames[:, part.vertices], flow, time,
-                                                                      constraint=constraint, progress=progress,
-                                                                      max_steps=max_steps, tolerance=tolerance,
-                                                                      limiter=limiter, scheme=scheme)
+                                                                      constraint=constraint, **run)
             results.extend(part_results)
         return out, results
     T, V, m = frames.shape
@@ -183,15 +186,13 @@ def regularize_vertices(levelset, frames, flow, time: float, *, constraint=None,
     batched = _batched(flow, constraint, m)
     if batched is not None:  # every frame's channels in one run
         result = regularize(levelset.manifold, vertex_to_band(levelset, frames.transpose(1, 0, 2).reshape(V, T * m)),
-                            batched, time, progress=progress, max_steps=max_steps, tolerance=tolerance,
-                            limiter=limiter, scheme=scheme)
+                            batched, time, **run)
         regularized = band_to_vertices(levelset, result.u, result.limited).reshape(V, T, m).transpose(1, 0, 2)
         return _keep_outside(levelset, frames, regularized), [result]
     out, results = [], []
     for frame in frames:
         result = regularize(levelset.manifold, vertex_to_band(levelset, frame), flow, time, constraint=constraint,
-                            progress=progress, max_steps=max_steps, tolerance=tolerance, limiter=limiter,
-                            scheme=scheme)
+                            **run)
         out.append(band_to_vertices(levelset, result.u, result.limited))
         results.append(result)
     return _keep_outside(levelset, frames, np.stack(out)), results

@@ -162,6 +162,9 @@ SCHEMA = {
         "tolerance": Key(_NUM, None, minimum=0.0, exclusive_minimum=True,
                          help="steps chosen for this time-integration error, relative to the largest value "
                               "(default: fixed steps)"),
+        "max_stages": Key(int, 12, minimum=2,
+                          help="most RKL2 stages per step when the steps are chosen automatically (more: fewer, "
+                               "longer steps, whose time error grows like the step squared)"),
         "name": Key(str, "regularized"),
     },
 }

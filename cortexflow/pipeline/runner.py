@@ -263,7 +263,7 @@ def _run(config, key, output, cache, quiet, scheduler):
     regularizer = steps.Regularizer(levelset, reg["flow"], time=reg["time"], fwhm=reg["fwhm"], beta=reg["beta"],
                                     p=reg["p"], epsilon=reg["epsilon"], constraint=reg["constraint"],
                                     max_steps=run["max_steps"], tolerance=reg["tolerance"],
-                                    scheme=reg["scheme"])
+                                    scheme=reg["scheme"], max_stages=reg["max_stages"])
     if "mask" in config:
         regularizer.parameters["mask"] = config["mask"]["path"]
     if "values" in config:
@@ -323,12 +323,12 @@ def _regularized_recording(cache, config, levelset, regularizer, op, X):
         if linear:
             R, results = regularize_operator(levelset, op, regularizer.flow, regularizer.time,
                                              max_steps=regularizer.max_steps, tolerance=regularizer.tolerance,
-                                             scheme=regularizer.scheme)
+                                             scheme=regularizer.scheme, max_stages=regularizer.max_stages)
             return {"spatial": R, "temporal": X, **_energies(results)}
         flow, time = joint_flow(regularizer.flow, regularizer.time, T)
         f = regularize_recording(levelset, op, X, flow, time, rank_tolerance=reg["rank_tolerance"],
                                  max_steps=regularizer.max_steps, tolerance=regularizer.tolerance,
-                                 scheme=regularizer.scheme)
+                                 scheme=regularizer.scheme, max_stages=regularizer.max_stages)
         return {"spatial": f.spatial, "temporal": f.temporal, "singular_values": f.singular_values,
                 "discarded": np.float64(f.discarded), **_energies(f.results)}
 

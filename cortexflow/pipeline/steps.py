@@ -33,7 +33,7 @@ from ..flows import integrators as _integrators
 from ..io import Writer
 from ..mesh.budget import FLOW_BYTES_PER_NODE_CHANNEL
 from ..io.safety import check_free_space, storage_error
-from ..utils import check_option
+from ..utils import check_number, check_option
 from .backends import run_frames
 
 __all__ = [
@@ -319,6 +319,9 @@ class Regularizer:
         Steps chosen for this time-integration error (see :func:`cortexflow.regularize`).
     scheme : str, optional
         Time integrator (:data:`cortexflow.flows.INTEGRATORS`; default: the flow's).
+    max_stages : int
+        Most RKL2 stages per step when the steps are chosen automatically (:func:`cortexflow.regularize`):
+        more give fewer, longer steps, whose time error grows like the step squared.
 
     Examples
     --------
@@ -327,7 +330,7 @@ class Regularizer:
     """
 
     def __init__(self, levelset, flow, *, time=None, fwhm=None, beta=None, p=None, epsilon=None, constraint="none",
-                 max_steps=MAX_STEPS, tolerance=None, scheme=None):
+                 max_steps=MAX_STEPS, tolerance=None, scheme=None, max_stages=12):
         from ..mesh.smoothing import flow_and_time
 
         self.flow, self.time = flow_and_time(flow, time, fwhm, beta=beta, p=p, epsilon=epsilon, where="Regularizer")
@@ -335,10 +338,11 @@ class Regularizer:
         self.constraint = constraint
         self.max_steps = int(max_steps)
         self.tolerance = tolerance
+        self.max_stages = check_number("max_stages", max_stages, minimum=2, integer=True, where="Regularizer")
         self.scheme = None if scheme is None else _integrators.INTEGRATORS.get(scheme, "Regularizer").name
         self.levelset = levelset
         self.parameters = {"flow": flow, "time": self.time, "fwhm": fwhm, "constraint": constraint,
-                           "tolerance": tolerance,
+                           "tolerance": tolerance, "max_stages": self.max_stages,
                            "spacing": levelset.spacing,
                            "unit": levelset.unit, **{k: v for k, v in self.flow.parameters().items()},
                            **({} if scheme is None else {"scheme": scheme})}
@@ -350,7 +354,7 @@ class Regularizer:
         values, results = regularize_vertices(self.levelset, np.asarray(frame, dtype=float)[None], self.flow,
                                               self.time, constraint=_constraints.constraint_from_names(self.constraint),
                                               max_steps=self.max_steps, tolerance=self.tolerance,
-                                              scheme=self.scheme)
+                                              scheme=self.scheme, max_stages=self.max_stages)
         return values[0], _diagnostics(results)
 
 
