@@ -23,6 +23,11 @@ def test_parts_are_the_components_and_each_has_its_band(two_spheres):
     assert ls.band_size == sum(len(x.band) for x in ls.levelsets)
     back = type(ls).from_arrays(ls.to_arrays())
     assert back.names == ls.names and np.array_equal(back.parts[1].vertices, ls.parts[1].vertices)
+    # the parts are built side by side; each is the level set of its part alone
+    for part, built in zip(ls.parts, ls.levelsets):
+        alone = surface_level_set(part.mesh, 0.2).levelsets[0]
+        assert all(np.array_equal(a, b) for a, b in zip(alone.manifold.to_arrays().values(),
+                                                        built.manifold.to_arrays().values()))
 
 
 def test_nothing_crosses_between_parts(two_spheres):

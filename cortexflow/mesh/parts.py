@@ -10,6 +10,8 @@ Contact or intersection *between* parts is therefore not an error; intersection
 """
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -203,19 +205,25 @@ def surface_level_set(mesh: Mesh, spacing: float | None = None, *, max_memory=No
     if spacing is not None:
         budget(spacing)
     parts = mesh_parts(mesh)
-    gaps = [surface_gaps(p.mesh.vertices, p.mesh.faces) for p in parts]
-    if spacing is None:
-        spacing = min(default_spacing(p.mesh.vertices, p.mesh.faces, g) for p, g in zip(parts, gaps))
-        budget(spacing)
-    levelsets = []
-    for part, part_gaps in zip(parts, gaps):
-        ls = mesh_level_set(part.mesh.vertices, part.mesh.faces, spacing, unit=mesh.unit, name=part.mesh.source,
-                            gaps=part_gaps, **options)
-        if len(ls.vertices) != len(part.vertices):
-            raise MeshError(f"{part.mesh.source}: repairing the mesh changed its vertex count "
-                            f"({len(part.vertices)} -> {len(ls.vertices)}): duplicate or unreferenced vertices; "
-                            f"repair it first (cortexflow.mesh.repair_mesh) and map the values to the repaired "
-                            f"vertices")
-        levelsets.append(ls)
+    # The parts are built side by side in threads: the build is numpy and scipy work that releases the GIL
+    # for most of its time (the level sets stage of benchmarks/bench_recording.py), with the same arrays as
+    # one after the other; a part's error is raised as it would be alone.
+    with ThreadPoolExecutor(max_workers=min(len(parts), os.cpu_count() or 1)) as pool:
+        gaps = list(pool.map(lambda p: surface_gaps(p.mesh.vertices, p.mesh.faces), parts))
+        if spacing is None:
+            spacing = min(default_spacing(p.mesh.vertices, p.mesh.faces, g) for p, g in zip(parts, gaps))
+            budget(spacing)
+
+        def build(part, part_gaps):
+            ls = mesh_level_set(part.mesh.vertices, part.mesh.faces, spacing, unit=mesh.unit,
+                                name=part.mesh.source, gaps=part_gaps, **options)
+            if len(ls.vertices) != len(part.vertices):
+                raise MeshError(f"{part.mesh.source}: repairing the mesh changed its vertex count "
+                                f"({len(part.vertices)} -> {len(ls.vertices)}): duplicate or unreferenced vertices; "
+                                f"repair it first (cortexflow.mesh.repair_mesh) and map the values to the repaired "
+                                f"vertices")
+            return ls
+
+        levelsets = list(pool.map(build, parts, gaps))
     return SurfaceLevelSet(tuple(parts), tuple(levelsets), np.asarray(mesh.vertices, dtype=float),
                            np.asarray(mesh.faces, dtype=np.int64), mesh.unit, float(spacing))
