@@ -52,8 +52,9 @@ def test_heat_drops_axes_at_contacts_of_two_sheets_not_at_a_mask_border():
     changed = np.flatnonzero(links != heat)
     assert np.all((heat & ~links) == 0)  # bits are only cleared
     assert len(changed) > 0.8 * len(folded.folds.contact_nodes) and np.isin(changed, folded.folds.contact_nodes).all()
-    # a node that meets the other bank along every axis keeps its links (with none left it would follow
-    # only the penalty's pull toward its extrapolating extension: a growing mode on fsaverage5's pial)
+    # a node that meets the other bank along every axis keeps one axis, the one closest to its normal (with
+    # none left it would follow only the penalty's pull toward its extrapolating extension: a growing mode
+    # on fsaverage5's pial)
     every = (1 << folded.manifold.neighbors.shape[1]) - 1
     kept = ((heat & every) == 0) & ((links & every) != 0)
     assert not kept.any()

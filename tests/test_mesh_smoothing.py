@@ -148,15 +148,19 @@ def test_fsaverage5_heat_matches_mesh_reference(fsaverage5_heat):
 def test_heat_on_fsaverage5_pial_at_its_default_spacing_has_no_growing_mode():
     """Noise decays under the heat flow on the whole band, for a long time: the closest-point operator of
     a folded cortex has no growing mode. With every axis dropped at the nodes between two banks (before
-    those nodes kept their links) 1e-6 noise grew to 0.07 by t = 60 mm^2 here, and recordings' heat
-    runs of t = 100 mm^2 returned values a million times their data."""
+    those nodes kept their links) the noise grew past ten times its size by t = 20 mm^2 here (the
+    growth check stops the run), and recordings' heat runs of t = 100 mm^2 returned maps far beyond
+    their data."""
     left, right = (load_mesh(f"fsaverage5:pial_{h}") for h in ("left", "right"))
     # the whole cortex's default spacing (the finer of the hemispheres', 0.718 mm), on the left hemisphere
     spacing = min(default_spacing(m.vertices, m.faces) for m in (left, right))
     ls = mesh_level_set(left.vertices, left.faces, spacing=spacing, unit="mm")
     noise = 1e-6 * np.random.default_rng(0).standard_normal(len(ls.manifold))
-    result = regularize(ls.manifold, noise, Heat(), 60.0, limiter=False, record_energy=False)
-    assert np.abs(result.u).max() < 0.1 * np.abs(noise).max()
+    largest = []
+    regularize(ls.manifold, noise, Heat(), 60.0, limiter=False, record_energy=False,
+               callback=lambda step, t, u: largest.append(np.abs(u).max()))
+    assert len(largest) >= 10 and largest[-1] < 0.2 * np.abs(noise).max()
+    assert np.all(np.diff(largest) <= 0), largest  # every step: no mode grows
 
 
 def test_a_growing_mode_is_an_error_not_a_result():

@@ -116,7 +116,7 @@ def heat_links(domain) -> np.ndarray:
     if key not in memo:
         labels = domain.labels if domain.labels is not None else np.zeros(0, dtype=np.int32)
         out = np.empty_like(links)
-        sheets.drop_contact_axes(links, domain.neighbors, labels, out)
+        sheets.drop_contact_axes(links, domain.neighbors, labels, domain.normals, out)
         memo[key] = out
     return memo[key]
 

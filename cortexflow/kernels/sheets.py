@@ -69,10 +69,10 @@ def neighbour_links(nbr, full, interior, tags, labels, min_dot, out):
 
 
 @nb.njit(parallel=True, cache=True)
-def drop_contact_axes(links, nbr, labels, out):
+def drop_contact_axes(links, nbr, labels, normals, out):
     """out = links with both neighbour bits (and face bits) of every axis cleared along which the node
-    meets another sheet of its own label (a contact of two sheets, not a region's border), unless that
-    would clear them all.
+    meets another sheet of its own label (a contact of two sheets, not a region's border); a node that
+    would lose every axis keeps, of those with a neighbour on its sheet, the one closest to its normal.
 
     For the heat Laplacian: a closed face stands for the node's own value (a zero flux, the
     Neumann condition, right at a region's border). At a contact the surface goes on, and the
@@ -81,16 +81,20 @@ def drop_contact_axes(links, nbr, labels, out):
     (an error of order |d2 w| instead of |grad w| / h).
 
     A node that meets another sheet along every axis with a neighbour (between the banks of a
-    fold narrower than about two spacings) keeps its links, closed faces and all: with no axis
-    left its value would follow only the penalty's pull toward its extension, whose
-    least-squares rows there extrapolate (gains above 1), and the closest-point operator of
-    fsaverage5's pial surfaces at their default spacing then has a growing mode (measured:
-    1e-6 noise grows to 0.07 by t = 60 mm^2 on the left hemisphere; with the links kept it decays).
+    fold narrower than about two spacings) keeps the axis closest to its normal, with its links
+    as they were (a closed face to the other bank): with no axis left its value would follow
+    only the penalty's pull toward its extension, whose least-squares rows there extrapolate
+    (sums of |w| well above 1), and the closest-point operator of fsaverage5's pial surfaces at
+    the whole cortex's default spacing then has a growing mode
+    (tests/test_mesh_smoothing.py::test_heat_on_fsaverage5_pial_at_its_default_spacing_has_no_growing_mode).
+    Along the normal the extended data are constant, so the kept second difference is consistent
+    (a closed face there costs nothing) and still damps what is off the manifold.
 
     links (N,) from :func:`neighbour_links`, nbr (N, 2n), labels (N,) or (0,) int32: an existing
-    neighbour off the node's sheet with the node's label is across a contact.
+    neighbour off the node's sheet with the node's label is across a contact; normals (N, n, k).
     """
     n_pts, n_links = nbr.shape
+    n_axes = n_links // 2
     every = (1 << n_links) - 1
     n_chunks, size = chunk_bounds(n_pts)
     for c in nb.prange(n_chunks):
@@ -104,4 +108,16 @@ def drop_contact_axes(links, nbr, labels, out):
                     continue  # a region's border: stays closed (Neumann)
                 axis = (1 << (e - e % 2)) | (1 << (e - e % 2 + 1))
                 f &= ~(axis | (axis << FACE))
-            out[i] = f if (f & every) != 0 or (np.int64(links[i]) & every) == 0 else links[i]
+            if (f & every) == 0 and (np.int64(links[i]) & every) != 0:
+                best, weight = 0, -1.0
+                for d in range(n_axes):
+                    if (np.int64(links[i]) >> (2 * d)) & 3 == 0:
+                        continue  # no neighbour on the node's sheet along this axis
+                    w = 0.0
+                    for k in range(normals.shape[2]):
+                        w += normals[i, d, k] * normals[i, d, k]
+                    if w > weight:
+                        best, weight = d, w
+                axis = (1 << (2 * best)) | (1 << (2 * best + 1))
+                f |= np.int64(links[i]) & (axis | (axis << FACE))
+            out[i] = f
