@@ -138,11 +138,12 @@ def test_fsaverage5_heat_matches_mesh_reference(fsaverage5_heat):
     out = regularize_vertices(ls, u0[None], Heat(), 4.0)[0][0]
     ref = mesh_heat_reference(v, f, u0, 4.0, refine=2)
     errors = np.linalg.norm(out - ref, axis=0) / np.linalg.norm(ref - u0, axis=0)
-    # measured 8.4% and 5.5% here (refine 2; 8.3% and 5.2% against refine 3 in bench_accuracy), with the
-    # axes at contacts of two banks dropped (11.0% and 5.8% when those faces were closed); the bounds
-    # leave half a point for the reference and the platform. The goal at 0.5 mm, 3%, is not reached
-    assert errors[0] <= 0.09
-    assert errors[1] <= 0.06
+    # measured 10.9% and 6.1% here (refine 2; 10.8% and 5.9% against refine 3 in bench_accuracy), with the
+    # axes at contacts of two banks dropped and, where every axis would go, the one closest to the normal
+    # kept (8.4% and 5.5% with every axis dropped, an operator with a growing mode; 11.0% and 5.8% when all
+    # those faces were closed); the bounds leave half a point for the reference and the platform. The
+    # issue's goal at 0.5 mm, 3%, is not reached
+    assert errors[0] <= 0.115 and errors[1] <= 0.065, errors
 
 
 def test_heat_on_fsaverage5_pial_at_its_default_spacing_has_no_growing_mode():
