@@ -87,8 +87,10 @@ def drop_contact_axes(links, nbr, labels, normals, out):
     (sums of |w| well above 1), and the closest-point operator of fsaverage5's pial surfaces at
     the whole cortex's default spacing then has a growing mode
     (tests/test_mesh_smoothing.py::test_heat_on_fsaverage5_pial_at_its_default_spacing_has_no_growing_mode).
-    Along the normal the extended data are constant, so the kept second difference is consistent
-    (a closed face there costs nothing) and still damps what is off the manifold.
+    The extended data are constant along the normal, so the closed face costs about
+    |grad u| sin(angle) / h for the kept axis's angle to the normal (up to 55 degrees on a grid),
+    less than on any other axis, and the kept second difference still damps what is off the
+    manifold.
 
     links (N,) from :func:`neighbour_links`, nbr (N, 2n), labels (N,) or (0,) int32: an existing
     neighbour off the node's sheet with the node's label is across a contact; normals (N, n, k).
