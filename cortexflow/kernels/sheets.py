@@ -68,6 +68,13 @@ def neighbour_links(nbr, full, interior, tags, labels, min_dot, out):
             out[i] = f
 
 
+@nb.njit(inline="always", cache=True)
+def _axis_bits(d):
+    """The link bits of axis d: both neighbour bits and both face bits."""
+    axis = np.int64(3) << (2 * d)
+    return axis | (axis << FACE)
+
+
 @nb.njit(parallel=True, cache=True)
 def drop_contact_axes(links, nbr, labels, normals, out):
     """out = links with both neighbour bits (and face bits) of every axis cleared along which the node
@@ -96,30 +103,28 @@ def drop_contact_axes(links, nbr, labels, normals, out):
     neighbour off the node's sheet with the node's label is across a contact; normals (N, n, k).
     """
     n_pts, n_links = nbr.shape
-    n_axes = n_links // 2
     every = (1 << n_links) - 1
     n_chunks, size = chunk_bounds(n_pts)
     for c in nb.prange(n_chunks):
         for i in range(c * size, min(n_pts, (c + 1) * size)):
-            f = np.int64(links[i])
+            given = np.int64(links[i])
+            f = given
             for e in range(n_links):
                 j = nbr[i, e]
-                if j < 0 or (f & (1 << e)) != 0:
+                if j < 0 or (given & (1 << e)) != 0:
                     continue
                 if labels.size != 0 and labels[i] != labels[j]:
                     continue  # a region's border: stays closed (Neumann)
-                axis = (1 << (e - e % 2)) | (1 << (e - e % 2 + 1))
-                f &= ~(axis | (axis << FACE))
-            if (f & every) == 0 and (np.int64(links[i]) & every) != 0:
+                f &= ~_axis_bits(e // 2)
+            if (f & every) == 0 and (given & every) != 0:
                 best, weight = 0, -1.0
-                for d in range(n_axes):
-                    if (np.int64(links[i]) >> (2 * d)) & 3 == 0:
+                for d in range(n_links // 2):
+                    if (given >> (2 * d)) & 3 == 0:
                         continue  # no neighbour on the node's sheet along this axis
                     w = 0.0
                     for k in range(normals.shape[2]):
                         w += normals[i, d, k] * normals[i, d, k]
                     if w > weight:
                         best, weight = d, w
-                axis = (1 << (2 * best)) | (1 << (2 * best + 1))
-                f |= np.int64(links[i]) & (axis | (axis << FACE))
+                f |= given & _axis_bits(best)
             out[i] = f
