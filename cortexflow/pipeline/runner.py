@@ -24,7 +24,7 @@ from ..io import FORMAT, OutputExistsError, partial_path
 from ..io.hdf5 import drop_published_partial
 from ..io.safety import StorageError, output_lock
 from . import steps
-from ..mesh.recording import LINEAR_FLOWS, is_linear, joint_flow, regularize_operator, regularize_recording, subspace
+from ..mesh.recording import is_linear, joint_flow, regularize_operator, regularize_recording, subspace
 from ..sensors.coregistration import SCALP_MEDIAN_MAX, SCALP_SENSOR_MAX
 from ..sensors.interpolation import EEG_MAP_MEANING
 from ..utils import logger, use_log_level
@@ -246,7 +246,7 @@ def _run(config, key, output, cache, quiet, scheduler):
             sig, truth, montage, sensors = _eeg_inputs(config, mesh, warnings)
             channels = len(montage.names)
             # the flow runs on the subspace's columns (a linear flow without a rank tolerance: the operator's)
-            if reg["coupling"] == "joint" and (reg["rank_tolerance"] or reg["flow"] not in LINEAR_FLOWS):
+            if reg["coupling"] == "joint" and not _as_operator(reg):
                 channels = len(subspace(sig.data, reg["rank_tolerance"], sig.source)[1])
             held = sig.data.nbytes + len(mesh.vertices) * len(montage.names) * 8
     budget = {"max_memory": parse_bytes(run["max_memory"]) if run["max_memory"] else None, "channels": channels,
@@ -306,14 +306,21 @@ def _run(config, key, output, cache, quiet, scheduler):
                      stage.seconds, rank, levelset)
 
 
+def _as_operator(reg) -> bool:
+    """Whether a recording's regularized map is kept as the linear flow's regularized operator (V x C: every
+    frame exact, reusable): a linear flow without a rank tolerance; otherwise the flow runs, like the joint
+    flows, on the r columns of the signals' subspace."""
+    from ..flows import flow_from_name
+
+    return is_linear(flow_from_name(reg["flow"], reg["beta"], reg["p"], reg["epsilon"])) and not reg["rank_tolerance"]
+
+
 def _regularized_recording(cache, config, levelset, regularizer, op, X):
     """The regularized map of a recording as factors: a linear flow as an operator, else the joint flow
     in the sensor subspace (cached: a rerun after an interruption does not repeat the flow)."""
     reg = config["regularize"]
     T = X.shape[1]
-    # a linear flow is kept as the regularized operator (V x C: every frame exact, reusable) unless a rank
-    # tolerance asks for the subspace, where it runs like the joint flows on the r columns kept
-    linear = is_linear(regularizer.flow) and not reg["rank_tolerance"]
+    linear = _as_operator(reg)
     key = hash_key("recording", __version__, reg, config.get("mask"), levelset.vertices, levelset.faces,
                    levelset.spacing, op, X)
 
