@@ -23,6 +23,7 @@ from ..flows.integrators import INTEGRATORS
 from ..flows.models import FLOWS
 from ..io.export import EXPORT_FORMATS
 from ..io.hdf5 import DTYPES
+from ..flows.integrators import DEFAULT_MAX_STAGES
 from ..flows.stepping import MAX_STEPS
 from ..mesh.recording import COUPLINGS
 from ..mesh.smoothing import VALUE_LAYOUTS
@@ -118,8 +119,9 @@ def _add_flow(p):
                                                                  "error, relative to the largest value, e.g. 1e-3 "
                                                                  "(default: fixed steps)")
     g.add_argument("--max-stages", type=_number(int, 2, exclusive=False),
-                   help="most RKL2 stages per step when the steps are chosen automatically (default 12; more: "
-                        "fewer, longer steps, whose time error grows like the step squared)")
+                   help=f"most RKL2 stages per step when the steps are chosen automatically "
+                        f"(default {DEFAULT_MAX_STAGES}; more: fewer, longer steps, whose time error grows like the "
+                        "step squared)")
     g.add_argument("--spacing", type=_number(float, 0.0), help="grid spacing in mesh units "
                                                                 "(default: chosen from the mesh)")
     g.add_argument("--unit", default="mm", choices=LENGTH_UNITS.names, help="length unit of the mesh (default mm)")

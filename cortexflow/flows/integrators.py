@@ -30,7 +30,11 @@ from .exponential import ChebyshevExponential
 from .semi_implicit import DEFAULT_MAX_ITERATIONS, DEFAULT_TOLERANCE, LaggedDiffusivity
 
 __all__ = ["Integrator", "Euler", "RKL2", "SemiImplicit", "Chebyshev", "Schedule", "INTEGRATORS", "rkl2_stages",
-           "EULER_SAFETY", "StepDoubling", "ToleranceError"]
+           "EULER_SAFETY", "DEFAULT_MAX_STAGES", "StepDoubling", "ToleranceError"]
+
+#: Stages of a default RKL2 step (``regularize(max_stages=...)``, ``--max-stages``): the cap of
+#: stability-bound runs, whose time error it keeps below the spatial error for the smoothest modes
+DEFAULT_MAX_STAGES = 12
 
 #: Fraction of the estimated Euler limit 2 / rho taken as stable (covers the power iteration's
 #: approach from below and the usual margin).
@@ -134,7 +138,7 @@ class RKL2(Integrator):
 
     name = "rkl2"
 
-    def __init__(self, max_stages: int = 12):
+    def __init__(self, max_stages: int = DEFAULT_MAX_STAGES):
         if int(max_stages) < 2:
             raise ValueError(f"regularize: max_stages must be >= 2, got {max_stages}")
         self.max_stages = int(max_stages)
@@ -271,7 +275,7 @@ class SemiImplicit(Integrator):
     name = "semi-implicit"
 
     def __init__(self, tol: float = DEFAULT_TOLERANCE, max_iterations: int = DEFAULT_MAX_ITERATIONS,
-                 max_stages: int = 12, preconditioner: str = "jacobi"):
+                 max_stages: int = DEFAULT_MAX_STAGES, preconditioner: str = "jacobi"):
         self.tol = check_number("solver_tol", tol, minimum=0.0, maximum=1.0, exclusive_minimum=True,
                                 where="regularize")
         self.max_iterations = check_number("max_iterations", max_iterations, minimum=1, integer=True,

@@ -19,7 +19,8 @@ import numpy as np
 from ..core.domain import Domain
 from ..utils import check_number, check_type, progress_bar
 from .exponential import DEFAULT_TOLERANCE as CHEBYSHEV_TOLERANCE
-from .integrators import EULER_SAFETY, INTEGRATORS, RKL2, Chebyshev, Integrator, Schedule, SemiImplicit, StepDoubling
+from .integrators import (DEFAULT_MAX_STAGES, EULER_SAFETY, INTEGRATORS, RKL2, Chebyshev, Integrator, Schedule,
+                          SemiImplicit, StepDoubling)
 from .limiter import RangeLimiter, resolve_limiter
 from .models import Flow
 from .operator import ClosestPointOperator
@@ -136,7 +137,7 @@ def _integrator(scheme, flow, constraint, max_stages, solver_tol, max_iterations
 
 
 def regularize(domain: Domain, u0, flow: Flow, time: float, *, scheme=None, dt: float | None = None,
-               max_stages: int = 12, min_steps: int = 10, record_energy: bool = True,
+               max_stages: int = DEFAULT_MAX_STAGES, min_steps: int = 10, record_energy: bool = True,
                steady_tol: float | None = None, callback=None, progress: bool | None = None,
                constraint=None, max_steps: int = MAX_STEPS, tolerance: float | None = None,
                limiter: bool | None = None, solver_tol: float = DEFAULT_TOLERANCE,

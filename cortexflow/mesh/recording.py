@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..flows import Beltrami, Flow, JointBeltrami, JointPHarmonic, PHarmonic
+from ..flows.integrators import DEFAULT_MAX_STAGES
 from ..flows.stepping import MAX_STEPS
 from ..utils import Registry, check_number, logger
 from .smoothing import regularize_vertices
@@ -50,7 +51,7 @@ def is_linear(flow: Flow) -> bool:
 
 
 def regularize_operator(levelset, operator, flow: Flow, time: float, *, progress=None, max_steps=MAX_STEPS,
-                        tolerance=None, scheme=None, max_stages: int = 12):
+                        tolerance=None, scheme=None, max_stages: int = DEFAULT_MAX_STAGES):
     """The regularized operator ``R`` (V x C): the linear flow applied to every column of ``operator``.
 
     Parameters
@@ -171,7 +172,7 @@ def subspace(data, rank_tolerance: float = 0.0, name: str = "signals"):
 
 def regularize_recording(levelset, operator, data, flow: Flow, time: float, *, rank_tolerance: float = 0.0,
                          progress=None, name: str = "signals", max_steps: int = MAX_STEPS,
-                         tolerance=None, scheme=None, max_stages: int = 12) -> RecordingFactors:
+                         tolerance=None, scheme=None, max_stages: int = DEFAULT_MAX_STAGES) -> RecordingFactors:
     """Regularize every frame of a recording with one flow that couples them (or a linear flow).
 
     The coupled flow runs on the r columns ``operator @ U S`` of the data's sensor subspace

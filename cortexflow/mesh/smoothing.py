@@ -14,6 +14,7 @@ import time as _time
 import numpy as np
 
 from ..flows import Beltrami, Flow, Heat, PHarmonic, flow_from_name, regularize
+from ..flows.integrators import DEFAULT_MAX_STAGES
 from ..flows.stepping import MAX_STEPS
 from ..utils import Registry, check_number
 from .checks import validate_arrays
@@ -131,7 +132,7 @@ def _batched(flow, constraint, m: int):
 
 def regularize_vertices(levelset, frames, flow, time: float, *, constraint=None, progress=None,
                         max_steps: int = MAX_STEPS, tolerance=None, limiter=None, scheme=None,
-                        max_stages: int = 12):
+                        max_stages: int = DEFAULT_MAX_STAGES):
     """Regularize frames of vertex values on a mesh's level set.
 
     Parameters

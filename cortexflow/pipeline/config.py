@@ -15,6 +15,7 @@ from pathlib import Path
 from ..flows.constraints import CONSTRAINTS
 from ..flows.integrators import INTEGRATORS
 from ..flows.models import FLOWS
+from ..flows.integrators import DEFAULT_MAX_STAGES
 from ..flows.stepping import MAX_STEPS
 from ..io.hdf5 import DTYPES
 from ..mesh.recording import COUPLINGS
@@ -162,7 +163,7 @@ SCHEMA = {
         "tolerance": Key(_NUM, None, minimum=0.0, exclusive_minimum=True,
                          help="steps chosen for this time-integration error, relative to the largest value "
                               "(default: fixed steps)"),
-        "max_stages": Key(int, 12, minimum=2,
+        "max_stages": Key(int, DEFAULT_MAX_STAGES, minimum=2,
                           help="most RKL2 stages per step when the steps are chosen automatically (more: fewer, "
                                "longer steps, whose time error grows like the step squared)"),
         "name": Key(str, "regularized"),

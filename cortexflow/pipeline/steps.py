@@ -28,6 +28,7 @@ from typing import Callable
 import numpy as np
 
 from ..flows import constraints as _constraints
+from ..flows.integrators import DEFAULT_MAX_STAGES
 from ..flows.stepping import MAX_STEPS
 from ..flows import integrators as _integrators
 from ..io import Writer
@@ -330,7 +331,7 @@ class Regularizer:
     """
 
     def __init__(self, levelset, flow, *, time=None, fwhm=None, beta=None, p=None, epsilon=None, constraint="none",
-                 max_steps=MAX_STEPS, tolerance=None, scheme=None, max_stages=12):
+                 max_steps=MAX_STEPS, tolerance=None, scheme=None, max_stages=DEFAULT_MAX_STAGES):
         from ..mesh.smoothing import flow_and_time
 
         self.flow, self.time = flow_and_time(flow, time, fwhm, beta=beta, p=p, epsilon=epsilon, where="Regularizer")
