@@ -58,6 +58,19 @@ def test_heat_drops_axes_at_contacts_of_two_sheets_not_at_a_mask_border():
     every = (1 << folded.manifold.neighbors.shape[1]) - 1
     kept = ((heat & every) == 0) & ((links & every) != 0)
     assert not kept.any()
+    # those nodes: every axis with a neighbour has one on the other bank; the kept axis is the one of them
+    # with a neighbour on the node's bank that lies closest to its normal, with its links as they were
+    nbr = folded.manifold.neighbors
+    n_axes = nbr.shape[1] // 2
+    bits = (links[:, None] >> np.arange(2 * n_axes)) & 1  # (N, 2n)
+    across = ((nbr >= 0) & (bits == 0)).reshape(-1, n_axes, 2).any(axis=2)  # (N, n)
+    present = (nbr >= 0).reshape(-1, n_axes, 2).any(axis=2)
+    lone = np.flatnonzero(np.all(across | ~present, axis=1) & present.any(axis=1) & ((links & every) != 0))
+    assert len(lone) > 10
+    axes = (links[:, None] >> (2 * np.arange(n_axes))) & 3  # (N, n) neighbour bits per axis
+    share = np.linalg.norm(folded.manifold.normals, axis=2)  # (N, n): each axis's part of the normal
+    best = np.argmax(np.where(axes[lone] != 0, share[lone], -1.0), axis=1)
+    assert np.all(heat[lone] & every == axes[lone, best] << (2 * best))
 
 
 @pytest.mark.parametrize("flow, t", [(Heat(), 0.02), (Beltrami(beta=2.0), 0.005)], ids=["heat", "beltrami"])
