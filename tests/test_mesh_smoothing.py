@@ -146,16 +146,19 @@ def test_fsaverage5_heat_matches_mesh_reference(fsaverage5_heat):
     assert errors[0] <= 0.115 and errors[1] <= 0.065, errors
 
 
-def test_heat_on_fsaverage5_pial_at_its_default_spacing_has_no_growing_mode():
+@pytest.mark.parametrize("hemisphere", ["left", pytest.param("right", marks=pytest.mark.xfail(
+    strict=True, reason="a slowly growing mode remains on the right pial surface with the normal axis kept: the "
+                        "largest value falls, then grows again before t = 60 mm^2 (docs/math.md)"))])
+def test_heat_on_fsaverage5_pial_at_its_default_spacing_has_no_growing_mode(hemisphere):
     """Noise decays under the heat flow on the whole band, for a long time: the closest-point operator of
     a folded cortex has no growing mode. With every axis dropped at the nodes between two banks (before
     those nodes kept their links) the noise grew past ten times its size by t = 20 mm^2 here (the
     growth check stops the run), and recordings' heat runs of t = 100 mm^2 returned maps far beyond
     their data."""
-    left, right = (load_mesh(f"fsaverage5:pial_{h}") for h in ("left", "right"))
-    # the whole cortex's default spacing (the finer of the hemispheres', 0.718 mm), on the left hemisphere
-    spacing = min(default_spacing(m.vertices, m.faces) for m in (left, right))
-    ls = mesh_level_set(left.vertices, left.faces, spacing=spacing, unit="mm")
+    meshes = {h: load_mesh(f"fsaverage5:pial_{h}") for h in ("left", "right")}
+    # the whole cortex's default spacing (the finer of the hemispheres', 0.718 mm), on each hemisphere
+    spacing = min(default_spacing(m.vertices, m.faces) for m in meshes.values())
+    ls = mesh_level_set(meshes[hemisphere].vertices, meshes[hemisphere].faces, spacing=spacing, unit="mm")
     noise = 1e-6 * np.random.default_rng(0).standard_normal(len(ls.manifold))
     largest = []
     regularize(ls.manifold, noise, Heat(), 60.0, limiter=False, record_energy=False,
