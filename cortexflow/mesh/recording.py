@@ -30,7 +30,7 @@ from ..utils import Registry, check_number, logger
 from .smoothing import regularize_vertices
 
 __all__ = ["LINEAR_FLOWS", "COUPLINGS", "is_linear", "joint_flow", "regularize_operator", "RecordingFactors",
-           "subspace", "regularize_recording"]
+           "factor_frames", "subspace", "regularize_recording"]
 
 #: flows that are linear in the data (their regularization is an operator)
 LINEAR_FLOWS = ("heat", "isotropic")
@@ -137,7 +137,13 @@ class RecordingFactors:
 
     def frames(self, start: int, stop: int) -> np.ndarray:
         """Frames ``start:stop`` as a (stop - start, V, 1) array."""
-        return np.ascontiguousarray((self.spatial @ self.temporal[:, start:stop]).T[:, :, None])
+        return factor_frames(self.spatial, self.temporal, start, stop)
+
+
+def factor_frames(spatial, temporal, start: int, stop: int) -> np.ndarray:
+    """Frames ``start:stop`` of the map ``spatial (V, r) @ temporal (r, T)`` as a C-ordered (k, V, 1) array."""
+    # formed frame-major by the product itself: transposing a (V, k) block costs more than writing it
+    return (temporal[:, start:stop].T @ spatial.T)[:, :, None]
 
 
 def subspace(data, rank_tolerance: float = 0.0, name: str = "signals"):

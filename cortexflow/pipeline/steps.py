@@ -33,6 +33,7 @@ from ..flows.stepping import MAX_STEPS
 from ..flows import integrators as _integrators
 from ..io import Writer
 from ..mesh.budget import FLOW_BYTES_PER_NODE_CHANNEL
+from ..mesh.recording import factor_frames
 from ..io.safety import check_free_space, storage_error
 from ..utils import check_number, check_option
 from .backends import run_frames
@@ -449,8 +450,7 @@ class StoredMap:
     def frames(self, start, stop):
         if self.block is not None:
             return self.block(start, stop)
-        spatial, temporal = self.factors[:2]
-        return (spatial @ temporal[:, start:stop]).T[:, :, None]
+        return factor_frames(*self.factors[:2], start, stop)
 
 
 @dataclass
