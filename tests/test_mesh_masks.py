@@ -52,14 +52,14 @@ def test_heat_drops_axes_at_contacts_of_two_sheets_not_at_a_mask_border():
     changed = np.flatnonzero(links != heat)
     assert np.all((heat & ~links) == 0)  # bits are only cleared
     assert len(changed) > 0.8 * len(folded.folds.contact_nodes) and np.isin(changed, folded.folds.contact_nodes).all()
-    # a node that meets the other bank along every axis keeps one axis, the one closest to its normal (with
-    # none left it would follow only the penalty's pull toward its extrapolating extension: a growing mode
-    # on fsaverage5's pial)
+    # a node that meets the other bank along every axis keeps two axes, the two closest to its normal
+    # (with none left it would follow only the penalty's pull toward its extrapolating extension, with one
+    # the pull still wins on fsaverage5's right pial: growing modes)
     every = (1 << folded.manifold.neighbors.shape[1]) - 1
     kept = ((heat & every) == 0) & ((links & every) != 0)
     assert not kept.any()
-    # those nodes: every axis with a neighbour has one on the other bank; the kept axis is the one of them
-    # with a neighbour on the node's bank that lies closest to its normal, with its links as they were
+    # those nodes: every axis with a neighbour has one on the other bank; the kept axes are the two of them
+    # with a neighbour on the node's bank that lie closest to its normal, with their links as they were
     nbr = folded.manifold.neighbors
     n_axes = nbr.shape[1] // 2
     bits = (links[:, None] >> np.arange(2 * n_axes)) & 1  # (N, 2n)
@@ -69,8 +69,14 @@ def test_heat_drops_axes_at_contacts_of_two_sheets_not_at_a_mask_border():
     assert len(lone) > 10
     axes = (links[:, None] >> (2 * np.arange(n_axes))) & 3  # (N, n) neighbour bits per axis
     share = np.linalg.norm(folded.manifold.normals, axis=2)  # (N, n): each axis's part of the normal
-    best = np.argmax(np.where(axes[lone] != 0, share[lone], -1.0), axis=1)
-    assert np.all(heat[lone] & every == axes[lone, best] << (2 * best))
+    ranked = np.argsort(-np.where(axes[lone] != 0, share[lone], -1.0), axis=1, kind="stable")[:, :2]
+    expected = np.zeros(len(lone), dtype=np.int64)
+    for q in range(2):
+        d = ranked[:, q]
+        expected |= axes[lone, d].astype(np.int64) << (2 * d)
+    assert np.all((heat[lone] & every) == expected)
+    two = np.count_nonzero((axes[lone] != 0), axis=1) >= 2
+    assert two.sum() > 10  # most such nodes keep two axes, not one
 
 
 @pytest.mark.parametrize("flow, t", [(Heat(), 0.02), (Beltrami(beta=2.0), 0.005)], ids=["heat", "beltrami"])

@@ -138,23 +138,22 @@ def test_fsaverage5_heat_matches_mesh_reference(fsaverage5_heat):
     out = regularize_vertices(ls, u0[None], Heat(), 4.0)[0][0]
     ref = mesh_heat_reference(v, f, u0, 4.0, refine=2)
     errors = np.linalg.norm(out - ref, axis=0) / np.linalg.norm(ref - u0, axis=0)
-    # measured 10.9% and 6.1% here (refine 2; 10.8% and 5.9% against refine 3 in bench_accuracy), with the
-    # axes at contacts of two banks dropped and, where every axis would go, the one closest to the normal
-    # kept (8.4% and 5.5% with every axis dropped, an operator with a growing mode; 11.0% and 5.8% when all
-    # those faces were closed); the bounds leave half a point for the reference and the platform. The
-    # issue's goal at 0.5 mm, 3%, is not reached
-    assert errors[0] <= 0.115 and errors[1] <= 0.065, errors
+    # measured 8.8% and 6.4% here (refine 2; 8.7% and 6.2% against refine 3 in bench_accuracy), with the
+    # axes at contacts of two banks dropped and, where every axis would go, the two closest to the normal
+    # kept (10.9% and 6.1% with one kept, 8.4% and 5.5% with none: operators with growing modes); the
+    # bounds leave half a point for the reference and the platform. The issue's goal at 0.5 mm, 3%, is
+    # not reached
+    assert errors[0] <= 0.095 and errors[1] <= 0.07, errors
 
 
-@pytest.mark.parametrize("hemisphere", ["left", pytest.param("right", marks=pytest.mark.xfail(
-    strict=True, reason="a slowly growing mode remains on the right pial surface with the normal axis kept: the "
-                        "largest value falls, then grows again before t = 60 mm^2 (docs/math.md)"))])
+@pytest.mark.parametrize("hemisphere", ["left", "right"])
 def test_heat_on_fsaverage5_pial_at_its_default_spacing_has_no_growing_mode(hemisphere):
     """Noise decays under the heat flow on the whole band, for a long time: the closest-point operator of
-    a folded cortex has no growing mode. With every axis dropped at the nodes between two banks (before
-    those nodes kept their links) the noise grew past ten times its size by t = 20 mm^2 here (the
-    growth check stops the run), and recordings' heat runs of t = 100 mm^2 returned maps far beyond
-    their data."""
+    a folded cortex has no growing mode. With every axis dropped at the nodes between two banks the noise
+    grew past ten times its size by t = 20 mm^2 here (the growth check stops the run), and recordings'
+    heat runs of t = 100 mm^2 returned maps far beyond their data; with one axis kept at those nodes
+    (the one closest to the normal) the largest value on the right hemisphere fell, then grew again
+    from t = 37 mm^2."""
     meshes = {h: load_mesh(f"fsaverage5:pial_{h}") for h in ("left", "right")}
     # the whole cortex's default spacing (the finer of the hemispheres', 0.718 mm), on each hemisphere
     spacing = min(default_spacing(m.vertices, m.faces) for m in meshes.values())

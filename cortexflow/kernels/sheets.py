@@ -79,7 +79,7 @@ def _axis_bits(d):
 def drop_contact_axes(links, nbr, labels, normals, out):
     """out = links with both neighbour bits (and face bits) of every axis cleared along which the node
     meets another sheet of its own label (a contact of two sheets, not a region's border); a node that
-    would lose every axis keeps, of those with a neighbour on its sheet, the one closest to its normal.
+    would lose every axis keeps, of those with a neighbour on its sheet, the two closest to its normal.
 
     For the heat Laplacian: a closed face stands for the node's own value (a zero flux, the
     Neumann condition, right at a region's border). At a contact the surface goes on, and the
@@ -88,16 +88,16 @@ def drop_contact_axes(links, nbr, labels, normals, out):
     (an error of order |d2 w| instead of |grad w| / h).
 
     A node that meets another sheet along every axis with a neighbour (between the banks of a
-    fold narrower than about two spacings) keeps the axis closest to its normal, with its links
-    as they were (a closed face to the other bank): with no axis left its value would follow
+    fold narrower than about two spacings) keeps the two axes closest to its normal, with their
+    links as they were (closed faces to the other bank): with no axis left its value would follow
     only the penalty's pull toward its extension, whose least-squares rows there extrapolate
     (sums of |w| well above 1), and the closest-point operator of fsaverage5's pial surfaces at
-    the whole cortex's default spacing then has a growing mode
+    the whole cortex's default spacing then has a fast growing mode; with one axis kept a slow one
+    remains on the right pial surface
     (tests/test_mesh_smoothing.py::test_heat_on_fsaverage5_pial_at_its_default_spacing_has_no_growing_mode).
-    The extended data are constant along the normal, so the closed face costs about
-    |grad u| sin(angle) / h for the kept axis's angle to the normal (up to 55 degrees on a grid),
-    less than on any other axis, and the kept second difference still damps what is off the
-    manifold.
+    The extended data are constant along the normal, so a closed face costs about
+    |grad u| sin(angle) / h for the axis's angle to the normal, less on these axes than on the
+    third, and their second differences damp what is off the manifold.
 
     links (N,) from :func:`neighbour_links`, nbr (N, 2n), labels (N,) or (0,) int32: an existing
     neighbour off the node's sheet with the node's label is across a contact; normals (N, n, k).
@@ -117,7 +117,7 @@ def drop_contact_axes(links, nbr, labels, normals, out):
                     continue  # a region's border: stays closed (Neumann)
                 f &= ~_axis_bits(e // 2)
             if (f & every) == 0 and (given & every) != 0:
-                best, weight = 0, -1.0
+                best, second, weight, weight2 = 0, -1, -1.0, -1.0
                 for d in range(n_links // 2):
                     if (given >> (2 * d)) & 3 == 0:
                         continue  # no neighbour on the node's sheet along this axis
@@ -125,6 +125,10 @@ def drop_contact_axes(links, nbr, labels, normals, out):
                     for k in range(normals.shape[2]):
                         w += normals[i, d, k] * normals[i, d, k]
                     if w > weight:
-                        best, weight = d, w
+                        best, second, weight, weight2 = d, best, w, weight
+                    elif w > weight2:
+                        second, weight2 = d, w
                 f |= given & _axis_bits(best)
+                if weight2 >= 0.0:  # a second axis with a neighbour on the sheet
+                    f |= given & _axis_bits(second)
             out[i] = f
