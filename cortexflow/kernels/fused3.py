@@ -531,28 +531,53 @@ _velocity_body_1 = _velocity_body_for(1)
 _velocity_body_3 = _velocity_body_for(3)
 
 
-@nb.njit(parallel=True, cache=True)
+def _velocity_pass_for(channels):
+    """The parallel pass over blocks of nodes with the block body for ``channels`` (1, 3, or 0: any).
+    Each pass is compiled, with its one body, only when a run needs it: one pass calling all three
+    bodies cost a first run most of a minute. (The body is chosen by the constant ``channels``, a
+    branch the compiler prunes, not held in the closure: a compiled function there changes
+    identity between processes, and the disk cache would then never hit.)"""
+
+    @nb.njit(parallel=True, cache=True)
+    def run(u, w, nbr, links, G, inv_h, inv_2h, kind, group, beta, p, eps, penalty, scratch, out):
+        n_pts, C = w.shape
+        n_axes = inv_h.size
+        size = block_size(scratch.shape[1], 3, n_axes, C)
+        n_blocks = (n_pts + size - 1) // size
+        for blk in nb.prange(n_blocks):
+            a0 = blk * size
+            a1 = min(n_pts, a0 + size)
+            gbuf, fbuf, vectors = _carve(scratch[nb.get_thread_id()], a1 - a0, 3, n_axes, C)
+            args = (a0, a1, u, w, nbr, links, G, inv_h, inv_2h, kind, group, beta, p, eps, penalty, out, gbuf, fbuf,
+                    vectors[0], vectors[1], vectors[2], vectors[3], vectors[4], vectors[5, :LANES], vectors[6],
+                    vectors[7], np.empty((N_FACE_ROWS, FACES)), np.empty((3, C, FACES)),
+                    np.empty((3, FACES), dtype=np.int64), np.empty((2, C, FACES)), np.empty((6, FACES)),
+                    np.empty((C, FACES)), np.empty((C, FACES)), np.empty((C, FACES)))
+            if channels == 1:
+                _velocity_body_1(*args)
+            elif channels == 3:
+                _velocity_body_3(*args)
+            else:
+                _velocity_body(*args)
+
+    return run
+
+
+_velocity_any = _velocity_pass_for(0)
+_velocity_1 = _velocity_pass_for(1)
+_velocity_3 = _velocity_pass_for(3)
+
+
 def velocity(u, w, nbr, links, G, inv_h, inv_2h, kind, group, beta, p, eps, penalty, scratch, out):
     """:func:`cortexflow.kernels.fused.velocity` for G (N, 3, 1) and two or three stencil axes."""
-    n_pts, C = w.shape
-    n_axes = inv_h.size
-    size = block_size(scratch.shape[1], 3, n_axes, C)
-    n_blocks = (n_pts + size - 1) // size
-    for blk in nb.prange(n_blocks):
-        a0 = blk * size
-        a1 = min(n_pts, a0 + size)
-        gbuf, fbuf, vectors = _carve(scratch[nb.get_thread_id()], a1 - a0, 3, n_axes, C)
-        args = (a0, a1, u, w, nbr, links, G, inv_h, inv_2h, kind, group, beta, p, eps, penalty, out, gbuf, fbuf,
-                vectors[0], vectors[1], vectors[2], vectors[3], vectors[4], vectors[5, :LANES], vectors[6], vectors[7],
-                np.empty((N_FACE_ROWS, FACES)), np.empty((3, C, FACES)), np.empty((3, FACES), dtype=np.int64),
-                np.empty((2, C, FACES)), np.empty((6, FACES)), np.empty((C, FACES)), np.empty((C, FACES)),
-                np.empty((C, FACES)))
-        if C == 1:
-            _velocity_body_1(*args)
-        elif C == 3 and group == 3:  # not frames (group 1): those keep the bits of a frame run alone
-            _velocity_body_3(*args)
-        else:
-            _velocity_body(*args)
+    C = w.shape[1]
+    if C == 1:
+        run = _velocity_1
+    elif C == 3 and group == 3:  # not frames (group 1): those keep the bits of a frame run alone
+        run = _velocity_3
+    else:
+        run = _velocity_any
+    run(u, w, nbr, links, G, inv_h, inv_2h, kind, group, beta, p, eps, penalty, scratch, out)
 
 
 @nb.njit(cache=True, fastmath={"contract"}, error_model="numpy", _nrt=False)
