@@ -97,6 +97,62 @@ def test_regularized_operator_equals_frame_by_frame(two_spheres):
         regularize_operator(ls, phi, cf.Beltrami(1.0), 0.05)
 
 
+def test_operator_in_runs_of_fewer_columns_is_the_same(two_spheres):
+    """The columns of a linear flow do not interact: runs of 4, 4 and 2 of 10 columns give R to rounding
+    (what a memory limit does to the pipeline's operator, below)."""
+    mesh, ls = two_spheres
+    phi = np.cos(mesh.vertices @ np.random.default_rng(1).standard_normal((3, 10)))
+    R, results = regularize_operator(ls, phi, cf.Heat(), 0.05)
+    split, runs = regularize_operator(ls, phi, cf.Heat(), 0.05, columns=4)
+    assert len(results) == 2 and len(runs) == 3 * 2  # three runs of the columns on each part
+    assert np.abs(split - R).max() <= 1e-14 * np.abs(R).max()
+    with pytest.raises(ValueError, match="columns"):
+        regularize_operator(ls, phi, cf.Heat(), 0.05, columns=0)
+
+
+def test_pipeline_splits_the_operator_to_fit_the_memory_limit(tmp_path, caplog):
+    """A 16-channel heat recording under a memory limit that holds the band and a few columns but not
+    all 16: the operator runs in groups of columns that fit, and the map is the unlimited run's."""
+    import logging
+
+    import h5py
+
+    from cortexflow.mesh import write_mesh
+    from cortexflow.mesh.budget import BAND_BYTES_PER_NODE, FLOW_BYTES_PER_NODE_CHANNEL
+    from cortexflow.pipeline import run_pipeline
+    from cortexflow.synthetic import fsaverage_montage
+
+    v, f = icosphere(3, radius=0.08)
+    write_mesh(tmp_path / "head.obj", v, f)
+    names = list(fsaverage_montage().names[:16])
+    signals = np.random.default_rng(2).standard_normal((16, 4)) * 1e-6
+    np.save(tmp_path / "eeg.npy", signals)
+
+    def run(label, limit=None):
+        cfg = {"run": {"output": str(tmp_path / f"{label}.h5"), "report": False, "figures": False, "cache": False,
+                       **({"max_memory": str(int(limit))} if limit else {})},
+               "mesh": {"path": str(tmp_path / "head.obj"), "unit": "m"}, "levelset": {"spacing": 0.005},
+               "sensors": {"montage": "fsaverage_1005", "channels": names},
+               "signals": {"path": str(tmp_path / "eeg.npy"), "layout": "channels x time", "sfreq": 100.0,
+                           "unit": "V", "channels": names},
+               "regularize": {"flow": "heat", "time": 1e-5}}
+        return run_pipeline(cfg, verbose="INFO")
+
+    free = run("free")
+    held = signals.nbytes + len(v) * 16 * 8
+    band = free.levelset.band_size
+    logger = logging.getLogger("cortexflow")  # its records do not propagate to the root's capture
+    logger.addHandler(caplog.handler)
+    try:
+        tight = run("tight", held + band * (BAND_BYTES_PER_NODE + 4.5 * FLOW_BYTES_PER_NODE_CHANNEL))
+    finally:
+        logger.removeHandler(caplog.handler)
+    assert "the operator's 16 columns in runs of 4" in caplog.text
+    with h5py.File(free.output) as a, h5py.File(tight.output) as b:
+        x, y = a["maps/regularized/data"][...], b["maps/regularized/data"][...]
+    assert np.abs(x).max() > 0 and np.abs(x - y).max() <= 1e-12 * np.abs(x).max()
+
+
 def test_heat_in_the_subspace_equals_heat_per_frame(two_spheres):
     mesh, ls = two_spheres
     rng = np.random.default_rng(1)

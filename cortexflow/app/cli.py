@@ -93,7 +93,9 @@ def _add_execution(p):
     g.add_argument("--dtype", choices=DTYPES, help="storage type of the maps (default float64; float32 halves "
                                                    "the file)")
     g.add_argument("--max-memory", metavar="SIZE", type=_size, help="refuse a run whose estimated memory exceeds "
-                                                                    "this, e.g. 16GB (default: the memory available)")
+                                                                    "this, e.g. 16GB (default: the memory available; a "
+                                                                    "linear flow's operator runs its columns in groups "
+                                                                    "that fit)")
     g.add_argument("--max-steps", metavar="N", type=_number(int, 0), help="refuse a flow that needs more time "
                                                                           f"steps than this (default {MAX_STEPS})")
     g.add_argument("--quiet", "-q", action="store_true", help="no progress bars, print only errors")

@@ -51,7 +51,7 @@ def is_linear(flow: Flow) -> bool:
 
 
 def regularize_operator(levelset, operator, flow: Flow, time: float, *, progress=None, max_steps=MAX_STEPS,
-                        tolerance=None, scheme=None, max_stages: int = DEFAULT_MAX_STAGES):
+                        tolerance=None, scheme=None, max_stages: int = DEFAULT_MAX_STAGES, columns=None):
     """The regularized operator ``R`` (V x C): the linear flow applied to every column of ``operator``.
 
     Parameters
@@ -70,6 +70,10 @@ def regularize_operator(levelset, operator, flow: Flow, time: float, *, progress
         Time integrator (default: the flow's, RKL2; "chebyshev" takes one polynomial step).
     max_stages : int
         Most RKL2 stages per step when the steps are chosen automatically (:func:`cortexflow.regularize`).
+    columns : int, optional
+        At most this many columns in one flow run (default: all C at once). The columns of a linear
+        flow do not interact, so runs of fewer columns give the same R (to rounding) in less memory:
+        a flow holds about ``FLOW_BYTES_PER_NODE_CHANNEL`` bytes per band node and column.
 
     Returns
     -------
@@ -84,9 +88,17 @@ def regularize_operator(levelset, operator, flow: Flow, time: float, *, progress
     op = np.asarray(operator, dtype=float)
     if op.ndim != 2:
         raise ValueError(f"regularize_operator: operator must be (V, C), got shape {op.shape}")
-    out, results = regularize_vertices(levelset, op[None], flow, time, progress=progress, max_steps=max_steps,
-                                       tolerance=tolerance, limiter=False, scheme=scheme, max_stages=max_stages)
-    return out[0], results
+    C = op.shape[1]
+    size = C if columns is None else check_number("columns", columns, minimum=1, integer=True,
+                                                   where="regularize_operator")
+    R, results = np.empty_like(op), []
+    for a in range(0, C, size):
+        out, done = regularize_vertices(levelset, op[None, :, a:a + size], flow, time, progress=progress,
+                                        max_steps=max_steps, tolerance=tolerance, limiter=False, scheme=scheme,
+                                        max_stages=max_stages)
+        R[:, a:a + size] = out[0]
+        results.extend(done)
+    return R, results
 
 
 def joint_flow(flow: Flow, time: float, n_frames: int):

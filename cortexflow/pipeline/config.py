@@ -79,8 +79,9 @@ SCHEMA = {
         "figures": Key(bool, True, help="write PNG figures next to the output"),
         "dtype": Key(str, "float64", choices=DTYPES, help="storage type of the maps (float32 halves the file)"),
         "compress": Key(bool, False, help="gzip the maps (EEG maps shrink little; publishing takes longer)"),
-        "max_memory": Key(str, "", help="refuse a run whose estimated memory exceeds this (e.g. \"8 GB\"); "
-                                        "empty: the memory available now"),
+        "max_memory": Key(str, "", help="refuse a run whose estimated memory exceeds this (e.g. \"8 GB\"; a linear "
+                                        "flow's operator runs its columns in groups that fit); empty: the memory "
+                                        "available now"),
         "max_steps": Key(int, MAX_STEPS, minimum=1, help="refuse a flow that needs more time steps than this"),
     },
     "mesh": {

@@ -29,8 +29,8 @@ from ..sensors.coregistration import SCALP_MEDIAN_MAX, SCALP_SENSOR_MAX
 from ..sensors.interpolation import EEG_MAP_MEANING
 from ..utils import logger, use_log_level
 from .cache import Cache, hash_key
-from ..mesh.budget import FLOW_BYTES_PER_NODE_CHANNEL, SEMI_IMPLICIT_BYTES_PER_NODE_CHANNEL
-from ..utils.budget import parse_bytes
+from ..mesh.budget import BAND_BYTES_PER_NODE, FLOW_BYTES_PER_NODE_CHANNEL, SEMI_IMPLICIT_BYTES_PER_NODE_CHANNEL
+from ..utils.budget import available_memory, format_bytes, parse_bytes
 from .config import SCHEDULER_ENV, ConfigError, validate_config
 
 __all__ = ["RunResult", "run_pipeline", "run_key", "EXECUTION_KEYS"]
@@ -245,8 +245,11 @@ def _run(config, key, output, cache, quiet, scheduler):
         else:
             sig, truth, montage, sensors = _eeg_inputs(config, mesh, warnings)
             channels = len(montage.names)
-            # the flow runs on the subspace's columns (a linear flow without a rank tolerance: the operator's)
-            if reg["coupling"] == "joint" and not _as_operator(reg):
+            # the flow runs on the subspace's columns; a linear flow without a rank tolerance on the operator's,
+            # as few at once as the memory needs (one at the least)
+            if _as_operator(reg):
+                channels = 1
+            elif reg["coupling"] == "joint":
                 channels = len(subspace(sig.data, reg["rank_tolerance"], sig.source)[1])
             held = sig.data.nbytes + len(mesh.vertices) * len(montage.names) * 8
     budget = {"max_memory": parse_bytes(run["max_memory"]) if run["max_memory"] else None, "channels": channels,
@@ -284,7 +287,8 @@ def _run(config, key, output, cache, quiet, scheduler):
                                                                       **config["synthetic"]}, factors=truth))
         if reg["coupling"] == "joint" or is_linear(regularizer.flow):
             with stage("flow"):
-                maps.append(_regularized_recording(cache, config, levelset, regularizer, op, X))
+                maps.append(_regularized_recording(cache, config, levelset, regularizer, op, X,
+                                                   memory=(budget["max_memory"], held)))
         else:
             computed = steps.ComputedMap(reg["name"], "V", "regularize", {**regularizer.parameters,
                                                                           "coupling": "frame"},
@@ -315,9 +319,19 @@ def _as_operator(reg) -> bool:
     return is_linear(flow_from_name(reg["flow"], reg["beta"], reg["p"], reg["epsilon"])) and not reg["rank_tolerance"]
 
 
-def _regularized_recording(cache, config, levelset, regularizer, op, X):
+def _operator_columns(levelset, n_columns, max_memory, held):
+    """Columns per flow run of a recording's regularized operator: all of them if they fit in memory
+    (``max_memory`` less the band and the ``held`` inputs, else what is available now), else as many
+    as fit, one at the least."""
+    per_column = FLOW_BYTES_PER_NODE_CHANNEL * levelset.band_size
+    room = max_memory - held - BAND_BYTES_PER_NODE * levelset.band_size if max_memory else available_memory()
+    return int(min(n_columns, max(1, room // per_column)))
+
+
+def _regularized_recording(cache, config, levelset, regularizer, op, X, memory):
     """The regularized map of a recording as factors: a linear flow as an operator, else the joint flow
-    in the sensor subspace (cached: a rerun after an interruption does not repeat the flow)."""
+    in the sensor subspace (cached: a rerun after an interruption does not repeat the flow).
+    ``memory``: (max_memory or None, bytes of inputs held), for the operator's columns per run."""
     reg = config["regularize"]
     T = X.shape[1]
     linear = _as_operator(reg)
@@ -328,9 +342,14 @@ def _regularized_recording(cache, config, levelset, regularizer, op, X):
         logger.info("regularizing the recording (%s flow, %s): %d sensor columns on %d band nodes", reg["flow"],
                     "the operator" if linear else "the sensor subspace", op.shape[1], levelset.band_size)
         if linear:
+            columns = _operator_columns(levelset, op.shape[1], *memory)
+            if columns < op.shape[1]:
+                logger.info("the operator's %d columns in runs of %d (memory: %s a column)", op.shape[1], columns,
+                            format_bytes(FLOW_BYTES_PER_NODE_CHANNEL * levelset.band_size))
             R, results = regularize_operator(levelset, op, regularizer.flow, regularizer.time,
                                              max_steps=regularizer.max_steps, tolerance=regularizer.tolerance,
-                                             scheme=regularizer.scheme, max_stages=regularizer.max_stages)
+                                             scheme=regularizer.scheme, max_stages=regularizer.max_stages,
+                                             columns=columns)
             return {"spatial": R, "temporal": X, **_energies(results)}
         flow, time = joint_flow(regularizer.flow, regularizer.time, T)
         f = regularize_recording(levelset, op, X, flow, time, rank_tolerance=reg["rank_tolerance"],
