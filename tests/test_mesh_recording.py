@@ -112,7 +112,8 @@ def test_operator_in_runs_of_fewer_columns_is_the_same(two_spheres):
 
 def test_pipeline_splits_the_operator_to_fit_the_memory_limit(tmp_path, caplog):
     """A 16-channel heat recording under a memory limit that holds the band and a few columns but not
-    all 16: the operator runs in groups of columns that fit, and the map is the unlimited run's."""
+    all 16: the operator runs in groups of columns that fit, and the map is the unlimited run's. A rerun
+    with the cache reports the steps it took from there."""
     import logging
 
     import h5py
@@ -128,9 +129,9 @@ def test_pipeline_splits_the_operator_to_fit_the_memory_limit(tmp_path, caplog):
     signals = np.random.default_rng(2).standard_normal((16, 4)) * 1e-6
     np.save(tmp_path / "eeg.npy", signals)
 
-    def run(label, limit=None):
+    def run(label, limit=None, **more):
         cfg = {"run": {"output": str(tmp_path / f"{label}.h5"), "report": False, "figures": False, "cache": False,
-                       **({"max_memory": str(int(limit))} if limit else {})},
+                       **({"max_memory": str(int(limit))} if limit else {}), **more},
                "mesh": {"path": str(tmp_path / "head.obj"), "unit": "m"}, "levelset": {"spacing": 0.005},
                "sensors": {"montage": "fsaverage_1005", "channels": names},
                "signals": {"path": str(tmp_path / "eeg.npy"), "layout": "channels x time", "sfreq": 100.0,
@@ -151,6 +152,10 @@ def test_pipeline_splits_the_operator_to_fit_the_memory_limit(tmp_path, caplog):
     with h5py.File(free.output) as a, h5py.File(tight.output) as b:
         x, y = a["maps/regularized/data"][...], b["maps/regularized/data"][...]
     assert np.abs(x).max() > 0 and np.abs(x - y).max() <= 1e-12 * np.abs(x).max()
+    # a rerun over the same output with its cache says what it took from there (the demo's summary
+    # then times nothing instead of printing the cache's load time as the flow's)
+    first, again = run("cached", cache=True), run("cached", cache=True, overwrite=True)
+    assert first.cached == () and set(again.cached) == {"levelset", "operator", "recording"}
 
 
 def test_heat_in_the_subspace_equals_heat_per_frame(two_spheres):

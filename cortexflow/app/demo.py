@@ -78,7 +78,8 @@ def run_demo(out_dir="cortexflow-demo", *, overwrite=False, quiet=False) -> dict
     Returns
     -------
     dict
-        ``output``, ``report``, ``figures``, ``seconds``, ``rank``, ``frames_per_second`` and the
+        ``output``, ``report``, ``figures``, ``seconds``, ``rank``, ``frames_per_second`` (None when
+        the joint flow came from the cache of an earlier run, ``--overwrite`` into the same directory) and the
         errors (``interpolated_rel_error``, ``regularized_rel_error``, their correlations, and
         on the frames also regularized one by one, ``frame_rel_error`` against
         ``joint_rel_error_same_frames``).
@@ -125,8 +126,10 @@ def run_demo(out_dir="cortexflow-demo", *, overwrite=False, quiet=False) -> dict
         "frames": f"{n} at {res.sensors['sampling_rate']:g} Hz ({n / res.sensors['sampling_rate']:g} s)",
         "level-set bands": f"{sum(len(g['band_indices']) for g in res.levelsets.values())} points at "
                            f"{next(iter(res.levelsets.values()))['spacing'][0]:g} mm",
-        "joint flow": f"rank {result.rank} (the signals' subspace), {joint_seconds:.1f} s for all {n} frames: "
-                      f"{n / max(joint_seconds, 1e-9):.1f} frames per second",
+        "joint flow": f"rank {result.rank} (the signals' subspace), " + (
+            "from the cache of an earlier run (nothing timed: remove the output directory to time it)"
+            if "recording" in result.cached else
+            f"{joint_seconds:.1f} s for all {n} frames: {n / max(joint_seconds, 1e-9):.1f} frames per second"),
         "frame-by-frame flow": f"{seconds_per_frame:.1f} s per frame ({FRAME_BY_FRAME} frames: {picked.tolist()})",
         "relative L2 error, interpolated vs truth": interp_rel,
         "relative L2 error, joint Beltrami vs truth": reg_rel,
@@ -159,7 +162,8 @@ def run_demo(out_dir="cortexflow-demo", *, overwrite=False, quiet=False) -> dict
         for f in made["figures"]:
             print(f"  figure {f}")
     return {"output": result.output, "report": made["report"], "figures": made["figures"], "seconds": seconds,
-            "rank": result.rank, "frames_per_second": n / max(joint_seconds, 1e-9),
+            "rank": result.rank,
+            "frames_per_second": None if "recording" in result.cached else n / max(joint_seconds, 1e-9),
             "interpolated_rel_error": interp_rel, "regularized_rel_error": reg_rel,
             "interpolated_correlation": interp_corr, "regularized_correlation": reg_corr,
             "frame_rel_error": frame_rel, "joint_rel_error_same_frames": joint_rel,

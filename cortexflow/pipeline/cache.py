@@ -74,10 +74,16 @@ class Cache:
     ----------
     directory : path-like or None
         Where results live; ``None`` disables caching (every lookup misses).
+
+    Attributes
+    ----------
+    hits : list of str
+        The steps whose results were found, in the order they were loaded.
     """
 
     def __init__(self, directory):
         self.directory = None if directory is None else Path(directory)
+        self.hits = []
 
     def _file(self, step, key) -> Path:
         return self.directory / f"{step}-{key[:32]}.npz"
@@ -97,6 +103,7 @@ class Cache:
             problem = f"unreadable ({type(err).__name__}: {err})"
         else:
             if stored == _checksum(arrays):
+                self.hits.append(step)
                 return arrays
             problem = "its checksum does not match its content"
         logger.warning("%s: damaged cache entry, %s; removed, recomputing", path, problem)

@@ -62,6 +62,10 @@ class RunResult:
         The rank kept by a joint run.
     levelset : SurfaceLevelSet or None
         The level sets the run used (None when the output was up to date).
+    cached : tuple of str
+        The steps taken from the run's cache instead of computed (``"levelset"``, ``"operator"``,
+        ``"recording"``: a rerun after an interruption or with ``--overwrite``); their ``seconds``
+        are those of loading them.
     """
 
     output: Path
@@ -74,6 +78,7 @@ class RunResult:
     seconds: dict = field(default_factory=dict)
     rank: int | None = None
     levelset: object = None
+    cached: tuple = ()
 
 
 class _Stages:
@@ -307,7 +312,7 @@ def _run(config, key, output, cache, quiet, scheduler):
     frames_computed = len(done) if computed is not None else (0 if resumed else n_frames)
     rank = maps[-1].attrs.get("rank") if computed is None and "values" not in config else None
     return RunResult(path, status, n_frames, frames_computed, made["report"], made["figures"], warnings,
-                     stage.seconds, rank, levelset)
+                     stage.seconds, rank, levelset, tuple(cache.hits))
 
 
 def _as_operator(reg) -> bool:
