@@ -21,6 +21,7 @@ are printed with every timing; compare the ratios of one run.
     python benchmarks/bench_recording.py --cases joint --rank-tolerance 0.2     # above the noise floor
     python benchmarks/bench_recording.py --cases heat --rank-tolerance 0.2      # heat on the same subspace
     python benchmarks/bench_recording.py --cases heat --rank-tolerance 0.2 --max-stages 20 --dtype float32
+    python benchmarks/bench_recording.py --cases heat --max-stages 20 --dtype float32 --max-memory 8GB  # 64 columns
 """
 from __future__ import annotations
 
@@ -38,8 +39,9 @@ CASES = ("heat", "joint", "frame")
 
 
 def _config(case, out, frames, spacing, frame_count, heat_scheme=None, rank_tolerance=0.0, dtype="float64",
-            max_stages=None):
-    cfg = {"run": {"output": str(out), "report": False, "figures": False, "cache": False, "dtype": dtype},
+            max_stages=None, max_memory=None):
+    cfg = {"run": {"output": str(out), "report": False, "figures": False, "cache": False, "dtype": dtype,
+                   **({"max_memory": max_memory} if max_memory else {})},
            "mesh": {"path": "fsaverage5:pial"},
            "sensors": {"montage": "fsaverage_1005", "channels": "biosemi64"},
            "synthetic": {"dipoles": 3, "frames": frames if case != "frame" else frame_count, "sfreq": 250.0,
@@ -58,7 +60,7 @@ def _config(case, out, frames, spacing, frame_count, heat_scheme=None, rank_tole
 
 
 def run_case(case, frames, spacing, frame_count, heat_scheme=None, rank_tolerance=0.0, dtype="float64",
-             max_stages=None) -> dict:
+             max_stages=None, max_memory=None) -> dict:
     """One case in this process: the pipeline's stage times, rank, band size, peak memory."""
     import numba
 
@@ -67,7 +69,8 @@ def run_case(case, frames, spacing, frame_count, heat_scheme=None, rank_toleranc
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / f"{case}.h5"
         start = time.perf_counter()
-        cfg = _config(case, out, frames, spacing, frame_count, heat_scheme, rank_tolerance, dtype, max_stages)
+        cfg = _config(case, out, frames, spacing, frame_count, heat_scheme, rank_tolerance, dtype, max_stages,
+                      max_memory)
         res = run_pipeline(validate_config(cfg, source=case))
         seconds = time.perf_counter() - start
         size = out.stat().st_size
@@ -115,11 +118,14 @@ def main(argv=None) -> int:
     parser.add_argument("--dtype", choices=["float64", "float32"], default="float64", help="storage of the maps")
     parser.add_argument("--max-stages", type=int, default=None,
                         help="the heat case's most RKL2 stages per step (default 12: regularize.max_stages)")
+    parser.add_argument("--max-memory", default=None,
+                        help="run.max_memory, e.g. 8GB (the 64-column heat operator then runs its columns in "
+                             "groups that fit)")
     parser.add_argument("--one", help=argparse.SUPPRESS)  # a single case in this process (the workers)
     args = parser.parse_args(argv)
     if args.one:
         print(json.dumps(run_case(args.one, args.frames, args.spacing, args.frame_count, args.heat_scheme,
-                                  args.rank_tolerance, args.dtype, args.max_stages)))
+                                  args.rank_tolerance, args.dtype, args.max_stages, args.max_memory)))
         return 0
     rows = []
     for case in args.cases:
@@ -127,7 +133,8 @@ def main(argv=None) -> int:
                str(args.frame_count), "--rank-tolerance", str(args.rank_tolerance), "--dtype", args.dtype] \
             + (["--spacing", str(args.spacing)] if args.spacing else []) \
             + (["--heat-scheme", args.heat_scheme] if args.heat_scheme else []) \
-            + (["--max-stages", str(args.max_stages)] if args.max_stages else [])
+            + (["--max-stages", str(args.max_stages)] if args.max_stages else []) \
+            + (["--max-memory", args.max_memory] if args.max_memory else [])
         done = subprocess.run(cmd, capture_output=True, text=True)
         if done.returncode:
             sys.stderr.write(done.stderr)
