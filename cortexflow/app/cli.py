@@ -19,11 +19,10 @@ import traceback
 from pathlib import Path
 
 from ..flows.constraints import CONSTRAINTS
-from ..flows.integrators import INTEGRATORS
+from ..flows.integrators import DEFAULT_MAX_STAGES, INTEGRATORS
 from ..flows.models import FLOWS
 from ..io.export import EXPORT_FORMATS
 from ..io.hdf5 import DTYPES
-from ..flows.integrators import DEFAULT_MAX_STAGES
 from ..flows.stepping import MAX_STEPS
 from ..mesh.recording import COUPLINGS
 from ..mesh.smoothing import VALUE_LAYOUTS

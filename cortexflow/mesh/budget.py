@@ -18,7 +18,8 @@ from ..utils import logger
 from ..utils.budget import available_memory, format_bytes
 from .checks import check_units
 
-__all__ = ["MemoryEstimate", "MemoryLimitError", "memory_estimate", "surface_area", "BUILD_BYTES_PER_NODE",
+__all__ = ["MemoryEstimate", "MemoryLimitError", "memory_estimate", "channels_that_fit", "surface_area",
+           "BUILD_BYTES_PER_NODE",
            "BAND_BYTES_PER_NODE", "FLOW_BYTES_PER_NODE_CHANNEL", "SEMI_IMPLICIT_BYTES_PER_NODE_CHANNEL"]
 
 #: peak bytes per band node while the level set is built: fsaverage5's pial surface from h = 1 mm to
@@ -108,3 +109,15 @@ def memory_estimate(vertices, faces, spacing, *, unit="mm", channels=1, extra_by
     width = required_half_width(3, 2) if half_width is None else float(half_width)
     return MemoryEstimate(surface_area(vertices, faces), float(spacing), width, int(channels), float(extra_bytes),
                           unit, float(bytes_per_channel))
+
+
+def channels_that_fit(band_nodes, n_channels, limit=None, *, extra_bytes=0,
+                      bytes_per_channel=FLOW_BYTES_PER_NODE_CHANNEL) -> int:
+    """How many of ``n_channels`` a flow on a built band of ``band_nodes`` nodes can run at once (one at
+    the least): within ``limit`` bytes less the band and ``extra_bytes`` held, or (None) within the
+    memory available now, which already leaves out what this process holds."""
+    if limit is None:
+        room = available_memory()
+    else:
+        room = float(limit) - extra_bytes - BAND_BYTES_PER_NODE * band_nodes
+    return int(min(n_channels, max(1, room // (bytes_per_channel * band_nodes))))

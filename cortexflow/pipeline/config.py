@@ -13,9 +13,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..flows.constraints import CONSTRAINTS
-from ..flows.integrators import INTEGRATORS
+from ..flows.integrators import DEFAULT_MAX_STAGES, INTEGRATORS
 from ..flows.models import FLOWS
-from ..flows.integrators import DEFAULT_MAX_STAGES
 from ..flows.stepping import MAX_STEPS
 from ..io.hdf5 import DTYPES
 from ..mesh.recording import COUPLINGS

@@ -29,8 +29,8 @@ from ..sensors.coregistration import SCALP_MEDIAN_MAX, SCALP_SENSOR_MAX
 from ..sensors.interpolation import EEG_MAP_MEANING
 from ..utils import logger, use_log_level
 from .cache import Cache, hash_key
-from ..mesh.budget import BAND_BYTES_PER_NODE, FLOW_BYTES_PER_NODE_CHANNEL, SEMI_IMPLICIT_BYTES_PER_NODE_CHANNEL
-from ..utils.budget import available_memory, format_bytes, parse_bytes
+from ..mesh.budget import FLOW_BYTES_PER_NODE_CHANNEL, SEMI_IMPLICIT_BYTES_PER_NODE_CHANNEL, channels_that_fit
+from ..utils.budget import format_bytes, parse_bytes
 from .config import SCHEDULER_ENV, ConfigError, validate_config
 
 __all__ = ["RunResult", "run_pipeline", "run_key", "EXECUTION_KEYS"]
@@ -292,8 +292,7 @@ def _run(config, key, output, cache, quiet, scheduler):
                                                                       **config["synthetic"]}, factors=truth))
         if reg["coupling"] == "joint" or is_linear(regularizer.flow):
             with stage("flow"):
-                maps.append(_regularized_recording(cache, config, levelset, regularizer, op, X,
-                                                   memory=(budget["max_memory"], held)))
+                maps.append(_regularized_recording(cache, config, levelset, regularizer, op, X, budget))
         else:
             computed = steps.ComputedMap(reg["name"], "V", "regularize", {**regularizer.parameters,
                                                                           "coupling": "frame"},
@@ -324,19 +323,11 @@ def _as_operator(reg) -> bool:
     return is_linear(flow_from_name(reg["flow"], reg["beta"], reg["p"], reg["epsilon"])) and not reg["rank_tolerance"]
 
 
-def _operator_columns(levelset, n_columns, max_memory, held):
-    """Columns per flow run of a recording's regularized operator: all of them if they fit in memory
-    (``max_memory`` less the band and the ``held`` inputs, else what is available now), else as many
-    as fit, one at the least."""
-    per_column = FLOW_BYTES_PER_NODE_CHANNEL * levelset.band_size
-    room = max_memory - held - BAND_BYTES_PER_NODE * levelset.band_size if max_memory else available_memory()
-    return int(min(n_columns, max(1, room // per_column)))
-
-
-def _regularized_recording(cache, config, levelset, regularizer, op, X, memory):
+def _regularized_recording(cache, config, levelset, regularizer, op, X, budget):
     """The regularized map of a recording as factors: a linear flow as an operator, else the joint flow
     in the sensor subspace (cached: a rerun after an interruption does not repeat the flow).
-    ``memory``: (max_memory or None, bytes of inputs held), for the operator's columns per run."""
+    ``budget``: the run's memory check (limit, inputs held, the flow's bytes per node and channel), which
+    sets the operator's columns per run."""
     reg = config["regularize"]
     T = X.shape[1]
     linear = _as_operator(reg)
@@ -347,10 +338,12 @@ def _regularized_recording(cache, config, levelset, regularizer, op, X, memory):
         logger.info("regularizing the recording (%s flow, %s): %d sensor columns on %d band nodes", reg["flow"],
                     "the operator" if linear else "the sensor subspace", op.shape[1], levelset.band_size)
         if linear:
-            columns = _operator_columns(levelset, op.shape[1], *memory)
+            columns = channels_that_fit(levelset.band_size, op.shape[1], budget["max_memory"],
+                                        extra_bytes=budget["extra_bytes"],
+                                        bytes_per_channel=budget["bytes_per_channel"])
             if columns < op.shape[1]:
                 logger.info("the operator's %d columns in runs of %d (memory: %s a column)", op.shape[1], columns,
-                            format_bytes(FLOW_BYTES_PER_NODE_CHANNEL * levelset.band_size))
+                            format_bytes(budget["bytes_per_channel"] * levelset.band_size))
             R, results = regularize_operator(levelset, op, regularizer.flow, regularizer.time,
                                              max_steps=regularizer.max_steps, tolerance=regularizer.tolerance,
                                              scheme=regularizer.scheme, max_stages=regularizer.max_stages,
