@@ -84,7 +84,48 @@ def test_refusals_and_an_interval_that_misses_the_spectrum():
         with pytest.raises(ValueError, match="scheme='chebyshev' is exp\\(t A\\) for a linear flow"):
             cf.regularize(bm, u0, flow, 0.1, scheme="chebyshev", **kwargs)
     op = ClosestPointOperator(bm, cf.Heat(), 1)
-    too_small = ChebyshevExponential(op, 0.5 * op.spectral_radius())
     noise = bm.extend(np.random.default_rng(2).standard_normal((len(bm), 1)))
-    with pytest.raises(FloatingPointError, match="eigenvalues outside"):
-        too_small(noise, 1.0, np.empty_like(noise), 1)
+    exact = ChebyshevExponential(op, op.spectral_radius())
+    expected = np.empty_like(noise)
+    exact(noise, 1.0, expected, 1)
+    assert exact.widenings == 0
+    # half the spectral radius: the step measures the eigenvalues beyond it, widens and is taken again
+    too_small = ChebyshevExponential(op, 0.5 * op.spectral_radius())
+    out = np.empty_like(noise)
+    spent = too_small(noise, 1.0, out, 1)
+    assert too_small.widenings >= 1 and too_small.rho >= exact.rho / 1.1
+    assert spent == too_small.evaluations > too_small.degree(1.0)
+    assert np.max(np.abs(out - expected)) < 1e-8 * np.max(np.abs(noise))
+    no_retry = ChebyshevExponential(op, 0.5 * op.spectral_radius(), max_widenings=0)
+    with pytest.raises(FloatingPointError, match="eigenvalues outside .* after 0 widenings"):
+        no_retry(noise, 1.0, np.empty_like(noise), 1)
+
+
+class _DiagonalOperator:
+    """A known spectrum: out = diag(eigenvalues) u (what ChebyshevExponential asks of an operator)."""
+
+    def __init__(self, eigenvalues):
+        self.eigenvalues = np.asarray(eigenvalues, dtype=float)[:, None]
+        self.flow = cf.Heat()
+        self.work = type("Work", (), {"extended": np.empty((len(self.eigenvalues), 1))})()
+
+    def __call__(self, u, out):
+        np.multiply(self.eigenvalues, u, out=out)
+        return out
+
+
+def test_an_eigenvalue_beyond_the_estimate_is_found_and_a_growing_mode_is_refused():
+    """exp(t A) of a diagonal A against its closed form: an eigenvalue at twice the estimate (as a short
+    power iteration can leave) widens the interval to it; a positive one (a growing mode) raises."""
+    spectrum = np.concatenate([-np.linspace(0.0, 10.0, 200), [-20.0]])
+    u = np.random.default_rng(0).standard_normal((len(spectrum), 1))
+    t = 20.0
+    op = _DiagonalOperator(spectrum)
+    cheb = ChebyshevExponential(op, 10.0)
+    out = np.empty_like(u)
+    cheb(u, t, out, 1)
+    assert cheb.widenings >= 1 and 20.0 <= cheb.rho <= 1.1 * 1.25 * 20.0
+    np.testing.assert_allclose(out, np.exp(t * spectrum)[:, None] * u, rtol=0, atol=1e-9 * np.abs(u).max())
+    growing = ChebyshevExponential(_DiagonalOperator(np.append(spectrum[:-1], 0.5)), 10.0)
+    with pytest.raises(FloatingPointError, match="positive real part \\(about 0.5\\).*finer spacing"):
+        growing(u, t, np.empty_like(u), 1)

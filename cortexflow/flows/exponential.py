@@ -16,8 +16,13 @@ explicit super-steps of bounded error grow like ``t rho`` (tested: heat for t = 
 unit sphere at h = 0.1 takes fewer than half RKL2's evaluations; ``benchmarks/bench_stiff.py
 --case linear`` compares them on the cortex). The interval's end
 is the power-iteration estimate times 1.1 (the estimate approaches rho from below); an
-eigenvalue left outside would make ``T_k`` grow exponentially, which is checked at every
-term and reported as an error, never returned.
+eigenvalue left outside makes ``T_k`` grow exponentially, which is checked every 16 terms and
+never returned. The grown term is then dominated by the eigenvectors outside the interval, so
+one evaluation of A on it measures them: an eigenvalue with a positive real part (a growing
+mode of the band, which no interval covers) is reported as an error; a negative one beyond the
+estimate (20 power iterations can fall short by more than the margin: 8.13 against 9.08 after
+200 on fsaverage5's left pial surface at 1 mm) widens the interval to 1.1 times it and the step
+is computed again, at most ``MAX_WIDENINGS`` times.
 """
 from __future__ import annotations
 
@@ -26,9 +31,12 @@ from scipy import special
 
 from ..kernels.polynomial import chebyshev_step
 
-__all__ = ["ChebyshevExponential", "chebyshev_coefficients", "SPECTRAL_MARGIN", "DEFAULT_TOLERANCE"]
+__all__ = ["ChebyshevExponential", "chebyshev_coefficients", "SPECTRAL_MARGIN", "DEFAULT_TOLERANCE",
+           "MAX_WIDENINGS"]
 
 SPECTRAL_MARGIN = 1.1
+#: retries of a step with a wider interval after the polynomial grew
+MAX_WIDENINGS = 3
 DEFAULT_TOLERANCE = 1e-10
 # |T_k(X) v| stays below ~|v| for a real spectrum in [-1, 1]; the small imaginary parts let it grow
 # by about 1e3 over 300 terms (sphere, measured); an eigenvalue outside the interval makes it explode.
@@ -47,12 +55,17 @@ def chebyshev_coefficients(a: float, tol: float) -> np.ndarray:
 
 
 class ChebyshevExponential:
-    """u -> exp(t A) u for a linear closest-point operator A with spectral radius <= rho."""
+    """u -> exp(t A) u for a linear closest-point operator A with spectral radius <= rho.
 
-    def __init__(self, op, rho: float, tol: float = DEFAULT_TOLERANCE):
+    ``rho`` is the interval's end (the margin applied) and grows when a step finds an eigenvalue
+    beyond it; ``evaluations`` and ``widenings`` count every attempt."""
+
+    def __init__(self, op, rho: float, tol: float = DEFAULT_TOLERANCE, max_widenings: int = MAX_WIDENINGS):
         if not (np.isfinite(tol) and 0 < tol < 1):
             raise ValueError(f"regularize: the Chebyshev tolerance must be in (0, 1), got {tol}")
         self.op, self.rho, self.tol = op, SPECTRAL_MARGIN * float(rho), float(tol)
+        self.max_widenings = int(max_widenings)
+        self.evaluations = self.widenings = 0
         shape = op.work.extended.shape
         self.buffers = [np.empty(shape) for _ in range(3)]
         self.av = np.empty(shape)
@@ -61,7 +74,37 @@ class ChebyshevExponential:
         return len(chebyshev_coefficients(0.5 * t * self.rho, self.tol)) - 1
 
     def __call__(self, u, t: float, out, step: int):
-        """Write exp(t A) u into ``out``; returns the number of operator evaluations."""
+        """Write exp(t A) u into ``out``; returns the number of operator evaluations (every attempt)."""
+        spent = 0
+        while True:
+            grown, k, degree = self._polynomial(u, t, out)
+            spent += k
+            if grown is None:
+                self.evaluations += spent
+                return spent
+            # the grown term is nearly an eigenvector outside the interval: one evaluation measures it
+            v = grown / np.sqrt(np.sum(grown * grown, axis=0))
+            self.op(v, self.av)
+            spent += 1
+            real = float(np.max(np.sum(v * self.av, axis=0)))
+            magnitude = float(np.max(np.sqrt(np.sum(self.av * self.av, axis=0))))
+            where = (f"regularize: the Chebyshev polynomial of the {self.op.flow.name} flow grew beyond "
+                     f"{GROWTH_LIMIT:.0e} times the data at term {k} of {degree} (step {step}): the operator has ")
+            if not (np.isfinite(real) and np.isfinite(magnitude)):
+                raise FloatingPointError(where + f"eigenvalues outside [-{self.rho:.4g}, 0]; use scheme='rkl2'")
+            if real >= 0.0:
+                raise FloatingPointError(where + f"an eigenvalue with a positive real part (about {real:.3g}), a "
+                                         f"growing mode no interval covers (see the level set's fold report); "
+                                         f"use a finer spacing")
+            if self.widenings >= self.max_widenings:
+                raise FloatingPointError(where + f"eigenvalues outside [-{self.rho:.4g}, 0] after "
+                                         f"{self.widenings} widenings; use scheme='rkl2'")
+            self.widenings += 1
+            self.rho = max(SPECTRAL_MARGIN * magnitude, 1.25 * self.rho)
+
+    def _polynomial(self, u, t, out):
+        """One attempt on the current interval: (None, evaluations, degree), or (the grown term, evaluations,
+        degree) if T_k left the growth bound."""
         c = chebyshev_coefficients(0.5 * t * self.rho, self.tol)
         scale = 2.0 / self.rho
         t_km1, t_k, t_next = self.buffers
@@ -76,9 +119,7 @@ class ChebyshevExponential:
             chebyshev_step(2.0 * scale, self.av, t_k, t_km1, float(c[k]), t_next, out)
             t_km1, t_k, t_next = t_k, t_next, t_km1
             if k % 16 == 0 and not float(np.max(np.abs(t_k))) < bound:
-                raise FloatingPointError(
-                    f"regularize: the Chebyshev polynomial of the {self.op.flow.name} flow grew beyond "
-                    f"{GROWTH_LIMIT:.0e} times the data at term {k} of {len(c) - 1} (step {step}): the operator has "
-                    f"eigenvalues outside [-{self.rho:.4g}, 0]; use scheme='rkl2'")
+                self.buffers = [t_km1, t_k, t_next]
+                return t_k, k, len(c) - 1
         self.buffers = [t_km1, t_k, t_next]
-        return len(c) - 1
+        return None, len(c) - 1, len(c) - 1

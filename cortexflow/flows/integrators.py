@@ -75,6 +75,10 @@ class Integrator:
         """What the run's :class:`~cortexflow.flows.stepping.FlowResult` reports of the integrator."""
         return {}
 
+    def evaluations(self, schedule: Schedule, steps: int) -> int:
+        """Operator evaluations of ``steps`` steps of ``schedule`` (more where a step can be retaken)."""
+        return steps * schedule.stages
+
 
 def _steps_to(time, step):
     # an absurd time (1e300) over a small step overflows to inf: count it as the largest float
@@ -365,6 +369,13 @@ class Chebyshev(Integrator):
     def step(self, op, u, dt, out):
         self._steps += 1
         self._exponential(u, dt, out, self._steps)
+
+    def diagnostics(self):
+        """The interval's end at the run's end and how often a step widened it."""
+        return {"spectral_interval": float(self._exponential.rho), "widenings": int(self._exponential.widenings)}
+
+    def evaluations(self, schedule, steps):
+        return self._exponential.evaluations
 
 
 #: the time integrators by name (``regularize(scheme=...)``)

@@ -325,7 +325,7 @@ def _run(op, integrator: Integrator, plan: Schedule, u, time, dt_euler, record_e
     result = FlowResult(u=final, times=times, energies=np.asarray(energies), residuals=np.asarray(residuals),
                         dt=plan.dt, stages=plan.stages, steps=len(times) - 1, stop_reason=stop_reason,
                         seconds=seconds, dt_euler=dt_euler, scheme=integrator.name, flow=flow.name,
-                        parameters=flow.parameters(), evaluations=(len(times) - 1) * plan.stages,
+                        parameters=flow.parameters(), evaluations=integrator.evaluations(plan, len(times) - 1),
                         limited=op.limiter is not None,
                         largest_clip=0.0 if op.limiter is None else op.limiter.largest_clip,
                         diagnostics=integrator.diagnostics())
