@@ -4,7 +4,9 @@
     python benchmarks/bench_accuracy.py --surfaces pial_left --spacing 1.0 0.75 0.5
     python benchmarks/bench_accuracy.py --flows beltrami tv --surfaces pial_left
     python benchmarks/bench_accuracy.py --normal-subdivisions 0           # the projection's earlier normal field
+    python benchmarks/bench_accuracy.py --projection polyhedral           # libigl's closest points, no tilt
     python benchmarks/bench_accuracy.py --surfaces pial_right --allow-self-intersections   # 4 faces intersect
+    python benchmarks/bench_accuracy.py --reference-surface butterfly     # the smooth surface through the vertices
 
 Fields (range about 3): ``space``, products of cosines of wavelength 45-60 mm in the
 coordinates of space (nearly equal on the two banks of a sulcus); ``sphere`` and
@@ -14,7 +16,9 @@ across the banks. Reference: the same flow by linear finite elements on the poly
 subdivided ``--refine`` times (``data_synth.mesh_flows``), from the same piecewise-linear
 initial function; the coarser subdivisions are reported against it (refine 0 is what a
 cotangent Laplacian on the input mesh gives, and refine - 1 vs refine shows how converged
-the reference is).
+the reference is). ``--reference-surface butterfly`` solves instead on the smooth butterfly
+surface through the same vertices (same connectivity and parameters), to tell the error of the
+facets' sharp edges from the flow's.
 
 Every case runs the user's path, ``mesh.regularize_vertices`` (the band result sampled at the
 vertices). Error: relative L2 norm over the vertices of u - u_ref, divided by that of the
@@ -27,7 +31,9 @@ nodes within one spacing of the surface against the reference there, over the re
 change there), which is the flow's error before any transfer back; the round trip (mesh ->
 band -> mesh of u0 itself, no flow); the error's distribution over the distance to the opposite
 bank (``by_gap``: per bin of the nearer of the two normal rays' gaps, the fraction of the
-vertices and their share of the squared error); and, for heat, the leak across sulci
+vertices and their share of the squared error) and over the tilt of the smooth projection's
+normals from the facets (``by_tilt``: per bin of the largest angle between a vertex's normal and
+its faces' normals); and, for heat, the leak across sulci
 (``data_synth.surfaces.sulcal_probe``: the largest value on the opposite banks above the
 reference's). Every reference and every band case runs in a fresh process (peak memory is its
 own); a table, then one JSON line per case.
@@ -76,7 +82,7 @@ def _flow_parameters(flow):
     return {"beta": BELTRAMI_BETA} if flow == "beltrami" else ({"epsilon": TV_EPSILON} if flow == "tv" else {})
 
 
-def _reference(surface, flow, refine, steps):
+def _reference(surface, flow, refine, steps, reference_surface="polyhedron"):
     """Reference solutions: vertex values at every refine level up to ``refine``, the full solution at ``refine``."""
     from data_synth.mesh_flows import mesh_flow_reference
     from data_synth.surfaces import sulcal_probe
@@ -92,25 +98,27 @@ def _reference(surface, flow, refine, steps):
     levels, seconds = {}, {}
     for r in range(refine + 1):
         t0 = time.perf_counter()
-        sol = mesh_flow_reference(v, f, u0, flow, FLOW_TIME[flow], refine=r, steps=steps, **_flow_parameters(flow))
+        sol = mesh_flow_reference(v, f, u0, flow, FLOW_TIME[flow], refine=r, steps=steps, surface=reference_surface,
+                                  **_flow_parameters(flow))
         seconds[r] = round(time.perf_counter() - t0, 1)
         levels[r] = sol.at_vertices(len(v))
     return {"levels": levels, "solution": sol, "seconds": seconds, "total_seconds": time.perf_counter() - start,
             "peak_rss_MB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
-def _cached_reference(cache, ctx, surface, flow, refine, steps):
+def _cached_reference(cache, ctx, surface, flow, refine, steps, reference_surface="polyhedron"):
     """:func:`_reference` in a fresh process, or from ``cache`` if it was computed before with the same inputs."""
     path = None
     if cache:
         os.makedirs(cache, exist_ok=True)
         params = "_".join(f"{k}{v}" for k, v in _flow_parameters(flow).items())
-        path = os.path.join(cache, f"{surface}_{flow}{params}_t{FLOW_TIME[flow]}_refine{refine}_steps{steps}.pkl")
+        on = "" if reference_surface == "polyhedron" else f"_{reference_surface}"
+        path = os.path.join(cache, f"{surface}{on}_{flow}{params}_t{FLOW_TIME[flow]}_refine{refine}_steps{steps}.pkl")
         if os.path.exists(path):
             with open(path, "rb") as fh:
                 return pickle.load(fh)
     with ctx.Pool(1) as pool:
-        reference = pool.apply(_reference, (surface, flow, refine, steps))
+        reference = pool.apply(_reference, (surface, flow, refine, steps, reference_surface))
     if path:
         with open(path + ".part", "wb") as fh:
             pickle.dump(reference, fh)
@@ -125,17 +133,36 @@ def _rel(out, ref, u0):
 GAP_BINS = (0.0, 2.0, 5.0, 10.0, np.inf)  # mm, distance to the opposite bank (the nearer of the two rays)
 
 
-def _by_gap(err, gap):
-    """Per bin of ``GAP_BINS``: the fraction of the vertices and their share of the squared error."""
+TILT_BINS = (0.0, 15.0, 25.0, 40.0, 180.0)  # degrees, the largest angle between a vertex normal and its faces'
+
+
+def _binned(err, key, bins):
+    """Per bin of ``key``: the fraction of the vertices and their share of the squared error."""
     total = float(err @ err)
     out = {}
-    for lo, hi in zip(GAP_BINS[:-1], GAP_BINS[1:]):
-        sel = (gap >= lo) & (gap < hi)
+    for lo, hi in zip(bins[:-1], bins[1:]):
+        sel = (key >= lo) & (key < hi)
         out[f"{lo:g}-{hi:g}"] = [round(float(sel.mean()), 3), round(float(err[sel] @ err[sel]) / total, 3)]
     return out
 
 
-def _case(surface, spacing, flow, reference, normal_subdivisions, allow_self_intersections=False):
+def _vertex_tilt(v, f):
+    """Per vertex, the largest angle (degrees) between its normal and the normals of its faces: how far
+    the smooth projection's interpolated normals lean from the facets there (half a dihedral angle, about)."""
+    import igl
+
+    from cortexflow.mesh.levelset import vertex_normals
+
+    vn = vertex_normals(v, f)
+    fn = np.asarray(igl.per_face_normals(v, f, np.array([0.0, 0.0, 1.0])))
+    tilt = np.zeros(len(v))
+    for corner in range(3):
+        angle = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", vn[f[:, corner]], fn), -1.0, 1.0)))
+        np.maximum.at(tilt, f[:, corner], angle)
+    return tilt
+
+
+def _case(surface, spacing, flow, reference, level_set_options):
     from cortexflow import Beltrami, Heat, TotalVariation
     from cortexflow.mesh import mesh_level_set, regularize_vertices
     from cortexflow.mesh.transfer import band_to_vertices, vertex_to_band
@@ -144,9 +171,7 @@ def _case(surface, spacing, flow, reference, normal_subdivisions, allow_self_int
     v, f, sphere = _surface(surface)
     u0 = _fields(v, sphere)
     t0 = time.perf_counter()
-    kwargs = {} if normal_subdivisions is None else {"normal_subdivisions": normal_subdivisions}
-    ls = mesh_level_set(v, f, spacing, name=f"fsaverage5 {surface}",
-                        allow_self_intersections=allow_self_intersections, **kwargs)
+    ls = mesh_level_set(v, f, spacing, name=f"fsaverage5 {surface}", **level_set_options)
     seconds_ls = time.perf_counter() - t0
     flow_obj = {"heat": Heat(), "beltrami": Beltrami(BELTRAMI_BETA), "tv": TotalVariation(TV_EPSILON)}[flow]
     sol, levels = reference["solution"], reference["levels"]
@@ -173,8 +198,10 @@ def _case(surface, spacing, flow, reference, normal_subdivisions, allow_self_int
     sampled = band_to_vertices(ls, ref_cp, limited)
     transferred = u0 + band_to_vertices(ls, ref_cp - b0, limited)
     gap = np.minimum(ls.folds.gap_outside, ls.folds.gap_inside)
+    tilt = _vertex_tilt(v, f)
     row = {"surface": surface, "spacing_mm": spacing, "flow": flow, "time_mm2": FLOW_TIME[flow],
            **_flow_parameters(flow), "band_nodes": len(ls.band), "normal_subdivisions": ls.normal_subdivisions,
+           "projection": level_set_options.get("projection", "smooth"),
            "n_polyhedral": ls.n_polyhedral, "reference_refine": top,
            "seconds_level_set": round(seconds_ls, 1), "seconds_flow": round(seconds_flow, 1),
            "steps": [r.steps for r in runs], "stages": [r.stages for r in runs], "limited": limited,
@@ -192,7 +219,8 @@ def _case(surface, spacing, flow, reference, normal_subdivisions, allow_self_int
             "band": round(float(np.linalg.norm(eu[:, j] - ref_band[:, j])
                                 / np.linalg.norm(ref_band[:, j] - b0[near, j])), 4),
             "amplitude": round(float((out[:, j] - a) @ (r - a) / ((r - a) @ (r - a))), 4),
-            "by_gap": _by_gap(out[:, j] - r, gap),
+            "by_gap": _binned(out[:, j] - r, gap, GAP_BINS),
+            "by_tilt": _binned(out[:, j] - r, tilt, TILT_BINS),
             **{f"mesh_refine{k}": round(_rel(levels[k][:, j], r, a), 4) for k in range(top)}}
     if flow == "heat":
         bumps, opposite, seeds = sulcal_probe(v, f, ls.folds.gap_outside)
@@ -214,24 +242,31 @@ def main(argv=None):
     parser.add_argument("--steps", type=int, default=80, help="Crank-Nicolson steps of the reference")
     parser.add_argument("--normal-subdivisions", type=int, default=None,
                         help="passed to mesh_level_set (default: its own choice)")
+    parser.add_argument("--projection", choices=["smooth", "polyhedral"], default="smooth",
+                        help="passed to mesh_level_set")
     parser.add_argument("--allow-self-intersections", action="store_true",
                         help="build level sets of meshes with intersecting faces (fsaverage5's right pial has 4)")
+    parser.add_argument("--reference-surface", choices=["polyhedron", "butterfly"], default="polyhedron",
+                        help="the polyhedron itself (default) or the smooth butterfly surface through its vertices")
     parser.add_argument("--cache", default=None,
                         help="directory where references are kept between runs (computed if missing)")
     args = parser.parse_args(argv)
     ctx = mp.get_context("spawn")
+    options = {"projection": args.projection, "allow_self_intersections": args.allow_self_intersections}
+    if args.normal_subdivisions is not None:
+        options["normal_subdivisions"] = args.normal_subdivisions
     rows = []
     for surface in args.surfaces:
         for flow in args.flows:
             refine = args.refine if args.refine is not None else (3 if flow == "heat" else 2)
-            reference = _cached_reference(args.cache, ctx, surface, flow, refine, args.steps)
+            reference = _cached_reference(args.cache, ctx, surface, flow, refine, args.steps, args.reference_surface)
             print(f"# reference {surface} {flow}: refine 0..{refine} in {reference['seconds']} s, "
                   f"peak RSS {reference['peak_rss_MB']:.0f} MB", flush=True)
             for h in args.spacing:
                 with ctx.Pool(1) as pool:
-                    row = pool.apply(_case, (surface, h, flow, reference, args.normal_subdivisions,
-                                             args.allow_self_intersections))
+                    row = pool.apply(_case, (surface, h, flow, reference, options))
                 row["seconds_reference"] = reference["seconds"]
+                row["reference_surface"] = args.reference_surface
                 rows.append(row)
                 print(json.dumps(row), flush=True)
     cols = ["error", "error_change_route", "sampling", "transfer_change", "band", "round_trip", "amplitude",

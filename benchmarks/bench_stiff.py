@@ -245,7 +245,8 @@ def linear(spacing=0.75, time_=100.0, channels=4, stages=(20, 30)):
         results[label] = band_to_vertices(ls, res.u)
         rows.append({"case": "linear", "method": label, "spacing": spacing, "time": time_, "band_points": len(bm),
                      "channels": channels, "steps": res.steps, "stages": res.stages,
-                     "evaluations": res.steps * res.stages, "seconds": seconds, "load": _load()})
+                     "evaluations": res.evaluations, "widenings": res.diagnostics.get("widenings", 0),
+                     "seconds": seconds, "load": _load()})
     reference = results["rkl2 4x steps"]
     change = np.linalg.norm(reference - vertex_data)
     for r in rows[1:]:
@@ -267,8 +268,9 @@ def _row(r):
                 f"{r['input_range'][1]:.3f}]  largest clip {r['largest_clip']:.3g}  worst vertex "
                 f"{r['worst_vertex'][0]:.2f} -> {r['worst_vertex'][1]:.2f}  {r['seconds']:6.1f} s  load {r['load']}")
     if r["case"] == "linear":
-        return (f"heat {r['method']:<16} {r['steps']:>3} steps x {r['stages']:>3} = {r['evaluations']:>4} evaluations "
-                f"of {r['channels']} channels  {r['seconds']:7.1f} s  error of the change vs rkl2 4x "
+        widened = f" (interval widened {r['widenings']}x)" if r["widenings"] else ""
+        return (f"heat {r['method']:<16} {r['steps']:>3} steps x {r['stages']:>3}: {r['evaluations']:>4} evaluations"
+                f"{widened} of {r['channels']} channels  {r['seconds']:7.1f} s  error of the change vs rkl2 4x "
                 f"{r['error_vs_rkl2_4x']:.2e}, vs chebyshev {r['error_vs_chebyshev']:.2e}  load {r['load']}")
     if r["case"] == "cortex":
         return (f"{r['flow']:<16} {r['scheme']:<13} {r['steps']:>3} steps x {r['stages']:>2} "

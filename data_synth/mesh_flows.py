@@ -15,6 +15,12 @@ Discretisation (P1 elements, gradients constant per face, lumped Voronoi mass M)
   ``gamma = 1 + beta^2 |grad u|^2``, i.e. ``M_g u_t = -K(gamma^-1/2) u`` where M_g is the mass
   weighted by the area-averaged ``gamma^1/2`` at the vertices.
 
+``surface="butterfly"`` solves on a smooth surface through the same vertices instead: the same
+subdivided connectivity and parameters (parent face, barycentric coordinates), with the new
+vertices placed by pymeshlab's butterfly scheme level by level (interpolating: the original
+vertices stay; smooth where the valences are regular, as on fsaverage's icosahedral meshes). It
+tells an error that comes from the facets' sharp edges from one of the flow itself.
+
 Time stepping is Crank-Nicolson; for the nonlinear flows the coefficients of a step are taken
 at the extrapolated midpoint state (3 u_n - u_{n-1}) / 2 (second order, one factorisation per
 step).
@@ -27,9 +33,10 @@ import numpy as np
 
 from cortexflow.mesh.subdivision import Subdivision, midpoint_subdivision, to_children
 
-__all__ = ["MeshSolution", "mesh_flow_reference"]
+__all__ = ["MeshSolution", "mesh_flow_reference", "butterfly_subdivision"]
 
 FLOWS = ("heat", "tv", "beltrami")
+SURFACES = ("polyhedron", "butterfly")
 
 
 @dataclass
@@ -85,8 +92,45 @@ def _face_gradients(v, f, u, area2):
     return sum(g[:, :, None] * u[f[:, k]][:, None, :] for k, g in enumerate(grads)) / area2[:, None, None]
 
 
+def _butterfly_level(v, f):
+    """One butterfly subdivision of (v, f) with the vertices numbered as :func:`midpoint_subdivision` does."""
+    import pymeshlab
+
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(v, f))
+    ms.meshing_surface_subdivision_butterfly(iterations=1, threshold=pymeshlab.PercentageValue(0))
+    vb, fb = ms.current_mesh().vertex_matrix(), ms.current_mesh().face_matrix().astype(np.int64)
+    n = len(v)
+    if len(vb) != n + len(np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), 1), axis=0)) \
+            or not np.array_equal(vb[:n], v):
+        raise RuntimeError("butterfly_subdivision: pymeshlab did not split every edge once and keep the vertices")
+    # a new vertex is the one of its edge: its two neighbours among the old vertices
+    pairs = np.concatenate([fb[:, [i, j]] for i in range(3) for j in range(3) if i != j])
+    pairs = np.unique(pairs[(pairs[:, 0] >= n) & (pairs[:, 1] < n)], axis=0)
+    ends = pairs[:, 1].reshape(-1, 2)
+    if not np.array_equal(pairs[::2, 0], pairs[1::2, 0]) or len(ends) != len(vb) - n:
+        raise RuntimeError("butterfly_subdivision: a new vertex is not on exactly one edge")
+    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    unique = np.unique(edges, axis=0)
+    rank = np.searchsorted(unique[:, 0] * n + unique[:, 1], ends.min(1) * n + ends.max(1))
+    out = np.empty_like(vb)
+    out[:n] = v
+    out[n + rank] = vb[pairs[::2, 0]]
+    return out
+
+
+def butterfly_subdivision(vertices, faces, levels: int) -> Subdivision:
+    """:func:`midpoint_subdivision`'s connectivity and parameters, vertices on the butterfly surface."""
+    sub = midpoint_subdivision(vertices, faces, levels)
+    v, f = np.asarray(vertices, dtype=float), np.asarray(faces, dtype=np.int64)
+    for _ in range(levels):
+        level = midpoint_subdivision(v, f, 1)
+        v, f = _butterfly_level(v, f), level.faces
+    return Subdivision(v, sub.faces, sub.parent, sub.corners, sub.levels)
+
+
 def mesh_flow_reference(vertices, faces, values, flow: str, time: float, refine: int = 2, steps: int = 80,
-                        beta: float = 1.0, epsilon: float = 1e-2) -> MeshSolution:
+                        beta: float = 1.0, epsilon: float = 1e-2, surface: str = "polyhedron") -> MeshSolution:
     """Solve a flow on the polyhedron subdivided ``refine`` times, from its piecewise-linear values.
 
     Parameters
@@ -103,6 +147,8 @@ def mesh_flow_reference(vertices, faces, values, flow: str, time: float, refine:
         Crank-Nicolson steps.
     beta, epsilon : float
         Beltrami's beta, total variation's epsilon.
+    surface : {"polyhedron", "butterfly"}
+        The polyhedron itself, or the butterfly surface through its vertices (module docstring).
 
     Returns
     -------
@@ -117,7 +163,9 @@ def mesh_flow_reference(vertices, faces, values, flow: str, time: float, refine:
     v0 = np.asarray(vertices, dtype=float)
     f0 = np.asarray(faces, dtype=np.int64)
     u0 = np.asarray(values, dtype=float).reshape(len(v0), -1)
-    sub = midpoint_subdivision(v0, f0, refine)
+    if surface not in SURFACES:
+        raise ValueError(f"mesh_flow_reference: surface must be one of {SURFACES}, got {surface!r}")
+    sub = (midpoint_subdivision if surface == "polyhedron" else butterfly_subdivision)(v0, f0, refine)
     v, f = sub.vertices, sub.faces
     # the same piecewise-linear function: every corner's value from its parent face (any face of a
     # vertex gives the same value)

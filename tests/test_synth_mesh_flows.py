@@ -2,7 +2,8 @@
 import numpy as np
 import pytest
 
-from data_synth.mesh_flows import mesh_flow_reference
+from cortexflow.mesh.subdivision import midpoint_subdivision
+from data_synth.mesh_flows import butterfly_subdivision, mesh_flow_reference
 from data_synth.surfaces import icosphere, mesh_heat_reference, real_spherical_harmonic
 
 
@@ -33,3 +34,25 @@ def test_nonlinear_references_reduce_to_heat_where_they_should(flow):
     # and a steep Beltrami flow (beta large) moves less than heat
     slow = mesh_flow_reference(v, f, y, "beltrami", 0.05, refine=0, steps=20, beta=10.0).u
     assert np.linalg.norm(slow - y[:, None]) < 0.5 * np.linalg.norm(heat - y[:, None])
+
+
+def test_butterfly_reference_is_on_a_smoother_surface_through_the_same_vertices():
+    """The butterfly subdivision keeps the vertices, the connectivity and the parameters of the midpoint one
+    and puts the new vertices on a smooth surface: on an icosphere much nearer the sphere."""
+    v, f = icosphere(2)
+    mid, smooth = midpoint_subdivision(v, f, 2), butterfly_subdivision(v, f, 2)
+    np.testing.assert_array_equal(smooth.faces, mid.faces)
+    np.testing.assert_array_equal(smooth.parent, mid.parent)
+    np.testing.assert_array_equal(smooth.vertices[:len(v)], v)
+    off_mid = np.abs(np.linalg.norm(mid.vertices, axis=1) - 1).max()
+    off_smooth = np.abs(np.linalg.norm(smooth.vertices, axis=1) - 1).max()
+    assert off_smooth < 0.2 * off_mid
+    # and its area (what the intrinsic flows feel) is nearer the sphere's
+    areas = [0.5 * np.linalg.norm(np.cross(m.vertices[m.faces[:, 1]] - m.vertices[m.faces[:, 0]],
+                                           m.vertices[m.faces[:, 2]] - m.vertices[m.faces[:, 0]]), axis=1).sum()
+             for m in (mid, smooth)]
+    assert abs(areas[1] - 4 * np.pi) < 0.2 * abs(areas[0] - 4 * np.pi)
+    y = real_spherical_harmonic(2, 1, v)
+    t = 0.05
+    with pytest.raises(ValueError, match="surface must be one of"):
+        mesh_flow_reference(v, f, y, "heat", t, surface="loop")
