@@ -7,6 +7,7 @@
     python benchmarks/bench_accuracy.py --projection polyhedral           # libigl's closest points, no tilt
     python benchmarks/bench_accuracy.py --surfaces pial_right --allow-self-intersections   # 4 faces intersect
     python benchmarks/bench_accuracy.py --reference-surface butterfly     # the smooth surface through the vertices
+    python benchmarks/bench_accuracy.py --reference-surface butterfly --input-refine 1   # its finer facets as input
 
 Fields (range about 3): ``space``, products of cosines of wavelength 45-60 mm in the
 coordinates of space (nearly equal on the two banks of a sulcus); ``sphere`` and
@@ -18,7 +19,9 @@ initial function; the coarser subdivisions are reported against it (refine 0 is 
 cotangent Laplacian on the input mesh gives, and refine - 1 vs refine shows how converged
 the reference is). ``--reference-surface butterfly`` solves instead on the smooth butterfly
 surface through the same vertices (same connectivity and parameters), to tell the error of the
-facets' sharp edges from the flow's.
+facets' sharp edges from the flow's; ``--input-refine k`` builds the band from that surface's
+k-th butterfly refinement (4^k times the faces, milder angles between them), with the same
+piecewise-linear fields, compared at the input's vertices.
 
 Every case runs the user's path, ``mesh.regularize_vertices`` (the band result sampled at the
 vertices). Error: relative L2 norm over the vertices of u - u_ref, divided by that of the
@@ -162,16 +165,37 @@ def _vertex_tilt(v, f):
     return tilt
 
 
-def _case(surface, spacing, flow, reference, level_set_options):
+def _case(surface, spacing, flow, reference, level_set_options, input_refine=0):
     from cortexflow import Beltrami, Heat, TotalVariation
-    from cortexflow.mesh import mesh_level_set, regularize_vertices
+    from cortexflow.mesh import fold_report, mesh_level_set, regularize_vertices
     from cortexflow.mesh.transfer import band_to_vertices, vertex_to_band
+    from data_synth.mesh_flows import butterfly_subdivision, subdivided_values
     from data_synth.surfaces import sulcal_probe
 
     v, f, sphere = _surface(surface)
     u0 = _fields(v, sphere)
+    n = len(v)
+    # the mesh the band is built from: the input, or its butterfly refinement (the reference's surface, finer
+    # facets), carrying the same piecewise-linear functions; results are compared at the input's vertices
+    if input_refine:
+        sub = butterfly_subdivision(v, f, input_refine)
+        mesh_v, mesh_f = sub.vertices, sub.faces
+
+        def on_mesh(x):
+            return subdivided_values(sub, f, x)
+
+        def parents(face, bary):
+            return sub.to_parents(face, bary)
+    else:
+        mesh_v, mesh_f = v, f
+
+        def on_mesh(x):
+            return x
+
+        def parents(face, bary):
+            return face, bary
     t0 = time.perf_counter()
-    ls = mesh_level_set(v, f, spacing, name=f"fsaverage5 {surface}", **level_set_options)
+    ls = mesh_level_set(mesh_v, mesh_f, spacing, name=f"fsaverage5 {surface}", **level_set_options)
     seconds_ls = time.perf_counter() - t0
     flow_obj = {"heat": Heat(), "beltrami": Beltrami(BELTRAMI_BETA), "tv": TotalVariation(TV_EPSILON)}[flow]
     sol, levels = reference["solution"], reference["levels"]
@@ -180,28 +204,31 @@ def _case(surface, spacing, flow, reference, level_set_options):
     ref = levels[top][:, :m]
     t0 = time.perf_counter()
     # the user's path (mesh.regularize_vertices); nonlinear flows act on each field alone: one frame per field
-    frames = u0[None] if flow == "heat" else u0.T[:, :, None]
+    u_mesh = on_mesh(u0)
+    frames = u_mesh[None] if flow == "heat" else u_mesh.T[:, :, None]
     out, runs = regularize_vertices(ls, frames, flow_obj, FLOW_TIME[flow])
-    out = out[0] if flow == "heat" else out[:, :, 0].T
+    out = (out[0] if flow == "heat" else out[:, :, 0].T)[:n]
     seconds_flow = time.perf_counter() - t0
     ub = runs[0].u  # (N, m): the fields' columns in order either way
-    b0 = vertex_to_band(ls, u0)
-    back = band_to_vertices(ls, b0)
+    b0 = vertex_to_band(ls, u_mesh)
+    back = band_to_vertices(ls, b0)[:n]
     near = np.abs(ls.distance) <= ls.spacing
-    ref_band = sol.at(ls.closest_face[near], ls.barycentric[near])[:, :m]
+    cp_face, cp_bary = parents(ls.closest_face, ls.barycentric)
+    ref_band = sol.at(cp_face[near], cp_bary[near])[:, :m]
     eu = ls.manifold.extend(ub)[near]
     limited = runs[0].limited
     # the other way back: the input plus the band's change sampled (a zero-time flow is then the identity)
-    out_change = u0 + band_to_vertices(ls, ub - b0, limited)
+    out_change = u0 + band_to_vertices(ls, ub - b0, limited)[:n]
     # the reference put on the band at its closest points and sampled back, as the field and as its change
-    ref_cp = sol.at(ls.closest_face, ls.barycentric)[:, :m]
-    sampled = band_to_vertices(ls, ref_cp, limited)
-    transferred = u0 + band_to_vertices(ls, ref_cp - b0, limited)
-    gap = np.minimum(ls.folds.gap_outside, ls.folds.gap_inside)
-    tilt = _vertex_tilt(v, f)
+    ref_cp = sol.at(cp_face, cp_bary)[:, :m]
+    sampled = band_to_vertices(ls, ref_cp, limited)[:n]
+    transferred = u0 + band_to_vertices(ls, ref_cp - b0, limited)[:n]
+    gap = np.minimum(ls.folds.gap_outside, ls.folds.gap_inside)[:n]
+    tilt = _vertex_tilt(mesh_v, mesh_f)[:n]
     row = {"surface": surface, "spacing_mm": spacing, "flow": flow, "time_mm2": FLOW_TIME[flow],
            **_flow_parameters(flow), "band_nodes": len(ls.band), "normal_subdivisions": ls.normal_subdivisions,
-           "projection": level_set_options.get("projection", "smooth"),
+           "projection": level_set_options.get("projection", "smooth"), "input_refine": input_refine,
+           "mesh_vertices": len(mesh_v),
            "n_polyhedral": ls.n_polyhedral, "reference_refine": top,
            "seconds_level_set": round(seconds_ls, 1), "seconds_flow": round(seconds_flow, 1),
            "steps": [r.steps for r in runs], "stages": [r.stages for r in runs], "limited": limited,
@@ -223,8 +250,10 @@ def _case(surface, spacing, flow, reference, level_set_options):
             "by_tilt": _binned(out[:, j] - r, tilt, TILT_BINS),
             **{f"mesh_refine{k}": round(_rel(levels[k][:, j], r, a), 4) for k in range(top)}}
     if flow == "heat":
-        bumps, opposite, seeds = sulcal_probe(v, f, ls.folds.gap_outside)
-        leak = regularize_vertices(ls, bumps[None, :, None], Heat(), FLOW_TIME[flow])[0][0, :, 0]
+        # the reference's probe (gaps of the input mesh at spacing 1, as in _reference)
+        bumps, opposite, seeds = sulcal_probe(v, f, ls.folds.gap_outside if not input_refine
+                                              else fold_report(v, f, 1.0, 1.0).gap_outside)
+        leak = regularize_vertices(ls, on_mesh(bumps[:, None])[None], Heat(), FLOW_TIME[flow])[0][0, :n, 0]
         leak_ref = levels[top][:, m]
         row.update({"leak_seeds": len(seeds), "leak_max_band": round(float(leak[opposite].max()), 4),
                     "leak_max_reference": round(float(leak_ref[opposite].max()), 4),
@@ -248,6 +277,9 @@ def main(argv=None):
                         help="build level sets of meshes with intersecting faces (fsaverage5's right pial has 4)")
     parser.add_argument("--reference-surface", choices=["polyhedron", "butterfly"], default="polyhedron",
                         help="the polyhedron itself (default) or the smooth butterfly surface through its vertices")
+    parser.add_argument("--input-refine", type=int, default=0,
+                        help="build the band from the mesh refined this many times by butterfly subdivision "
+                             "(use with --reference-surface butterfly: the same surface with finer facets)")
     parser.add_argument("--cache", default=None,
                         help="directory where references are kept between runs (computed if missing)")
     args = parser.parse_args(argv)
@@ -264,7 +296,7 @@ def main(argv=None):
                   f"peak RSS {reference['peak_rss_MB']:.0f} MB", flush=True)
             for h in args.spacing:
                 with ctx.Pool(1) as pool:
-                    row = pool.apply(_case, (surface, h, flow, reference, options))
+                    row = pool.apply(_case, (surface, h, flow, reference, options, args.input_refine))
                 row["seconds_reference"] = reference["seconds"]
                 row["reference_surface"] = args.reference_surface
                 rows.append(row)

@@ -33,7 +33,7 @@ import numpy as np
 
 from cortexflow.mesh.subdivision import Subdivision, midpoint_subdivision, to_children
 
-__all__ = ["MeshSolution", "mesh_flow_reference", "butterfly_subdivision"]
+__all__ = ["MeshSolution", "mesh_flow_reference", "butterfly_subdivision", "subdivided_values"]
 
 FLOWS = ("heat", "tv", "beltrami")
 SURFACES = ("polyhedron", "butterfly")
@@ -129,6 +129,17 @@ def butterfly_subdivision(vertices, faces, levels: int) -> Subdivision:
     return Subdivision(v, sub.faces, sub.parent, sub.corners, sub.levels)
 
 
+def subdivided_values(sub: Subdivision, faces, values) -> np.ndarray:
+    """The piecewise-linear function of vertex ``values`` (V, m) on ``faces`` at the vertices of ``sub``, (V', m):
+    every corner's value from its parent face (any face of a vertex gives the same value)."""
+    f0 = np.asarray(faces, dtype=np.int64)
+    u0 = np.asarray(values, dtype=float)
+    out = np.empty((len(sub.vertices), u0.shape[1]))
+    for k in range(3):
+        out[sub.faces[:, k]] = np.einsum("nk,nkm->nm", sub.corners[:, k], u0[f0[sub.parent]])
+    return out
+
+
 def mesh_flow_reference(vertices, faces, values, flow: str, time: float, refine: int = 2, steps: int = 80,
                         beta: float = 1.0, epsilon: float = 1e-2, surface: str = "polyhedron") -> MeshSolution:
     """Solve a flow on the polyhedron subdivided ``refine`` times, from its piecewise-linear values.
@@ -167,11 +178,7 @@ def mesh_flow_reference(vertices, faces, values, flow: str, time: float, refine:
         raise ValueError(f"mesh_flow_reference: surface must be one of {SURFACES}, got {surface!r}")
     sub = (midpoint_subdivision if surface == "polyhedron" else butterfly_subdivision)(v0, f0, refine)
     v, f = sub.vertices, sub.faces
-    # the same piecewise-linear function: every corner's value from its parent face (any face of a
-    # vertex gives the same value)
-    cols = np.empty((len(v), u0.shape[1]))
-    for k in range(3):
-        cols[f[:, k]] = np.einsum("nk,nkm->nm", sub.corners[:, k], u0[f0[sub.parent]])
+    cols = subdivided_values(sub, f0, u0)
     n = len(v)
     cot = np.asarray(igl.cotmatrix_entries(v, f))
     area2 = np.asarray(igl.doublearea(v, f))
