@@ -22,8 +22,9 @@ vertices stay; smooth where the valences are regular, as on fsaverage's icosahed
 tells an error that comes from the facets' sharp edges from one of the flow itself.
 
 Time stepping is Crank-Nicolson; for the nonlinear flows the coefficients of a step are taken
-at the extrapolated midpoint state (3 u_n - u_{n-1}) / 2 (second order, one factorisation per
-step).
+at the extrapolated midpoint state (3 u_n - u_{n-1}) / 2 (second order; each step's symmetric
+positive definite system solved by Jacobi-preconditioned conjugate gradients to a relative
+residual of 1e-12; heat: one factorisation for all steps).
 """
 from __future__ import annotations
 
@@ -37,6 +38,7 @@ __all__ = ["MeshSolution", "mesh_flow_reference", "butterfly_subdivision", "subd
 
 FLOWS = ("heat", "tv", "beltrami")
 SURFACES = ("polyhedron", "butterfly")
+SOLVE_TOLERANCE = 1e-12  # relative residual of the nonlinear flows' conjugate-gradient solves
 
 
 @dataclass
@@ -167,7 +169,7 @@ def mesh_flow_reference(vertices, faces, values, flow: str, time: float, refine:
     """
     import igl
     import scipy.sparse as sp
-    from scipy.sparse.linalg import splu
+    from scipy.sparse.linalg import cg, splu
 
     if flow not in FLOWS:
         raise ValueError(f"mesh_flow_reference: flow must be one of {FLOWS}, got {flow!r}")
@@ -210,7 +212,14 @@ def mesh_flow_reference(vertices, faces, values, flow: str, time: float, refine:
                 m_diag = mass * num / den
             K = _stiffness(cot, f, n, weight)
             M = sp.diags(m_diag)
-            new = splu((M + 0.5 * dt * K).tocsc()).solve((M - 0.5 * dt * K) @ u)
+            # M + dt/2 K is symmetric positive definite and, at these steps, well conditioned: conjugate
+            # gradients with its diagonal converge in tens of iterations where a factorisation per step
+            # took 20 s on the pial surface subdivided twice
+            A = (M + 0.5 * dt * K).tocsr()
+            new, info = cg(A, (M - 0.5 * dt * K) @ u, x0=u, rtol=SOLVE_TOLERANCE, atol=0.0,
+                           M=sp.diags(1.0 / A.diagonal()), maxiter=5000)
+            if info != 0:
+                raise RuntimeError(f"mesh_flow_reference: the {flow} step's conjugate gradients did not converge")
             prev, u = u, new
         out[:, j] = u
     return MeshSolution(sub, len(f0), cols, out)
