@@ -175,25 +175,11 @@ def _case(surface, spacing, flow, reference, level_set_options, input_refine=0):
     v, f, sphere = _surface(surface)
     u0 = _fields(v, sphere)
     n = len(v)
-    # the mesh the band is built from: the input, or its butterfly refinement (the reference's surface, finer
-    # facets), carrying the same piecewise-linear functions; results are compared at the input's vertices
-    if input_refine:
-        sub = butterfly_subdivision(v, f, input_refine)
-        mesh_v, mesh_f = sub.vertices, sub.faces
-
-        def on_mesh(x):
-            return subdivided_values(sub, f, x)
-
-        def parents(face, bary):
-            return sub.to_parents(face, bary)
-    else:
-        mesh_v, mesh_f = v, f
-
-        def on_mesh(x):
-            return x
-
-        def parents(face, bary):
-            return face, bary
+    # the mesh the band is built from: the input (no refinement: the identity), or its butterfly refinement
+    # (the reference's surface, finer facets), carrying the same piecewise-linear functions; results are
+    # compared at the input's vertices, which come first
+    sub = butterfly_subdivision(v, f, input_refine)
+    mesh_v, mesh_f = sub.vertices, sub.faces
     t0 = time.perf_counter()
     ls = mesh_level_set(mesh_v, mesh_f, spacing, name=f"fsaverage5 {surface}", **level_set_options)
     seconds_ls = time.perf_counter() - t0
@@ -204,7 +190,7 @@ def _case(surface, spacing, flow, reference, level_set_options, input_refine=0):
     ref = levels[top][:, :m]
     t0 = time.perf_counter()
     # the user's path (mesh.regularize_vertices); nonlinear flows act on each field alone: one frame per field
-    u_mesh = on_mesh(u0)
+    u_mesh = subdivided_values(sub, f, u0)
     frames = u_mesh[None] if flow == "heat" else u_mesh.T[:, :, None]
     out, runs = regularize_vertices(ls, frames, flow_obj, FLOW_TIME[flow])
     out = (out[0] if flow == "heat" else out[:, :, 0].T)[:n]
@@ -213,7 +199,7 @@ def _case(surface, spacing, flow, reference, level_set_options, input_refine=0):
     b0 = vertex_to_band(ls, u_mesh)
     back = band_to_vertices(ls, b0)[:n]
     near = np.abs(ls.distance) <= ls.spacing
-    cp_face, cp_bary = parents(ls.closest_face, ls.barycentric)
+    cp_face, cp_bary = sub.to_parents(ls.closest_face, ls.barycentric)
     ref_band = sol.at(cp_face[near], cp_bary[near])[:, :m]
     eu = ls.manifold.extend(ub)[near]
     limited = runs[0].limited
@@ -250,10 +236,10 @@ def _case(surface, spacing, flow, reference, level_set_options, input_refine=0):
             "by_tilt": _binned(out[:, j] - r, tilt, TILT_BINS),
             **{f"mesh_refine{k}": round(_rel(levels[k][:, j], r, a), 4) for k in range(top)}}
     if flow == "heat":
-        # the reference's probe (gaps of the input mesh at spacing 1, as in _reference)
-        bumps, opposite, seeds = sulcal_probe(v, f, ls.folds.gap_outside if not input_refine
-                                              else fold_report(v, f, 1.0, 1.0).gap_outside)
-        leak = regularize_vertices(ls, on_mesh(bumps[:, None])[None], Heat(), FLOW_TIME[flow])[0][0, :n, 0]
+        # the reference's probe: the input mesh's gaps, as in _reference
+        bumps, opposite, seeds = sulcal_probe(v, f, fold_report(v, f, 1.0, 1.0).gap_outside)
+        leak = regularize_vertices(ls, subdivided_values(sub, f, bumps[:, None])[None], Heat(),
+                                   FLOW_TIME[flow])[0][0, :n, 0]
         leak_ref = levels[top][:, m]
         row.update({"leak_seeds": len(seeds), "leak_max_band": round(float(leak[opposite].max()), 4),
                     "leak_max_reference": round(float(leak_ref[opposite].max()), 4),

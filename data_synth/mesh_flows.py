@@ -103,8 +103,8 @@ def _butterfly_level(v, f):
     ms.meshing_surface_subdivision_butterfly(iterations=1, threshold=pymeshlab.PercentageValue(0))
     vb, fb = ms.current_mesh().vertex_matrix(), ms.current_mesh().face_matrix().astype(np.int64)
     n = len(v)
-    if len(vb) != n + len(np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), 1), axis=0)) \
-            or not np.array_equal(vb[:n], v):
+    unique = np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1), axis=0)
+    if len(vb) != n + len(unique) or not np.array_equal(vb[:n], v):
         raise RuntimeError("butterfly_subdivision: pymeshlab did not split every edge once and keep the vertices")
     # a new vertex is the one of its edge: its two neighbours among the old vertices
     pairs = np.concatenate([fb[:, [i, j]] for i in range(3) for j in range(3) if i != j])
@@ -112,8 +112,6 @@ def _butterfly_level(v, f):
     ends = pairs[:, 1].reshape(-1, 2)
     if not np.array_equal(pairs[::2, 0], pairs[1::2, 0]) or len(ends) != len(vb) - n:
         raise RuntimeError("butterfly_subdivision: a new vertex is not on exactly one edge")
-    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-    unique = np.unique(edges, axis=0)
     rank = np.searchsorted(unique[:, 0] * n + unique[:, 1], ends.min(1) * n + ends.max(1))
     out = np.empty_like(vb)
     out[:n] = v
