@@ -20,9 +20,10 @@ eigenvalue left outside makes ``T_k`` grow exponentially, which is checked every
 never returned. The grown term is then dominated by the eigenvectors outside the interval, so
 one evaluation of A on it measures them: an eigenvalue with a positive real part (a growing
 mode of the band, which no interval covers) is reported as an error; a negative one beyond the
-estimate (20 power iterations can fall short by more than the margin: 8.13 against 9.08 after
-200 on fsaverage5's left pial surface at 1 mm) widens the interval to 1.1 times it and the step
-is computed again, at most ``MAX_WIDENINGS`` times.
+estimate (20 power iterations can fall short by more than the margin, as on fsaverage5's left
+pial surface at 1 mm: ``benchmarks/bench_stiff.py --case linear --spacing 1.0``) widens the
+interval to 1.1 times it, and to at least 1.25 times the previous one (the grown term can hold
+several eigenvectors), and the step is computed again, at most ``MAX_WIDENINGS`` times.
 """
 from __future__ import annotations
 
