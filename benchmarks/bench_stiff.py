@@ -62,6 +62,11 @@ def _krylov(res):
     return int(np.sum(res.diagnostics.get("iterations", 0)))
 
 
+def _solves(res):
+    """Linear solves of a semi-implicit run, retaken steps included (0 for the other schemes)."""
+    return len(res.diagnostics.get("iterations", ()))
+
+
 def _timed(fn, *args, **kwargs):
     start = time.perf_counter()
     value = fn(*args, **kwargs)
@@ -111,7 +116,7 @@ def cortex(spacing=0.75, time_=4.0, implicit_reference=False, preconditioner="ja
         rows.append({
             "case": "cortex", "flow": label, "spacing": spacing, "time": time_, "band_points": len(bm),
             "scheme": res.scheme, "preconditioner": preconditioner if semi else None, "steps": res.steps,
-            "stages": res.stages, "krylov_iterations": _krylov(res), "seconds": seconds,
+            "stages": res.stages, "krylov_iterations": _krylov(res), "solves": _solves(res), "seconds": seconds,
             "error_vs_reference": float(np.linalg.norm(out - ref_out) / np.linalg.norm(ref_out - thickness)),
             "reference": ref_label, "reference_steps": ref.steps, "reference_seconds": ref_seconds,
             "energy_monotone": bool(np.all(np.diff(res.energies) <= 0)),
@@ -147,7 +152,8 @@ def sphere(h=0.05, t=0.02, sigma=0.2, eps=1e-2):
         seconds, res = _timed(cf.regularize, bm, u0, flow, t, record_energy=False, **kw)
         got = bm.sample(res.u, points, bounded=res.limited)[:, 0]
         rows.append({"case": "sphere", "method": label, "h": h, "band_points": len(bm), "steps": res.steps,
-                     "stages": res.stages, "krylov_iterations": _krylov(res), "seconds": seconds,
+                     "stages": res.stages, "krylov_iterations": _krylov(res), "solves": _solves(res),
+                     "seconds": seconds,
                      "ns_per_node": 1e9 * seconds / len(bm),
                      "error_vs_reference": float(np.linalg.norm(got - ref) / change), "load": _load()})
         print(_row(rows[-1]), flush=True)
@@ -274,7 +280,8 @@ def _row(r):
                 f"{r['error_vs_rkl2_4x']:.2e}, vs chebyshev {r['error_vs_chebyshev']:.2e}  load {r['load']}")
     if r["case"] == "cortex":
         return (f"{r['flow']:<16} {r['scheme']:<13} {r['steps']:>3} steps x {r['stages']:>2} "
-                f"(krylov {r['krylov_iterations']:>4})  {r['seconds']:7.1f} s  error {r['error_vs_reference']:.3f} "
+                f"(krylov {r['krylov_iterations']:>4} in {r['solves']:>2} solves)  {r['seconds']:7.1f} s  "
+                f"error {r['error_vs_reference']:.3f} "
                 f"vs {r['reference']} ({r['reference_steps']} steps, {r['reference_seconds']:.0f} s)  "
                 f"range [{r['output_range'][0]:.3f}, {r['output_range'][1]:.3f}] of "
                 f"[{r['input_range'][0]:.3f}, {r['input_range'][1]:.3f}]  energy down {r['energy_monotone']}  "

@@ -104,7 +104,7 @@ def test_a_step_solves_the_frozen_system_to_the_solver_tolerance(preconditioner)
     u = _noisy_cap(bm)[:, None]
     solver = LaggedDiffusivity(ClosestPointOperator(bm, cf.TotalVariation(1e-3), 1), 1e-6, 300, preconditioner)
     dt = 0.01
-    x, its = solver.euler(u, dt, 1)
+    x, its = solver.step(u, None, dt, None, 1)
     n = len(bm)
     system, e, column = np.empty((n, n)), np.zeros((n, 1)), np.empty((n, 1))
     for j in range(n):  # the frozen coefficients of that step are still held
@@ -127,19 +127,20 @@ def test_multigrid_iterations_grow_little_with_one_over_epsilon_where_flat_data_
     for pre in ("jacobi", "multigrid"):
         for eps in (1e-2, 1e-4):
             res = cf.regularize(bm, u0, cf.TotalVariation(eps), 0.02, record_energy=False, preconditioner=pre,
-                                max_iterations=1000)
+                                max_iterations=1000, solver_tol=1e-3)
             its[pre, eps] = res.diagnostics["iterations"].sum()
     growth = {pre: its[pre, 1e-4] / its[pre, 1e-2] for pre in ("jacobi", "multigrid")}
-    assert growth["multigrid"] <= 2.5 < growth["jacobi"], its  # measured: 2.0 and 4.2
+    # measured: 1.8 and 2.7 (at the default tolerance 1e-2, where the solves stop early: 1.75 and 2.1)
+    assert growth["multigrid"] <= 2.0 < growth["jacobi"], its
 
 
 def test_compact_tv_keeps_a_sharp_edge_in_range_without_the_safety_clip(sphere_band):
     bm = sphere_band
     u0 = bm.extend_function(lambda x: (x[:, 2] > 0.3).astype(float))
     # the stencil is monotone: explicit steps with dt max D <= 1 (half the Euler limit here) need no
-    # clip; BDF2 steps (second order, not positive) that overshoot by more than the solver tolerance
-    # (1e-4) are taken again by implicit Euler, so the clip removes solver residue only (without the
-    # switch: 1.1e-3 of the jump, measured)
+    # clip; BDF2 steps (second order, not positive) that overshoot by more than OVERSHOOT (1e-4) are
+    # taken again by implicit Euler, so the clip removes solver residue only (without the switch:
+    # 1.1e-3 of the jump, measured)
     implicit = cf.regularize(bm, u0, cf.TotalVariation(1e-2), 0.005, record_energy=False)
     explicit = cf.regularize(bm, u0, cf.TotalVariation(1e-2), 0.005, scheme="euler", dt=0.5 * implicit.dt_euler,
                              record_energy=False)
@@ -147,10 +148,32 @@ def test_compact_tv_keeps_a_sharp_edge_in_range_without_the_safety_clip(sphere_b
         assert res.u.min() >= -1e-12 and res.u.max() <= 1 + 1e-12
         assert res.largest_clip <= clip, (res.scheme, res.largest_clip)
     switched = implicit.diagnostics["euler_steps"]
-    assert switched[0] == 1 and 1 < len(switched) < implicit.steps, switched  # the switch acted, not everywhere
+    # the switch acted, not at once, and for good: implicit Euler from the first overshoot on
+    assert switched[0] == 1 and 1 < len(switched) < implicit.steps, switched
+    assert list(switched[1:]) == list(range(switched[1], implicit.steps + 1)), switched
     res = cf.regularize(bm, u0, cf.TotalVariation(1e-2, stencil="projected"), 0.005, scheme="euler",
                         dt=0.5 * implicit.dt_euler, record_energy=False)
     assert res.largest_clip > 1e-6  # the projected stencil is not: the test can fail
+
+
+def test_channels_switch_order_alone_and_the_tolerance_ignores_the_offset(sphere_band):
+    """A sharp cap (its BDF2 steps overshoot) and a smooth field (they do not) in one run: each
+    channel equals its run alone, so the cap's switch to implicit Euler leaves the smooth channel
+    on BDF2. The same data shifted by 100 take the same iterations and give the same change: the
+    solver's tolerance is relative to the step's residual, not to the data's size."""
+    bm = sphere_band
+    cap = bm.extend_function(lambda x: (x[:, 2] > 0.3).astype(float))
+    smooth = bm.extend_function(lambda x: 0.5 + 0.2 * x[:, 0] * x[:, 1])
+    flow, t = cf.TotalVariation(1e-2), 0.005
+    both = cf.regularize(bm, np.column_stack([cap, smooth]), flow, t, record_energy=False)
+    alone = [cf.regularize(bm, u, flow, t, record_energy=False) for u in (cap, smooth)]
+    assert len(alone[0].diagnostics["euler_steps"]) > 1 and list(alone[1].diagnostics["euler_steps"]) == [1]
+    for j in range(2):  # to rounding: the solver's inner products sum a column of (N, 2) in another order
+        assert np.max(np.abs(both.u[:, j] - alone[j].u[:, 0])) <= 1e-12, j
+    shifted = cf.regularize(bm, cap + 100.0, flow, t, record_energy=False)
+    assert np.array_equal(shifted.diagnostics["iterations"], alone[0].diagnostics["iterations"])
+    change = np.max(np.abs(alone[0].u - cap[:, None]))
+    assert np.max(np.abs((shifted.u - 100.0) - alone[0].u)) <= 1e-6 * change
 
 
 def test_semi_implicit_keeps_tv_sharper_than_heat(sphere_band):
@@ -182,7 +205,7 @@ def test_errors_name_the_flow_the_step_and_the_residual(sphere_band):
     bm = sphere_band
     u0 = _noisy_cap(bm)
     with pytest.raises(SolverError, match=r"semi-implicit step 1 of the tv flow did not converge: relative residual "
-                                          r"[0-9.e-]+ \(channel 0\) after 1 BiCGStab iterations"):
+                                          r"[0-9.e-]+ \(to that of no step; channel 0\) after 1 BiCGStab iterations"):
         cf.regularize(bm, u0, cf.TotalVariation(1e-2), 0.02, solver_tol=1e-12, max_iterations=1)
     with pytest.raises(ValueError, match="needs a flow on the compact stencil"):
         cf.regularize(bm, u0, cf.Heat(), 0.01, scheme="semi-implicit")

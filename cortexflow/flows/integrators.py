@@ -256,11 +256,17 @@ class StepDoubling:
                     f"{self.dt_euler:.3g}; use a larger tolerance (or none: fixed steps)")
 
 
+#: Overshoot of the input's range (relative to it) past which a semi-implicit channel leaves BDF2
+#: for implicit Euler: more than the limiter's clip should remove
+OVERSHOOT = 1e-4
+
+
 class SemiImplicit(Integrator):
     """Lagged-diffusivity implicit steps of a compact-stencil p-harmonic flow (:mod:`.semi_implicit`).
 
     The first step is implicit Euler, the next ones BDF2; under the limiter a channel whose BDF2
-    step leaves the input's range by more than ``tol`` (relative) takes the implicit Euler step.
+    step leaves the input's range by more than ``tol`` (relative) takes the implicit Euler step
+    instead, and implicit Euler for the rest of the run.
     The default step is the RKL2 step of ``max_stages`` stages of the linear flow of the same
     stencil (the heat flow's): it does not depend on epsilon.
 
@@ -303,24 +309,25 @@ class SemiImplicit(Integrator):
 
     def prepare(self, u):
         self._previous, self._count = None, 0
+        self._first_order = np.zeros(u.shape[1], bool)  # channels whose BDF2 step once left the range
         self.iterations, self.euler_steps = [], []
 
     def step(self, op, u, dt, out):
         self._count += 1
         number = self._count
-        if self._previous is None:
-            x, its = self._solver.euler(u, dt, number)
+        euler = np.ones(u.shape[1], bool) if self._previous is None else self._first_order.copy()
+        x, its = self._solver.step(u, self._previous, dt, euler, number)
+        # a channel whose BDF2 step overshot the range takes the implicit Euler step, which keeps it,
+        # and keeps to implicit Euler: the edge that overshot stays (TV keeps edges), so a BDF2 try
+        # at every later step would be solved twice (channel by channel: channels stay independent)
+        over = ~euler & (op.limiter.excess(x) > OVERSHOOT) if op.limiter is not None else np.zeros_like(euler)
+        if np.any(over):
+            self.iterations.append(its)
+            retake, its = self._solver.step(u, self._previous, dt, over, number, channels=over)
+            x[:, over] = retake[:, over]
+            self._first_order |= over
+        if np.any(euler | over):
             self.euler_steps.append(number)
-        else:
-            x, its = self._solver.bdf2(u, self._previous, dt, number)
-            # channels whose BDF2 step overshot the range take the implicit Euler step, which keeps it
-            # (channel by channel: the solver's channels are independent, and so stay the results)
-            over = op.limiter.excess(x) > self.tol if op.limiter is not None else np.zeros(x.shape[1], bool)
-            if np.any(over):
-                self.iterations.append(its)
-                euler, its = self._solver.euler(u, dt, number)
-                x[:, over] = euler[:, over]
-                self.euler_steps.append(number)
         self.iterations.append(its)
         self._previous = u.copy()
         out[...] = x

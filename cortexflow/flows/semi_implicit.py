@@ -14,7 +14,11 @@ then BDF2 steps with the coefficients of the extrapolated state ``2 u^n - u^{n-1
     (I - 2/3 dt A(k*)) u^{n+1} = (4 u^n - u^{n-1}) / 3,
 
 solved matrix-free by BiCGStab (the operator is not symmetric: the extension E is not),
-channel by channel, with one of two preconditioners: Jacobi, ``(I + tau D)^-1`` (the default),
+channel by channel, from the extrapolation ``2 u^n - u^{n-1}``, until the residual is ``tol``
+times that of taking no step (``x = u^n``): the error bound is on the step's change, so it does
+not depend on the data's offset (relative to ``|b|`` it did: data far from zero then stopped
+at the extrapolation without one iteration). One of two preconditioners: Jacobi,
+``(I + tau D)^-1`` (the default),
 or an algebraic multigrid V-cycle (pyamg's Ruge-Stuben, ``preconditioner="multigrid"``) of the
 system with E replaced by the identity, ``I + tau (D - K)``: a symmetric M-matrix, the graph
 Laplacian of the face coefficients, whose contrast (``epsilon^(p-2)`` on flat data against O(1)
@@ -26,12 +30,15 @@ p <= 2 (``(s + eps^2)^(p/2)`` is concave in ``s = |Du|^2``: the frozen quadratic
 majorises the true one) and, with a bounded extension, keeps the range (its weights are a
 convex combination). BDF2 is second order but has neither guarantee: its weights
 ``4/3, -1/3`` overshoot at a sharp edge. Under the limiter a channel whose BDF2 step leaves the
-input's range by more than the solver tolerance therefore takes the implicit Euler step
-instead (an order switch where the solution is not smooth in time, as in
-Hundsdorfer and Verwer's positivity-preserving BDF variants), so the range is kept by the
-scheme and the limiter's clip removes solver residue only. With the limiter the bounded
-extension's clip at the lagged state is frozen into the right-hand side, so the solve
-stays linear. A solve that does not reach its tolerance raises :class:`SolverError`
+input's range by more than ``integrators.OVERSHOOT`` therefore takes the implicit Euler step
+instead, and keeps to implicit Euler for the rest of the run (an order switch where the solution
+is not smooth in time, as in Hundsdorfer and Verwer's positivity-preserving BDF variants; no
+linear multistep method of order above one is unconditionally positive, Bolley and Crouzeix's
+bound): the edge that made it overshoot stays, since TV keeps edges, so trying BDF2 again would
+mostly solve each step twice. So the range is kept by the scheme, and the limiter's clip removes
+solver residue and what the frozen bounded extension leaves (below). With the limiter the bounded
+extension's clip at the lagged state is frozen into the right-hand side, so the solve stays
+linear, and implicit Euler is positive only up to that frozen correction. A solve that does not reach its tolerance raises :class:`SolverError`
 naming the flow, the step and the residual.
 """
 from __future__ import annotations
@@ -43,7 +50,7 @@ from ..kernels import implicit
 
 __all__ = ["LaggedDiffusivity", "SolverError", "DEFAULT_TOLERANCE", "DEFAULT_MAX_ITERATIONS", "PRECONDITIONERS"]
 
-DEFAULT_TOLERANCE = 1e-4
+DEFAULT_TOLERANCE = 1e-2
 DEFAULT_MAX_ITERATIONS = 300
 #: BiCGStab's preconditioners (``regularize(preconditioner=...)``)
 PRECONDITIONERS = ("jacobi", "multigrid")
@@ -67,7 +74,7 @@ class LaggedDiffusivity:
     op : ClosestPointOperator
         The flow's operator (its workspace and, with a limiter, its bounded extension are used).
     tol : float
-        Relative residual ``|b - A x| / |b|`` per channel that ends a solve.
+        Residual per channel that ends a solve, relative to the residual of taking no step.
     max_iterations : int
         BiCGStab iterations (two operator applications each) before :class:`SolverError`.
     preconditioner : {"jacobi", "multigrid"}
@@ -121,14 +128,21 @@ class LaggedDiffusivity:
             for j in range(len(self._cycles)):
                 # Gauss-Seidel forward before and backward after keeps the cycle symmetric at half the
                 # default's sweeps; SuperLU on the coarsest level (no threaded BLAS: deterministic)
-                ml = pyamg.ruge_stuben_solver(self._symmetric_part(tau, j), max_coarse=500, coarse_solver="splu",
+                ml = pyamg.ruge_stuben_solver(self._symmetric_part(tau[j], j), max_coarse=500, coarse_solver="splu",
                                               presmoother=("gauss_seidel", {"sweep": "forward"}),
                                               postsmoother=("gauss_seidel", {"sweep": "backward"}))
                 self._cycles[j] = ml.aspreconditioner(cycle="V").matvec
 
-    def solve(self, lagged, b, tau: float, guess, step: int):
-        """x with ``(I - tau A(k(lagged))) x = b`` (b is modified), from ``guess``; returns (x, iterations)."""
+    def solve(self, lagged, b, tau, guess, current, step: int, channels=None):
+        """x with ``(I - tau A(k(lagged))) x = b`` (b is modified), from ``guess``; returns (x, iterations).
+
+        The residual is measured relative to that of ``current`` (u^n, no step): the tolerance bounds
+        the error of the step's change, whatever the data's offset.
+
+        ``tau`` is a number or one per channel (channels of one solve may take different orders);
+        ``channels`` (a mask) limits the solve to those channels, the others keep ``guess``."""
         op = self.op
+        tau = np.broadcast_to(np.asarray(tau, dtype=float), (b.shape[1],))
         w = op.extend(lagged, op.work.extended)
         self.k[...] = op.flow.face_coefficients(op.domain, w, op.work)
         if op.bounded:
@@ -138,18 +152,20 @@ class LaggedDiffusivity:
             b += tau * self.av
         self._setup(tau)
         x = guess.copy()
-        return x, self._bicgstab(b, x, tau, step)
+        active = np.ones(b.shape[1], bool) if channels is None else np.asarray(channels, bool)
+        return x, self._bicgstab(b, x, current, tau, step, active)
 
-    def euler(self, u, dt: float, step: int):
-        """The implicit Euler step from u (the solve starts from u: a retake of an overshooting BDF2
-        step started from its result left 2.2e-4 of the jump for the clip in the sharp-edge test of
-        tests/test_flows_semi_implicit.py, against below 1e-4 from u)."""
-        return self.solve(u, u.copy(), dt, u, step)
-
-    def bdf2(self, u, previous, dt: float, step: int):
-        """The BDF2 step from u = u^n and previous = u^{n-1}; the solve starts from the extrapolation."""
+    def step(self, u, previous, dt: float, euler, step: int, channels=None):
+        """One step from ``u = u^n``: implicit Euler for the channels in the mask ``euler``, BDF2 with
+        ``previous = u^{n-1}`` for the others (``previous=None``: implicit Euler throughout). The solve
+        starts from the extrapolation ``2 u^n - u^{n-1}`` (from u on a first step); returns (x, iterations)."""
+        if previous is None:
+            return self.solve(u, u.copy(), dt, u, u, step, channels)
         extrapolated = 2.0 * u - previous
-        return self.solve(extrapolated, (4.0 * u - previous) / 3.0, 2.0 * dt / 3.0, extrapolated, step)
+        euler = np.asarray(euler, bool)
+        lagged = np.where(euler, u, extrapolated)  # Euler's coefficients at u^n: its energy bound needs them there
+        b = np.where(euler, u, (4.0 * u - previous) / 3.0)
+        return self.solve(lagged, b, np.where(euler, dt, 2.0 * dt / 3.0), extrapolated, u, step, channels)
 
     def _precondition(self, z, active, out):
         """out = the preconditioner applied to z; with multigrid only the active channels' columns
@@ -161,20 +177,23 @@ class LaggedDiffusivity:
             out[:, j] = self._cycles[j](z[:, j])
         return out
 
-    def _bicgstab(self, b, x, tau, step):
-        """Right-preconditioned BiCGStab, every channel its own scalars; x holds the guess and the result.
-        Returns the iterations."""
+    def _bicgstab(self, b, x, current, tau, step, channels):
+        """Right-preconditioned BiCGStab, every channel its own scalars; x holds the guess and the result
+        (of the ``channels`` solved; the others are left). Returns the iterations."""
         m = b.shape[1]
         r = b - self._apply(x, tau, np.empty_like(b))
         r_hat = r.copy()
-        norm_b = np.sqrt(_dots(b, b))
-        norm_b[norm_b == 0] = 1.0
+        still = b - self._apply(current, tau, np.empty_like(b))  # the residual of taking no step
+        # floored at rounding of b: on a constant channel (E reproduces constants to rounding) it is
+        # rounding itself, and a tolerance relative to it could not be met
+        scale = np.maximum(np.sqrt(_dots(still, still)), 1e-12 * np.sqrt(_dots(b, b)))
+        scale[scale == 0] = 1.0
         rho, alpha, omega = np.ones(m), np.ones(m), np.ones(m)
         v = np.zeros_like(b)
         p = np.zeros_like(b)
         t = np.empty_like(b)
         p_hat, s_hat = np.empty_like(b), np.empty_like(b)
-        residual = np.sqrt(_dots(r, r)) / norm_b
+        residual = np.where(channels, np.sqrt(_dots(r, r)) / scale, 0.0)
         iterations = 0
         while np.any(residual > self.tol) and iterations < self.max_iterations:
             iterations += 1
@@ -196,11 +215,12 @@ class LaggedDiffusivity:
             x += alpha * p_hat + omega * s_hat
             r = s - omega * t
             rho = np.where(active, rho_new, rho)
-            residual = np.sqrt(_dots(r, r)) / norm_b
+            residual = np.where(channels, np.sqrt(_dots(r, r)) / scale, 0.0)
         if np.any(residual > self.tol) or not np.all(np.isfinite(residual)):
             worst = int(np.nanargmax(np.where(np.isfinite(residual), residual, np.inf)))
             raise SolverError(
                 f"regularize: the semi-implicit step {step} of the {self.op.flow.name} flow did not converge: "
-                f"relative residual {residual[worst]:.3g} (channel {worst}) after {iterations} BiCGStab iterations, "
+                f"relative residual {residual[worst]:.3g} (to that of no step; channel {worst}) after {iterations} "
+                f"BiCGStab iterations, "
                 f"tolerance {self.tol:.3g}; use a smaller dt, a larger tolerance or more iterations")
         return iterations

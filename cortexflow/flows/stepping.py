@@ -204,7 +204,8 @@ def regularize(domain: Domain, u0, flow: Flow, time: float, *, scheme=None, dt: 
         with m > 1) and under a constraint. It is nonlinear: a linear flow used as a
         linear operator needs ``limiter=False`` (``scheme="chebyshev"`` refuses it).
     solver_tol, max_iterations : float, int
-        Semi-implicit scheme: relative residual of every step's linear solve, and the
+        Semi-implicit scheme: residual of every step's linear solve relative to that of
+        taking no step (a bound on the error of the step's change), and the
         BiCGStab iterations allowed before :class:`~cortexflow.flows.semi_implicit.SolverError`.
     preconditioner : {"jacobi", "multigrid"}
         Semi-implicit scheme: BiCGStab's preconditioner. "multigrid" (an algebraic multigrid
