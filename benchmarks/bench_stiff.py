@@ -39,7 +39,8 @@ range
     the vertex that fell furthest below the input's minimum.
 
 Seconds are wall time of ``regularize`` (the stable-step estimate included, JIT compilation
-excluded by a warm-up run). Prints a table and JSON lines; the load average is in every row.
+excluded by a warm-up run); the cortex case also times a second, identical run, whose estimate
+is remembered for the domain, as for the later frames of a recording. Prints a table and JSON lines; the load average is in every row.
 """
 from __future__ import annotations
 
@@ -100,9 +101,11 @@ def cortex(spacing=0.75, time_=4.0, implicit_reference=False, preconditioner="ja
     cases = [("beltrami beta=1", cf.Beltrami(1.0)), ("tv eps=1e-2", cf.TotalVariation(1e-2)),
              ("tv eps=1e-3", cf.TotalVariation(1e-3)), ("p=1.5 eps=1e-2", cf.PHarmonic(1.5, 1e-2))]
     for label, flow in cases:
-        semi = flow.default_scheme == "semi-implicit"
+        semi = flow.for_domain(bm).default_scheme == "semi-implicit"  # the stencil is chosen per domain
         pre = {"preconditioner": preconditioner} if semi else {}
         seconds, res = _timed(cf.regularize, bm, u0, flow, time_, record_energy=True, **pre)
+        # again, with the stable-step estimate remembered for the domain (a recording's later frames)
+        repeat_seconds, _ = _timed(cf.regularize, bm, u0, flow, time_, record_energy=True, **pre)
         out = band_to_vertices(ls, res.u, bounded=res.limited)[:, 0]
         if implicit_reference and res.scheme == "semi-implicit":
             ref_kw = dict(min_steps=8 * res.steps, solver_tol=1e-8, **pre)
@@ -117,16 +120,16 @@ def cortex(spacing=0.75, time_=4.0, implicit_reference=False, preconditioner="ja
             "case": "cortex", "flow": label, "spacing": spacing, "time": time_, "band_points": len(bm),
             "scheme": res.scheme, "preconditioner": preconditioner if semi else None, "steps": res.steps,
             "stages": res.stages, "krylov_iterations": _krylov(res), "solves": _solves(res), "seconds": seconds,
-            "error_vs_reference": float(np.linalg.norm(out - ref_out) / np.linalg.norm(ref_out - thickness)),
+            "repeat_seconds": repeat_seconds, "error_vs_reference": float(np.linalg.norm(out - ref_out) / np.linalg.norm(ref_out - thickness)),
             "reference": ref_label, "reference_steps": ref.steps, "reference_seconds": ref_seconds,
             "energy_monotone": bool(np.all(np.diff(res.energies) <= 0)),
             "input_range": [float(thickness.min()), float(thickness.max())],
             "output_range": [float(out.min()), float(out.max())], "largest_clip": res.largest_clip,
             "worst_vertex": [float(thickness[worst]), float(out[worst])], "load": _load()})
         print(_row(rows[-1]), flush=True)
-    base = rows[0]["seconds"]
     for r in rows:
-        r["ratio_to_beltrami"] = r["seconds"] / base
+        r["ratio_to_beltrami"] = r["seconds"] / rows[0]["seconds"]
+        r["repeat_ratio_to_beltrami"] = r["repeat_seconds"] / rows[0]["repeat_seconds"]
     return rows
 
 
@@ -280,7 +283,8 @@ def _row(r):
                 f"{r['error_vs_rkl2_4x']:.2e}, vs chebyshev {r['error_vs_chebyshev']:.2e}  load {r['load']}")
     if r["case"] == "cortex":
         return (f"{r['flow']:<16} {r['scheme']:<13} {r['steps']:>3} steps x {r['stages']:>2} "
-                f"(krylov {r['krylov_iterations']:>4} in {r['solves']:>2} solves)  {r['seconds']:7.1f} s  "
+                f"(krylov {r['krylov_iterations']:>4} in {r['solves']:>2} solves)  {r['seconds']:7.1f} s "
+                f"(repeated {r['repeat_seconds']:.1f} s)  "
                 f"error {r['error_vs_reference']:.3f} "
                 f"vs {r['reference']} ({r['reference_steps']} steps, {r['reference_seconds']:.0f} s)  "
                 f"range [{r['output_range'][0]:.3f}, {r['output_range'][1]:.3f}] of "
@@ -313,7 +317,8 @@ def main(argv=None):
     else:
         rows = sphere()
     if args.case == "cortex":
-        print("seconds / Beltrami's: " + ", ".join(f"{r['flow']} {r['ratio_to_beltrami']:.2f}x" for r in rows))
+        print("seconds / Beltrami's (first run, repeated): " + ", ".join(
+            f"{r['flow']} {r['ratio_to_beltrami']:.2f}x, {r['repeat_ratio_to_beltrami']:.2f}x" for r in rows))
     for r in rows:
         print(json.dumps(r))
     return 0
