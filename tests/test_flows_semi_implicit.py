@@ -148,12 +148,23 @@ def test_compact_tv_keeps_a_sharp_edge_in_range_without_the_safety_clip(sphere_b
         assert res.u.min() >= -1e-12 and res.u.max() <= 1 + 1e-12
         assert res.largest_clip <= clip, (res.scheme, res.largest_clip)
     switched = implicit.diagnostics["euler_steps"]
-    # the switch acted, not at once, and for good: implicit Euler from the first overshoot on
-    assert switched[0] == 1 and 1 < len(switched) < implicit.steps, switched
-    assert list(switched[1:]) == list(range(switched[1], implicit.steps + 1)), switched
+    assert switched[0] == 1 and 1 < len(switched) < implicit.steps, switched  # the switch acted, not everywhere
     res = cf.regularize(bm, u0, cf.TotalVariation(1e-2, stencil="projected"), 0.005, scheme="euler",
                         dt=0.5 * implicit.dt_euler, record_energy=False)
     assert res.largest_clip > 1e-6  # the projected stencil is not: the test can fail
+
+
+def test_a_channel_that_keeps_overshooting_tries_bdf2_after_1_2_4_steps_on_implicit_euler(sphere_band,
+                                                                                           monkeypatch):
+    """Every BDF2 step overshoots (the limiter is made to say so): the channel retakes steps 2, 4,
+    7 and 12 of 14 and takes implicit Euler in between, so 4 solves are wasted, not 13."""
+    from cortexflow.flows.limiter import RangeLimiter
+
+    monkeypatch.setattr(RangeLimiter, "excess", lambda self, u: np.ones(u.shape[1]))
+    u0 = _noisy_cap(sphere_band)
+    res = cf.regularize(sphere_band, u0, cf.TotalVariation(1e-2), 0.02, min_steps=14, record_energy=False)
+    assert res.steps == 14 and list(res.diagnostics["euler_steps"]) == list(range(1, 15))
+    assert len(res.diagnostics["iterations"]) == 14 + 4
 
 
 def test_channels_switch_order_alone_and_the_tolerance_ignores_the_offset(sphere_band):

@@ -265,8 +265,9 @@ class SemiImplicit(Integrator):
     """Lagged-diffusivity implicit steps of a compact-stencil p-harmonic flow (:mod:`.semi_implicit`).
 
     The first step is implicit Euler, the next ones BDF2; under the limiter a channel whose BDF2
-    step leaves the input's range by more than ``tol`` (relative) takes the implicit Euler step
-    instead, and implicit Euler for the rest of the run.
+    step leaves the input's range by more than ``OVERSHOOT`` (relative) takes the implicit Euler
+    step instead, and then implicit Euler for 1, 2, 4, ... steps (doubling at every overshoot in a
+    row) before it tries BDF2 again.
     The default step is the RKL2 step of ``max_stages`` stages of the linear flow of the same
     stencil (the heat flow's): it does not depend on epsilon.
 
@@ -309,23 +310,30 @@ class SemiImplicit(Integrator):
 
     def prepare(self, u):
         self._previous, self._count = None, 0
-        self._first_order = np.zeros(u.shape[1], bool)  # channels whose BDF2 step once left the range
+        self._wait = np.zeros(u.shape[1], int)  # implicit Euler steps a channel takes before trying BDF2 again
+        self._backoff = np.ones(u.shape[1], int)  # the wait after its next overshoot
         self.iterations, self.euler_steps = [], []
 
     def step(self, op, u, dt, out):
         self._count += 1
         number = self._count
-        euler = np.ones(u.shape[1], bool) if self._previous is None else self._first_order.copy()
+        euler = np.ones(u.shape[1], bool) if self._previous is None else self._wait > 0
+        self._wait = np.maximum(self._wait - 1, 0)
         x, its = self._solver.step(u, self._previous, dt, euler, number)
         # a channel whose BDF2 step overshot the range takes the implicit Euler step, which keeps it,
-        # and keeps to implicit Euler: the edge that overshot stays (TV keeps edges), so a BDF2 try
-        # at every later step would be solved twice (channel by channel: channels stay independent)
-        over = ~euler & (op.limiter.excess(x) > OVERSHOOT) if op.limiter is not None else np.zeros_like(euler)
+        # and waits 1, 2, 4, ... steps on implicit Euler before trying BDF2 again: an edge that keeps
+        # making BDF2 overshoot (TV keeps its edges) then costs a few retaken steps, not every step
+        # twice, and a transient one (the first steps from a jump) little accuracy (channel by
+        # channel: channels stay independent)
+        tried = ~euler
+        over = tried & (op.limiter.excess(x) > OVERSHOOT) if op.limiter is not None else np.zeros_like(euler)
+        self._backoff[tried & ~over] = 1
         if np.any(over):
             self.iterations.append(its)
             retake, its = self._solver.step(u, self._previous, dt, over, number, channels=over)
             x[:, over] = retake[:, over]
-            self._first_order |= over
+            self._wait[over] = self._backoff[over]
+            self._backoff[over] *= 2
         if np.any(euler | over):
             self.euler_steps.append(number)
         self.iterations.append(its)

@@ -31,11 +31,13 @@ majorises the true one) and, with a bounded extension, keeps the range (its weig
 convex combination). BDF2 is second order but has neither guarantee: its weights
 ``4/3, -1/3`` overshoot at a sharp edge. Under the limiter a channel whose BDF2 step leaves the
 input's range by more than ``integrators.OVERSHOOT`` therefore takes the implicit Euler step
-instead, and keeps to implicit Euler for the rest of the run (an order switch where the solution
-is not smooth in time, as in Hundsdorfer and Verwer's positivity-preserving BDF variants; no
-linear multistep method of order above one is unconditionally positive, Bolley and Crouzeix's
-bound): the edge that made it overshoot stays, since TV keeps edges, so trying BDF2 again would
-mostly solve each step twice. So the range is kept by the scheme, and the limiter's clip removes
+instead (an order switch where the solution is not smooth in time, as in Hundsdorfer and
+Verwer's positivity-preserving BDF variants; no linear multistep method of order above one is
+unconditionally positive, Bolley and Crouzeix's bound), and then implicit Euler for 1, 2, 4, ...
+steps, doubling at every overshoot in a row, before it tries BDF2 again: an edge that keeps
+making BDF2 overshoot (TV keeps edges) wastes a solve at steps 2, 4, 7, 12, ... instead of
+solving every step twice, and a transient overshoot (the first steps from a jump) costs
+little of the second order. So the range is kept by the scheme, and the limiter's clip removes
 solver residue and what the frozen bounded extension leaves (below). With the limiter the bounded
 extension's clip at the lagged state is frozen into the right-hand side, so the solve stays
 linear, and implicit Euler is positive only up to that frozen correction. A solve that does not reach its tolerance raises :class:`SolverError`
