@@ -165,7 +165,7 @@ def _vertex_tilt(v, f):
     return tilt
 
 
-def _case(surface, spacing, flow, reference, level_set_options, input_refine=0):
+def _case(surface, spacing, flow, reference, level_set_options, input_refine=0, max_stages=12):
     from cortexflow import Beltrami, Heat, TotalVariation
     from cortexflow.mesh import fold_report, mesh_level_set, regularize_vertices
     from cortexflow.mesh.transfer import band_to_vertices, vertex_to_band
@@ -192,7 +192,7 @@ def _case(surface, spacing, flow, reference, level_set_options, input_refine=0):
     # the user's path (mesh.regularize_vertices); nonlinear flows act on each field alone: one frame per field
     u_mesh = subdivided_values(sub, f, u0)
     frames = u_mesh[None] if flow == "heat" else u_mesh.T[:, :, None]
-    out, runs = regularize_vertices(ls, frames, flow_obj, FLOW_TIME[flow])
+    out, runs = regularize_vertices(ls, frames, flow_obj, FLOW_TIME[flow], max_stages=max_stages)
     out = (out[0] if flow == "heat" else out[:, :, 0].T)[:n]
     seconds_flow = time.perf_counter() - t0
     ub = runs[0].u  # (N, m): the fields' columns in order either way
@@ -214,7 +214,7 @@ def _case(surface, spacing, flow, reference, level_set_options, input_refine=0):
     row = {"surface": surface, "spacing_mm": spacing, "flow": flow, "time_mm2": FLOW_TIME[flow],
            **_flow_parameters(flow), "band_nodes": len(ls.band), "normal_subdivisions": ls.normal_subdivisions,
            "projection": level_set_options.get("projection", "smooth"), "input_refine": input_refine,
-           "mesh_vertices": len(mesh_v),
+           "max_stages": max_stages, "mesh_vertices": len(mesh_v),
            "n_polyhedral": ls.n_polyhedral, "reference_refine": top,
            "seconds_level_set": round(seconds_ls, 1), "seconds_flow": round(seconds_flow, 1),
            "steps": [r.steps for r in runs], "stages": [r.stages for r in runs], "limited": limited,
@@ -266,6 +266,8 @@ def main(argv=None):
     parser.add_argument("--input-refine", type=int, default=0,
                         help="build the band from the mesh refined this many times by butterfly subdivision "
                              "(use with --reference-surface butterfly: the same surface with finer facets)")
+    parser.add_argument("--max-stages", type=int, default=12,
+                        help="cortexflow's RKL2 stages per step (fewer: shorter steps; semi-implicit steps too)")
     parser.add_argument("--cache", default=None,
                         help="directory where references are kept between runs (computed if missing)")
     args = parser.parse_args(argv)
@@ -282,7 +284,8 @@ def main(argv=None):
                   f"peak RSS {reference['peak_rss_MB']:.0f} MB", flush=True)
             for h in args.spacing:
                 with ctx.Pool(1) as pool:
-                    row = pool.apply(_case, (surface, h, flow, reference, options, args.input_refine))
+                    row = pool.apply(_case, (surface, h, flow, reference, options, args.input_refine,
+                                             args.max_stages))
                 row["seconds_reference"] = reference["seconds"]
                 row["reference_surface"] = args.reference_surface
                 rows.append(row)
