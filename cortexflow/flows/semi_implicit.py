@@ -185,15 +185,15 @@ class LaggedDiffusivity:
         m = b.shape[1]
         r = b - self._apply(x, tau, np.empty_like(b))
         r_hat = r.copy()
-        still = b - self._apply(current, tau, np.empty_like(b))  # the residual of taking no step
+        t = self._apply(current, tau, np.empty_like(b))  # t (a work vector below) first holds
+        np.subtract(b, t, out=t)  # the residual of taking no step
         # floored at rounding of b: on a constant channel (E reproduces constants to rounding) it is
         # rounding itself, and a tolerance relative to it could not be met
-        scale = np.maximum(np.sqrt(_dots(still, still)), 1e-12 * np.sqrt(_dots(b, b)))
+        scale = np.maximum(np.sqrt(_dots(t, t)), 1e-12 * np.sqrt(_dots(b, b)))
         scale[scale == 0] = 1.0
         rho, alpha, omega = np.ones(m), np.ones(m), np.ones(m)
         v = np.zeros_like(b)
         p = np.zeros_like(b)
-        t = np.empty_like(b)
         p_hat, s_hat = np.empty_like(b), np.empty_like(b)
         residual = np.where(channels, np.sqrt(_dots(r, r)) / scale, 0.0)
         iterations = 0
