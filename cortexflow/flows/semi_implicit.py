@@ -40,8 +40,8 @@ solving every step twice, and a transient overshoot (the first steps from a jump
 little of the second order. So the range is kept by the scheme, and the limiter's clip removes
 solver residue and what the frozen bounded extension leaves (below). With the limiter the bounded
 extension's clip at the lagged state is frozen into the right-hand side, so the solve stays
-linear, and implicit Euler is positive only up to that frozen correction. A solve that does not reach its tolerance raises :class:`SolverError`
-naming the flow, the step and the residual.
+linear, and implicit Euler is positive only up to that frozen correction. A solve that does not
+reach its tolerance raises :class:`SolverError` naming the flow, the step and the residual.
 """
 from __future__ import annotations
 
