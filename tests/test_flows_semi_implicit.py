@@ -179,8 +179,8 @@ def test_channels_switch_order_alone_and_the_tolerance_ignores_the_offset(sphere
     both = cf.regularize(bm, np.column_stack([cap, smooth]), flow, t, record_energy=False)
     alone = [cf.regularize(bm, u, flow, t, record_energy=False) for u in (cap, smooth)]
     assert len(alone[0].diagnostics["euler_steps"]) > 1 and list(alone[1].diagnostics["euler_steps"]) == [1]
-    for j in range(2):  # to rounding: the solver's inner products sum a column of (N, 2) in another order
-        assert np.max(np.abs(both.u[:, j] - alone[j].u[:, 0])) <= 1e-12, j
+    for j in range(2):
+        assert np.array_equal(both.u[:, j], alone[j].u[:, 0]), j
     shifted = cf.regularize(bm, cap + 100.0, flow, t, record_energy=False)
     assert np.array_equal(shifted.diagnostics["iterations"], alone[0].diagnostics["iterations"])
     change = np.max(np.abs(alone[0].u - cap[:, None]))

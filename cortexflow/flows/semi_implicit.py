@@ -63,9 +63,10 @@ class SolverError(FloatingPointError):
 
 
 def _dots(a, b):
-    # Per-channel inner products without BLAS (see ClosestPointOperator.spectral_radius); numpy's
-    # pairwise sums are deterministic, so results are bit-identical across processes.
-    return np.sum(a * b, axis=0)
+    """Per-channel inner products without BLAS (see ClosestPointOperator.spectral_radius), each a
+    1-D pairwise sum: deterministic, and the same bits whether a channel is solved alone or with
+    others (a sum over axis 0 of an (N, m) array adds the rows in order instead)."""
+    return np.array([np.sum(a[:, j] * b[:, j]) for j in range(a.shape[1])])
 
 
 class LaggedDiffusivity:
