@@ -120,15 +120,15 @@ class LaggedDiffusivity:
         n = len(indptr) - 1
         return sp.csr_matrix((data[:nnz].copy(), indices[:nnz].copy(), indptr.copy()), shape=(n, n))
 
-    def _setup(self, tau):
-        """The preconditioner of the frozen system: Jacobi's diagonal, or a hierarchy per channel."""
+    def _setup(self, tau, channels):
+        """The preconditioner of the frozen system: Jacobi's diagonal, or a hierarchy per channel solved."""
         implicit.frozen_diagonal(self.nbr, self.inv_h2, self.k, self.diag)
         self.diag *= tau
         self.diag += 1.0
         if self.preconditioner == "multigrid":
             import pyamg  # on first use: the default needs none of it
 
-            for j in range(len(self._cycles)):
+            for j in np.flatnonzero(channels):
                 # Gauss-Seidel forward before and backward after keeps the cycle symmetric at half the
                 # default's sweeps; SuperLU on the coarsest level (no threaded BLAS: deterministic)
                 ml = pyamg.ruge_stuben_solver(self._symmetric_part(tau[j], j), max_coarse=500, coarse_solver="splu",
@@ -153,9 +153,9 @@ class LaggedDiffusivity:
             clip = w - op.domain.extend(lagged, self.ext)
             implicit.frozen_operator(clip, np.zeros_like(b), self.nbr, self.inv_h2, self.k, self.av)
             b += tau * self.av
-        self._setup(tau)
-        x = guess.copy()
         active = np.ones(b.shape[1], bool) if channels is None else np.asarray(channels, bool)
+        self._setup(tau, active)
+        x = guess.copy()
         return x, self._bicgstab(b, x, current, tau, step, active)
 
     def step(self, u, previous, dt: float, euler, step: int, channels=None):
