@@ -40,7 +40,8 @@ range
 
 Seconds are wall time of ``regularize`` (the stable-step estimate included, JIT compilation
 excluded by a warm-up run); the cortex case also times a second, identical run, whose estimate
-is remembered for the domain, as for the later frames of a recording. Prints a table and JSON lines; the load average is in every row.
+is remembered for the domain, as for the later frames of a recording. Prints a table and JSON
+lines; the load average is in every row.
 """
 from __future__ import annotations
 
@@ -120,7 +121,8 @@ def cortex(spacing=0.75, time_=4.0, implicit_reference=False, preconditioner="ja
             "case": "cortex", "flow": label, "spacing": spacing, "time": time_, "band_points": len(bm),
             "scheme": res.scheme, "preconditioner": preconditioner if semi else None, "steps": res.steps,
             "stages": res.stages, "krylov_iterations": _krylov(res), "solves": _solves(res), "seconds": seconds,
-            "repeat_seconds": repeat_seconds, "euler_steps": res.diagnostics.get("euler_steps", np.zeros(0)).tolist(),
+            "repeat_seconds": repeat_seconds,
+            "euler_steps": res.diagnostics.get("euler_steps", np.zeros(0)).tolist(),
             "error_vs_reference": float(np.linalg.norm(out - ref_out) / np.linalg.norm(ref_out - thickness)),
             "reference": ref_label, "reference_steps": ref.steps, "reference_seconds": ref_seconds,
             "energy_monotone": bool(np.all(np.diff(res.energies) <= 0)),

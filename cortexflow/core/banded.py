@@ -232,7 +232,7 @@ class BandedManifold(Domain):
         """Nodes where a flow with the given stencil reach is evaluated; checks closure once."""
         if hops not in self._cache:
             mask = self.band.has_full_stencil(hops)
-            used = np.zeros(mask.shape, bool)  # a scatter, not np.unique of 64 entries per node (20x faster)
+            used = np.zeros(mask.shape, bool)  # a scatter: np.unique of 64 entries per node took seconds
             used[self._plan.nodes()] = True
             missing = np.flatnonzero(used & ~mask)
             if missing.size:

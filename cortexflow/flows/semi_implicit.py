@@ -224,6 +224,6 @@ class LaggedDiffusivity:
             raise SolverError(
                 f"regularize: the semi-implicit step {step} of the {self.op.flow.name} flow did not converge: "
                 f"relative residual {residual[worst]:.3g} (to that of no step; channel {worst}) after {iterations} "
-                f"BiCGStab iterations, "
-                f"tolerance {self.tol:.3g}; use a smaller dt, a larger tolerance or more iterations")
+                f"BiCGStab iterations, tolerance {self.tol:.3g}; use a smaller dt, a larger tolerance or more "
+                f"iterations")
         return iterations
