@@ -96,12 +96,9 @@ def _face_gradients(v, f, u, area2):
 
 def _butterfly_level(v, f):
     """One butterfly subdivision of (v, f) with the vertices numbered as :func:`midpoint_subdivision` does."""
-    import pymeshlab
+    from cortexflow.mesh import meshlab
 
-    ms = pymeshlab.MeshSet()
-    ms.add_mesh(pymeshlab.Mesh(v, f))
-    ms.meshing_surface_subdivision_butterfly(iterations=1, threshold=pymeshlab.PercentageValue(0))
-    vb, fb = ms.current_mesh().vertex_matrix(), ms.current_mesh().face_matrix().astype(np.int64)
+    vb, fb = meshlab.butterfly_level(v, f)
     n = len(v)
     unique = np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1), axis=0)
     if len(vb) != n + len(unique) or not np.array_equal(vb[:n], v):

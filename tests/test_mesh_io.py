@@ -1,5 +1,8 @@
 """Reading and writing meshes and per-vertex data (round trips, welding, units, errors)."""
 import gzip
+import subprocess
+import sys
+from pathlib import Path
 
 import nibabel as nib
 import numpy as np
@@ -7,6 +10,7 @@ import pytest
 
 from cortexflow.mesh import MeshError, read_mesh, read_vertex_values, write_mesh
 from cortexflow.mesh.io import convert_length
+from cortexflow.mesh.meshlab import MeshlabError
 from data_synth.surfaces import icosphere
 
 
@@ -73,6 +77,36 @@ def test_unknown_or_broken_files(tmp_path):
         read_mesh(tmp_path / "bad.gii")
     with pytest.raises(MeshError, match="no such mesh file"):
         read_mesh(tmp_path / "missing.ply")
+
+
+def test_a_broken_ply_names_the_file_and_pymeshlabs_reason(tmp_path):
+    (tmp_path / "bad.ply").write_text("ply\nformat ascii 1.0\nelement vertex 3\nend_header\n1 2\n")
+    with pytest.raises(MeshError, match="bad.ply: could not be read as a pymeshlab mesh") as err:
+        read_mesh(tmp_path / "bad.ply")
+    assert isinstance(err.value.__cause__, MeshlabError) and str(err.value.__cause__)
+
+
+def test_pymeshlab_runs_outside_this_process(tmp_path, brain_sized):
+    """pymeshlab's exit handlers read freed memory (cortexflow.mesh.meshlab), which aborted some
+    processes at exit: reading, writing and checking meshes must never import it here. A process
+    that did all three and ran a flow on a folded surface exits with status 0."""
+    script = """
+import sys
+import numpy as np
+from cortexflow.mesh import inspect_mesh, read_mesh, write_mesh
+from cortexflow.mesh.smoothing import smooth_vertex_values
+from data_synth.surfaces import folded_sphere
+fs = folded_sphere(gap=0.06, depth=0.4, spacing=0.02)
+write_mesh(sys.argv[1], fs.vertices, fs.faces)
+mesh = read_mesh(sys.argv[1], unit="m")
+assert inspect_mesh(mesh.vertices, mesh.faces).self_intersecting_faces == 0
+smooth_vertex_values(mesh.vertices, mesh.faces, (mesh.vertices[:, 2] > 0).astype(float), "heat", time=0.002,
+                     spacing=0.05, unit="m")
+assert "pymeshlab" not in sys.modules
+"""
+    done = subprocess.run([sys.executable, "-c", script, str(tmp_path / "folded.ply")], capture_output=True,
+                          text=True, cwd=Path(__file__).resolve().parents[1])
+    assert done.returncode == 0, done.stderr[-3000:]
 
 
 def test_vertex_values_formats(tmp_path):

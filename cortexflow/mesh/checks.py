@@ -194,14 +194,11 @@ def inspect_mesh(vertices, faces, self_intersections: bool = True, name: str = "
 
 
 def self_intersecting_faces(vertices, faces) -> np.ndarray:
-    """Indices of the faces that intersect another face (pymeshlab's test)."""
-    import pymeshlab
+    """Indices of the faces that intersect another face (pymeshlab's test, in a child process:
+    :mod:`.meshlab`)."""
+    from . import meshlab
 
-    ms = pymeshlab.MeshSet()
-    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=np.asarray(vertices, float),
-                               face_matrix=np.asarray(faces).astype(np.int32)))
-    ms.compute_selection_by_self_intersections_per_face()
-    return np.flatnonzero(ms.current_mesh().face_selection_array())
+    return meshlab.self_intersecting_faces(vertices, faces)
 
 
 def components(faces, n_vertices: int) -> np.ndarray:

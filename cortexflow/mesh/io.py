@@ -1,7 +1,7 @@
 """Reading and writing triangle meshes and per-vertex data.
 
-Meshes: PLY, OBJ, OFF and STL through pymeshlab (STL triangles are welded into a
-shared-vertex mesh), GIFTI (``.gii``, ``.gii.gz``) and FreeSurfer surfaces
+Meshes: PLY, OBJ, OFF and STL through pymeshlab (in a child process, :mod:`.meshlab`; STL
+triangles are welded into a shared-vertex mesh), GIFTI (``.gii``, ``.gii.gz``) and FreeSurfer surfaces
 (``lh.pial``, ``rh.white``, ...; recognised by their magic number) through
 nibabel. Per-vertex data: NPY, CSV, GIFTI functional/shape files and FreeSurfer
 morphometry files (``lh.thickness``, ``lh.sulc``, ``lh.curv``) and overlays (``.mgh``, ``.mgz``).
@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from ..utils import logger
+from . import meshlab
 from ..utils.units import LENGTH_UNITS, convert_length, length_factor
 from .checks import MeshError, check_units, unique_rows, validate_arrays
 
@@ -167,14 +168,10 @@ def _load_gifti(path):
 
 
 def _read_pymeshlab(path):
-    import pymeshlab
-
-    ms = pymeshlab.MeshSet()
-    ms.load_new_mesh(str(path))
-    m = ms.current_mesh()
-    if m.face_number() and m.face_matrix().shape[1] != 3:
+    vertices, faces = meshlab.read(path)
+    if len(faces) and faces.shape[1] != 3:
         raise MeshError(f"{path}: faces: only triangle meshes are supported")
-    return m.vertex_matrix(), m.face_matrix()
+    return vertices, faces
 
 
 def _weld(vertices, faces):
@@ -199,11 +196,7 @@ def write_mesh(path, vertices, faces) -> None:
         if name.endswith((".gii", ".gii.gz")):
             _write_gifti_surface(tmp, vertices, faces, gz=name.endswith(".gz"))
         elif name.endswith(_PYMESHLAB_SUFFIXES):
-            import pymeshlab
-
-            ms = pymeshlab.MeshSet()
-            ms.add_mesh(pymeshlab.Mesh(vertex_matrix=vertices, face_matrix=faces.astype(np.int32)))
-            ms.save_current_mesh(tmp)
+            meshlab.write(tmp, vertices, faces)
         else:
             import nibabel.freesurfer as fs
 
