@@ -138,12 +138,12 @@ def test_fsaverage5_heat_matches_mesh_reference(fsaverage5_heat):
     out = regularize_vertices(ls, u0[None], Heat(), 4.0)[0][0]
     ref = mesh_heat_reference(v, f, u0, 4.0, refine=2)
     errors = np.linalg.norm(out - ref, axis=0) / np.linalg.norm(ref - u0, axis=0)
-    # measured 8.8% and 6.4% here (refine 2; 8.7% and 6.2% against refine 3 in bench_accuracy), with the
-    # axes at contacts of two banks dropped and, where every axis would go, the two closest to the normal
-    # kept (10.9% and 6.1% with one kept, 8.4% and 5.5% with none: operators with growing modes); the
-    # bounds leave half a point for the reference and the platform. The issue's goal at 0.5 mm, 3%, is
-    # not reached
-    assert errors[0] <= 0.095 and errors[1] <= 0.07, errors
+    # measured 7.3% and 5.4% here (refine 2; 7.2% and 5.1% against refine 3 in bench_accuracy), with the
+    # axes at contacts of two banks dropped and, where every axis would go, the Laplacian in tangent-plane
+    # form (flows.models.ContactClosure; 8.8% and 6.4% with the two axes closest to the normal kept there
+    # instead); the bounds leave half a point for the reference and the platform. The issue's goal at
+    # 0.5 mm, 3%, is not reached
+    assert errors[0] <= 0.078 and errors[1] <= 0.06, errors
 
 
 @pytest.mark.parametrize("hemisphere", ["left", "right"])
@@ -164,6 +164,42 @@ def test_heat_on_fsaverage5_pial_at_its_default_spacing_has_no_growing_mode(hemi
                callback=lambda step, t, u: largest.append(np.abs(u).max()))
     assert len(largest) >= 10 and largest[-1] < 0.2 * np.abs(noise).max()
     assert np.all(np.diff(largest) <= 0), largest  # every step: no mode grows
+
+
+def test_the_laplacian_between_two_banks_converges_whatever_the_axes():
+    """Nodes between the banks of a narrow fold meet the other bank along every axis; the two axes they
+    kept have closed faces, an error of order |grad u| / h. Their tangent-plane Laplacian
+    (flows.models.ContactClosure) converges instead. Folded sphere turned so that no grid axis is
+    along the banks' normal; u = (e . x)^2 for a direction e in the banks' plane is constant along
+    the normal and its Laplace-Beltrami operator on the flat banks is 2."""
+    from scipy.spatial.transform import Rotation
+
+    from cortexflow.flows.models import contact_closure, heat_links
+    from cortexflow.kernels import fused
+
+    fs = folded_sphere(gap=0.06, depth=0.4, spacing=0.02)
+    turn = Rotation.from_euler("xy", [35, 20], degrees=True).as_matrix()
+    along = turn @ np.array([1.0, 0.0, 0.0])
+    errors = {}
+    for h in (0.02, 0.01):
+        # the turned polygon's banks touch at rounding level where the fundus meets them
+        dom = mesh_level_set(fs.vertices @ turn.T, fs.faces, spacing=h, unit="m",
+                             allow_self_intersections=True).manifold
+        flat = dom.closest @ turn
+        on_banks = (np.abs(np.abs(flat[:, 2]) - 0.03) < 1e-9) & (np.hypot(flat[:, 0], flat[:, 1]) > 0.65) \
+            & (np.hypot(flat[:, 0], flat[:, 1]) < 0.9)
+        u = ((dom.closest @ along) ** 2)[:, None]
+        w = dom.extend(u)
+        kept = np.empty_like(u)
+        fused.heat_velocity(u, w, dom.neighbors, heat_links(dom), 1.0 / np.asarray(dom.spacing) ** 2, 0.0, kept)
+        closure = contact_closure(dom)
+        tangent = closure.apply(u, w, 0.0, kept.copy())
+        nodes = np.intersect1d(closure.nodes, np.flatnonzero(on_banks))
+        assert len(nodes) > 1000
+        errors[h] = [float(np.sqrt(np.mean((lap[nodes, 0] - 2.0) ** 2))) for lap in (kept, tangent)]
+    (kept_coarse, coarse), (kept_fine, fine) = errors[0.02], errors[0.01]
+    assert fine < 0.01 and np.log2(coarse / fine) >= 1.8, errors  # second order (measured 2.97)
+    assert kept_fine > 1.5 * kept_coarse > 20, errors  # the closed faces' error grows like 1 / h
 
 
 def test_a_growing_mode_is_an_error_not_a_result():

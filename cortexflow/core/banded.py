@@ -210,6 +210,24 @@ class BandedManifold(Domain):
                 "the grid is too coarse for the folds there; use a finer spacing")
         return fallback
 
+    def sheet_sampler(self, points, owners) -> tuple:
+        """Interpolation at points that lie on the sheets of band nodes: point j takes the tags and label
+        of node ``owners[j]``, so that its value never comes from another sheet.
+
+        Returns the plan, its least-squares rows (None without tags and labels) and a mask of the points
+        it can serve: their stencil lies in the band and holds a node of their owner's sheet.
+        """
+        plan, usable = InterpolationPlan.locate(self.band, points, "points on the band's sheets")
+        plan.line_start[~usable] = 0  # a stencil in the band, so that every row can be read
+        if self.tags is None and self.labels is None:
+            return plan, None, usable
+        owners = np.asarray(owners)
+        labels = None if self.labels is None else self.labels[owners]
+        fallback = plan.tag_fallback(self._node_tags(), self._node_tags()[owners], self.tag_min_dot,
+                                     self.labels, labels)
+        usable[fallback.targets[~np.any(fallback.weights != 0, axis=1)]] = False
+        return plan, fallback, usable
+
     def sample(self, u: np.ndarray, points, point_tags=None, point_labels=None,
                bounded: bool = False) -> np.ndarray:
         """Cubic interpolation of band data at points on or near M (e.g. mesh vertices).

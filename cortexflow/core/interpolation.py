@@ -56,6 +56,21 @@ class InterpolationPlan:
 
     @classmethod
     def build(cls, band: Band, targets, name: str = "targets", chunk: int = 65536) -> "InterpolationPlan":
+        """The plan of ``targets`` (Q, n); a :class:`StencilError` if a stencil leaves the band."""
+        plan, ok = cls.locate(band, targets, name, chunk)
+        if not np.all(ok):
+            bad = np.flatnonzero(~ok)
+            raise StencilError(
+                f"{name}: the cubic interpolation stencil of {bad.size} of {len(ok)} points is not inside the "
+                f"band (first at {as_points(targets, band.ndim, name)[bad[0]]}); the points must lie on or near "
+                f"the manifold and the band must be at least {required_half_width(band.ndim, 1):.2f} grid "
+                "spacings wide")
+        return plan
+
+    @classmethod
+    def locate(cls, band: Band, targets, name: str = "targets", chunk: int = 65536) -> tuple:
+        """The plan of ``targets`` and a mask (Q,) of those whose stencil lies in the band (the plan's
+        rows of the others are not to be applied)."""
         grid = band.grid
         n = grid.ndim
         targets = as_points(targets, n, name)
@@ -78,13 +93,7 @@ class InterpolationPlan:
             last = np.minimum(pos.astype(np.int64) + 3, len(band) - 1)
             ok[lo:hi] &= np.all((pos >= 0) & (band.flat[last] == flat + 3), axis=1)
             line_start[lo:hi] = pos
-        if not np.all(ok):
-            bad = np.flatnonzero(~ok)
-            raise StencilError(
-                f"{name}: the cubic interpolation stencil of {bad.size} of {len(targets)} points is not inside the "
-                f"band (first at {targets[bad[0]]}); the points must lie on or near the manifold and the band must "
-                f"be at least {required_half_width(n, 1):.2f} grid spacings wide")
-        return cls(line_start, frac)
+        return cls(line_start, frac), ok
 
     def nodes(self, targets=None) -> np.ndarray:
         """(Q, 4^n) band positions of all stencil nodes (of the listed targets only, if given)."""

@@ -115,9 +115,89 @@ def heat_links(domain) -> np.ndarray:
     key = ("heat", float(domain.tag_min_dot))
     if key not in memo:
         labels = domain.labels if domain.labels is not None else np.zeros(0, dtype=np.int32)
-        out = np.empty_like(links)
-        sheets.drop_contact_axes(links, domain.neighbors, labels, domain.normals, out)
+        out, kept = np.empty_like(links), np.empty(len(links), dtype=np.bool_)
+        sheets.drop_contact_axes(links, domain.neighbors, labels, domain.normals, out, kept)
         memo[key] = out
+        memo[("kept", key[1])] = kept & ((out & sheets.FULL) != 0)  # the nodes of the ContactClosure
+    return memo[key]
+
+
+#: degrees: the ContactClosure takes nodes whose normal space turns by at most this over a spacing
+MAX_TURN = 45.0
+
+
+class ContactClosure:
+    """The heat Laplacian in tangent-plane form at the nodes between two banks of a narrow fold.
+
+    A node that meets another sheet of its label along every axis with a neighbour on its own
+    (:func:`cortexflow.kernels.sheets.drop_contact_axes` keeps two axes there, with closed faces
+    that cost about |grad u| / h) takes instead the second differences along an orthonormal basis
+    ``t_1 .. t_d`` of the tangent space at its closest point c,
+
+        sum_k (w(c + r t_k) - 2 w(c) + w(c - r t_k)) / r^2,    r = the smallest spacing,
+
+    with every value interpolated from the node's own sheet (the extension's least-squares rows where
+    a stencil holds nodes of another). For data w constant along the normals the normal second
+    derivative vanishes, so this is the Laplace-Beltrami operator at c to second order in r (to the
+    interpolation's order where the rows are least-squares), whatever the axes' angles to the
+    normal. Only those nodes: at the others of a contact the dropped axes (linear extrapolation,
+    non-negative weights) stay; this form there too was less accurate on fsaverage5's left pial
+    surface for the longest wavelength (docs/benchmarks-meshes.md). A node keeps its links where its points' stencils leave the band or
+    hold no node of its sheet, and where the normal turns by more than ``MAX_TURN`` over r (below).
+    """
+
+    def __init__(self, domain, nodes):
+        self.radius = float(np.min(domain.spacing))
+        for _ in range(2):  # the second pass drops the nodes the first could not serve
+            points, owners = self._points(domain, nodes)
+            self.plan, self.fallback, usable = domain.sheet_sampler(points, owners)
+            served = usable.reshape(len(nodes), -1).all(axis=1) & self._resolved(domain, nodes)
+            if served.all():
+                break
+            nodes = nodes[served]
+        self.nodes, self.directions = nodes, points.shape[0] // max(len(nodes), 1)
+
+    def _resolved(self, domain, nodes):
+        """(C,) whether the normal space turns by at most MAX_TURN between c and each point c +- r t_k.
+
+        The tangent-plane form's error is of relative order (kappa r)^2; past 45 degrees over r the
+        fold is not resolved at this spacing (on a folded sphere whose fundus has a radius of 0.6
+        spacings the form there carried heat around the fundus faster than the surface does).
+        """
+        n, k = domain.normals.shape[1:]
+        at_points = self.plan.apply(domain.normals.reshape(len(domain), n * k), None, self.fallback)
+        q_points, _ = np.linalg.qr(at_points.reshape(-1, n, k))
+        q_nodes, _ = np.linalg.qr(domain.normals[nodes])
+        cosines = np.matmul(np.repeat(q_nodes, len(q_points) // max(len(nodes), 1), axis=0).swapaxes(1, 2), q_points)
+        smallest = np.linalg.svd(cosines, compute_uv=False).min(axis=1)  # the largest principal angle's cosine
+        return (smallest >= np.cos(np.radians(MAX_TURN))).reshape(len(nodes), -1).all(axis=1)
+
+    def _points(self, domain, nodes):
+        """(C 2d, n) points c +- r t_k of the nodes, node by node, and their owners."""
+        n, k = domain.normals.shape[1:]
+        q, _ = np.linalg.qr(domain.normals[nodes], mode="complete")
+        tangents = np.swapaxes(q[:, :, k:], 1, 2)  # (C, d, n)
+        steps = self.radius * np.concatenate([tangents, -tangents], axis=1)
+        return (domain.closest[nodes, None, :] + steps).reshape(-1, n), np.repeat(nodes, steps.shape[1])
+
+    def apply(self, u, w, penalty, out):
+        """out[nodes] = the tangent-plane Laplacian of w minus penalty (u - w) there."""
+        if not len(self.nodes):
+            return out
+        g = self.plan.apply(w, None, self.fallback).reshape(len(self.nodes), self.directions, w.shape[1])
+        wc = w[self.nodes]
+        out[self.nodes] = (g.sum(axis=1) - self.directions * wc) / self.radius ** 2 - penalty * (u[self.nodes] - wc)
+        return out
+
+
+def contact_closure(domain) -> "ContactClosure | None":
+    """The heat flow's :class:`ContactClosure` of a domain (None where no node needs it), cached per domain."""
+    heat_links(domain)
+    memo = _LINKS[domain]
+    key = ("contact closure", float(domain.tag_min_dot))
+    if key not in memo:
+        nodes = np.flatnonzero(memo[("kept", float(domain.tag_min_dot))])
+        memo[key] = ContactClosure(domain, nodes) if nodes.size else None
     return memo[key]
 
 
@@ -178,6 +258,9 @@ class Heat(Flow):
     def penalized_velocity(self, domain, u, w, work, penalty, out):
         fused.heat_velocity(u, w, domain.neighbors, heat_links(domain),
                             1.0 / np.asarray(domain.spacing, dtype=float) ** 2, float(penalty), out)
+        closure = contact_closure(domain)
+        if closure is not None:
+            closure.apply(u, w, float(penalty), out)
         return out
 
     def energy_density(self, domain, w, work):

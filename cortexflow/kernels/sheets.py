@@ -76,10 +76,11 @@ def _axis_bits(d):
 
 
 @nb.njit(parallel=True, cache=True)
-def drop_contact_axes(links, nbr, labels, normals, out):
+def drop_contact_axes(links, nbr, labels, normals, out, kept):
     """out = links with both neighbour bits (and face bits) of every axis cleared along which the node
     meets another sheet of its own label (a contact of two sheets, not a region's border); a node that
-    would lose every axis keeps, of those with a neighbour on its sheet, the two closest to its normal.
+    would lose every axis keeps, of those with a neighbour on its sheet, the two closest to its normal,
+    and is marked in ``kept`` (N,) bool.
 
     For the heat Laplacian: a closed face stands for the node's own value (a zero flux, the
     Neumann condition, right at a region's border). At a contact the surface goes on, and the
@@ -97,7 +98,9 @@ def drop_contact_axes(links, nbr, labels, normals, out):
     (tests/test_mesh_smoothing.py::test_heat_on_fsaverage5_pial_at_its_default_spacing_has_no_growing_mode).
     The extended data are constant along the normal, so a closed face costs about
     |grad u| sin(angle) / h for the axis's angle to the normal, less on these axes than on the
-    third, and their second differences damp what is off the manifold.
+    third, and their second differences damp what is off the manifold. The heat flow replaces the
+    Laplacian of the ``kept`` nodes by its tangent-plane form (:class:`cortexflow.flows.models.ContactClosure`);
+    these links stay where that form cannot be taken.
 
     links (N,) from :func:`neighbour_links`, nbr (N, 2n), labels (N,) or (0,) int32: an existing
     neighbour off the node's sheet with the node's label is across a contact; normals (N, n, k).
@@ -109,6 +112,7 @@ def drop_contact_axes(links, nbr, labels, normals, out):
         for i in range(c * size, min(n_pts, (c + 1) * size)):
             given = np.int64(links[i])
             f = given
+            kept[i] = False
             for e in range(n_links):
                 j = nbr[i, e]
                 if j < 0 or (given & (1 << e)) != 0:
@@ -129,6 +133,7 @@ def drop_contact_axes(links, nbr, labels, normals, out):
                     elif w > weight2:
                         second, weight2 = d, w
                 f |= given & _axis_bits(best)
+                kept[i] = True
                 if weight2 >= 0.0:  # a second axis with a neighbour on the sheet
                     f |= given & _axis_bits(second)
             out[i] = f
