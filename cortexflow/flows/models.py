@@ -142,8 +142,9 @@ class ContactClosure:
     interpolation's order where the rows are least-squares), whatever the axes' angles to the
     normal. Only those nodes: at the others of a contact the dropped axes (linear extrapolation,
     non-negative weights) stay; this form there too was less accurate on fsaverage5's left pial
-    surface for the longest wavelength (docs/benchmarks-meshes.md). A node keeps its links where its points' stencils leave the band or
-    hold no node of its sheet, and where the normal turns by more than ``MAX_TURN`` over r (below).
+    surface for the longest wavelength (docs/benchmarks-meshes.md). A node keeps its links where its
+    points' stencils leave the band or hold no node of its sheet, and where the normal turns by more
+    than ``MAX_TURN`` over r (below).
     """
 
     def __init__(self, domain, nodes):
