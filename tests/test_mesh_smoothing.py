@@ -174,7 +174,7 @@ def test_the_laplacian_between_two_banks_converges_whatever_the_axes():
     the normal and its Laplace-Beltrami operator on the flat banks is 2."""
     from scipy.spatial.transform import Rotation
 
-    from cortexflow.flows.models import contact_closure, heat_links
+    from cortexflow.flows.models import ContactClosure, contact_closure, heat_links
     from cortexflow.kernels import fused
 
     fs = folded_sphere(gap=0.06, depth=0.4, spacing=0.02)
@@ -200,6 +200,8 @@ def test_the_laplacian_between_two_banks_converges_whatever_the_axes():
     (kept_coarse, coarse), (kept_fine, fine) = errors[0.02], errors[0.01]
     assert fine < 0.01 and np.log2(coarse / fine) >= 1.8, errors  # second order (measured 2.97)
     assert kept_fine > 1.5 * kept_coarse > 20, errors  # the closed faces' error grows like 1 / h
+    # no node to serve: the velocity stays as it was
+    assert np.array_equal(ContactClosure(dom, np.zeros(0, dtype=np.int64)).apply(u, w, 0.0, kept.copy()), kept)
 
 
 def test_a_growing_mode_is_an_error_not_a_result():

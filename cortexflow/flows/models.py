@@ -148,15 +148,18 @@ class ContactClosure:
     """
 
     def __init__(self, domain, nodes):
-        self.radius = float(np.min(domain.spacing))
+        n, k = domain.normals.shape[1:]
+        self.radius, self.directions = float(np.min(domain.spacing)), 2 * (n - k)
         for _ in range(2):  # the second pass drops the nodes the first could not serve
+            if not len(nodes):
+                break
             points, owners = self._points(domain, nodes)
             self.plan, self.fallback, usable = domain.sheet_sampler(points, owners)
             served = usable.reshape(len(nodes), -1).all(axis=1) & self._resolved(domain, nodes)
             if served.all():
                 break
             nodes = nodes[served]
-        self.nodes, self.directions = nodes, points.shape[0] // max(len(nodes), 1)
+        self.nodes = nodes
 
     def _resolved(self, domain, nodes):
         """(C,) whether the normal space turns by at most MAX_TURN between c and each point c +- r t_k.
@@ -169,7 +172,7 @@ class ContactClosure:
         at_points = self.plan.apply(domain.normals.reshape(len(domain), n * k), None, self.fallback)
         q_points, _ = np.linalg.qr(at_points.reshape(-1, n, k))
         q_nodes, _ = np.linalg.qr(domain.normals[nodes])
-        cosines = np.matmul(np.repeat(q_nodes, len(q_points) // max(len(nodes), 1), axis=0).swapaxes(1, 2), q_points)
+        cosines = np.matmul(np.repeat(q_nodes, self.directions, axis=0).swapaxes(1, 2), q_points)
         smallest = np.linalg.svd(cosines, compute_uv=False).min(axis=1)  # the largest principal angle's cosine
         return (smallest >= np.cos(np.radians(MAX_TURN))).reshape(len(nodes), -1).all(axis=1)
 
