@@ -1,6 +1,7 @@
 """The stiff flows: semi-implicit TV and p-harmonic against Beltrami, the explicit scheme and a flat-grid TV solver.
 
     python benchmarks/bench_stiff.py --case cortex [--spacing 0.75] [--time 4] [--preconditioner multigrid]
+        [--implicit-reference | --no-reference]
     python benchmarks/bench_stiff.py --case sphere
     python benchmarks/bench_stiff.py --case linear [--spacing 0.75] [--time 100] [--channels 4] [--max-stages 20 30]
     python benchmarks/bench_stiff.py --case range [--spacing 1.5] [--time 4]
@@ -12,7 +13,8 @@ cortex
     against a converged reference of the same flow: fine explicit RKL2 steps (4 stages per
     step, at least 8 times the run's steps), or, with --implicit-reference, semi-implicit steps
     eight times shorter with a 1e-8 solver tolerance (for epsilon 1e-3 at fine spacings, where
-    the explicit run takes hours). --preconditioner: BiCGStab's, for the semi-implicit runs and
+    the explicit run takes hours), or none with --no-reference (timings and iterations alone: at the
+    default spacing both references take hours). --preconditioner: BiCGStab's, for the semi-implicit runs and
     their references (default Jacobi). Accuracy: relative L2 at the vertices of (result -
     reference) over the change (reference - input). Range: the output's minimum and maximum
     against the input's, and the vertex that moved most below the input's minimum.
@@ -83,7 +85,7 @@ def _warm_up():
         cf.regularize(bm, u0, flow, 0.001, scheme="rkl2", max_stages=4)
 
 
-def cortex(spacing=0.75, time_=4.0, implicit_reference=False, preconditioner="jacobi"):
+def cortex(spacing=0.75, time_=4.0, implicit_reference=False, preconditioner="jacobi", reference=True):
     from nilearn import datasets
 
     from cortexflow.mesh import mesh_level_set
@@ -108,14 +110,19 @@ def cortex(spacing=0.75, time_=4.0, implicit_reference=False, preconditioner="ja
         # again, with the stable-step estimate remembered for the domain (a recording's later frames)
         repeat_seconds, _ = _timed(cf.regularize, bm, u0, flow, time_, record_energy=True, **pre)
         out = band_to_vertices(ls, res.u, bounded=res.limited)[:, 0]
-        if implicit_reference and res.scheme == "semi-implicit":
+        if not reference:
+            ref_kw, ref_label = None, None
+        elif implicit_reference and res.scheme == "semi-implicit":
             ref_kw = dict(min_steps=8 * res.steps, solver_tol=1e-8, **pre)
             ref_label = f"semi-implicit x{8 * res.steps}"
         else:
             ref_kw = dict(scheme="rkl2", max_stages=4, min_steps=8 * res.steps)
             ref_label = "rkl2 4 stages"
-        ref_seconds, ref = _timed(cf.regularize, bm, u0, flow, time_, record_energy=False, **ref_kw)
-        ref_out = band_to_vertices(ls, ref.u, bounded=ref.limited)[:, 0]
+        ref_seconds, ref, error = None, None, None
+        if ref_kw is not None:
+            ref_seconds, ref = _timed(cf.regularize, bm, u0, flow, time_, record_energy=False, **ref_kw)
+            ref_out = band_to_vertices(ls, ref.u, bounded=ref.limited)[:, 0]
+            error = float(np.linalg.norm(out - ref_out) / np.linalg.norm(ref_out - thickness))
         worst = int(np.argmin(out))
         rows.append({
             "case": "cortex", "flow": label, "spacing": spacing, "time": time_, "band_points": len(bm),
@@ -123,8 +130,8 @@ def cortex(spacing=0.75, time_=4.0, implicit_reference=False, preconditioner="ja
             "stages": res.stages, "krylov_iterations": _krylov(res), "solves": _solves(res), "seconds": seconds,
             "repeat_seconds": repeat_seconds,
             "euler_steps": res.diagnostics.get("euler_steps", np.zeros(0)).tolist(),
-            "error_vs_reference": float(np.linalg.norm(out - ref_out) / np.linalg.norm(ref_out - thickness)),
-            "reference": ref_label, "reference_steps": ref.steps, "reference_seconds": ref_seconds,
+            "error_vs_reference": error, "reference": ref_label,
+            "reference_steps": None if ref is None else ref.steps, "reference_seconds": ref_seconds,
             "energy_monotone": bool(np.all(np.diff(res.energies) <= 0)),
             "input_range": [float(thickness.min()), float(thickness.max())],
             "output_range": [float(out.min()), float(out.max())], "largest_clip": res.largest_clip,
@@ -288,9 +295,9 @@ def _row(r):
         return (f"{r['flow']:<16} {r['scheme']:<13} {r['steps']:>3} steps x {r['stages']:>2} "
                 f"(krylov {r['krylov_iterations']:>4} in {r['solves']:>2} solves)  {r['seconds']:7.1f} s "
                 f"(repeated {r['repeat_seconds']:.1f} s)  "
-                f"error {r['error_vs_reference']:.3f} "
-                f"vs {r['reference']} ({r['reference_steps']} steps, {r['reference_seconds']:.0f} s)  "
-                f"range [{r['output_range'][0]:.3f}, {r['output_range'][1]:.3f}] of "
+                + ("" if r["reference"] is None else f"error {r['error_vs_reference']:.3f} vs {r['reference']} "
+                   f"({r['reference_steps']} steps, {r['reference_seconds']:.0f} s)  ")
+                + f"range [{r['output_range'][0]:.3f}, {r['output_range'][1]:.3f}] of "
                 f"[{r['input_range'][0]:.3f}, {r['input_range'][1]:.3f}]  energy down {r['energy_monotone']}  "
                 f"load {r['load']}")
     err = "" if r["error_vs_reference"] is None else f"error {r['error_vs_reference']:.4f}"
@@ -310,9 +317,12 @@ def main(argv=None):
                         help="cortex case: BiCGStab's preconditioner in the semi-implicit runs")
     parser.add_argument("--implicit-reference", action="store_true",
                         help="reference of the semi-implicit flows: 8x shorter semi-implicit steps (see the docstring)")
+    parser.add_argument("--no-reference", action="store_true",
+                        help="cortex case: no reference runs (timings and iterations alone)")
     args = parser.parse_args(argv)
     if args.case == "cortex":
-        rows = cortex(args.spacing, args.time or 4.0, args.implicit_reference, args.preconditioner)
+        rows = cortex(args.spacing, args.time or 4.0, args.implicit_reference, args.preconditioner,
+                      not args.no_reference)
     elif args.case == "range":
         rows = value_range(args.spacing, args.time or 4.0)
     elif args.case == "linear":
