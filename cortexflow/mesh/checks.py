@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..utils.units import LENGTH_UNITS, length_factor
+from .meshlab import self_intersecting_faces  # pymeshlab's test, in a child process
 
 __all__ = ["MeshError", "MeshReport", "unique_rows", "validate_arrays", "inspect_mesh", "check_mesh", "repair_mesh",
            "check_units", "components", "self_intersecting_faces", "untangle"]
@@ -191,14 +192,6 @@ def inspect_mesh(vertices, faces, self_intersections: bool = True, name: str = "
         n_self = len(self_intersecting_faces(v, f))
     return MeshReport(len(v), len(f), dup_v, unref, degenerate, dup_f, int(np.sum(counts > 2)),
                       int(np.sum(counts == 1)), int(n_comp), consistent, volume, n_self)
-
-
-def self_intersecting_faces(vertices, faces) -> np.ndarray:
-    """Indices of the faces that intersect another face (pymeshlab's test, in a child process:
-    :mod:`.meshlab`)."""
-    from . import meshlab
-
-    return meshlab.self_intersecting_faces(vertices, faces)
 
 
 def components(faces, n_vertices: int) -> np.ndarray:

@@ -60,22 +60,24 @@ def read(path) -> tuple:
     return got["vertices"], got["faces"]
 
 
+def _mesh(vertices, faces) -> dict:
+    """The arrays pymeshlab's Mesh takes: float64 vertices, int32 faces."""
+    return {"vertices": np.asarray(vertices, float), "faces": np.asarray(faces).astype(np.int32)}
+
+
 def write(path, vertices, faces) -> None:
     """Write a triangle mesh in the format of the path's suffix."""
-    _run("write", {"vertices": np.asarray(vertices, float), "faces": np.asarray(faces).astype(np.int32)},
-         path=os.path.abspath(path))
+    _run("write", _mesh(vertices, faces), path=os.path.abspath(path))
 
 
 def self_intersecting_faces(vertices, faces) -> np.ndarray:
     """Indices of the faces that intersect another face (pymeshlab's test)."""
-    got = _run("self_intersections", {"vertices": np.asarray(vertices, float),
-                                      "faces": np.asarray(faces).astype(np.int32)})
-    return got["faces"]
+    return _run("self_intersections", _mesh(vertices, faces))["faces"]
 
 
 def butterfly_level(vertices, faces) -> tuple:
     """One level of pymeshlab's butterfly subdivision: (vertices, faces) as pymeshlab numbers them."""
-    got = _run("butterfly", {"vertices": np.asarray(vertices, float), "faces": np.asarray(faces).astype(np.int32)})
+    got = _run("butterfly", _mesh(vertices, faces))
     return got["vertices"], got["faces"].astype(np.int64)
 
 
