@@ -298,7 +298,7 @@ def test_labels_never_mix_regions_and_cut_like_tags():
     Beltrami (no value crosses), and the same cut made by tags gives the same bits, except for heat at the
     cut: a label is a region's border (closed face, Neumann), differing tags a contact of two sheets
     (the axis drops out, kernels.sheets.drop_contact_axes)."""
-    from cortexflow.flows.models import band_links, heat_links
+    from cortexflow.flows.models import band_links, contact_links
 
     base = cf.BandedManifold.from_implicit(SPHERE, 0.1, [-1] * 3, [1] * 3)
     region = base.closest[:, 2] > 0.2
@@ -312,8 +312,8 @@ def test_labels_never_mix_regions_and_cut_like_tags():
         v_labels = _velocity(by_labels, flow, u0 + 0.1 * base.closest[:, :2])
         v_tags = _velocity(by_tags, flow, u0 + 0.1 * base.closest[:, :2])
         if isinstance(flow, cf.Heat):
-            same = heat_links(by_tags) == band_links(by_tags)
-            assert np.array_equal(heat_links(by_labels), band_links(by_labels)) and not same.all()
+            same = contact_links(by_tags) == band_links(by_tags)
+            assert np.array_equal(contact_links(by_labels), band_links(by_labels)) and not same.all()
             assert np.array_equal(v_labels[same], v_tags[same]) and not np.allclose(v_labels, v_tags)
         else:
             assert np.array_equal(v_labels, v_tags)

@@ -38,17 +38,17 @@ def test_heat_inside_a_mask_is_the_neumann_problem():
 def test_heat_drops_axes_at_contacts_of_two_sheets_not_at_a_mask_border():
     """The heat Laplacian's links: at a mask border (labels differ) the face stays closed, the Neumann
     condition above; between the two banks of a narrow fold (tags differ) the axis drops out."""
-    from cortexflow.flows.models import band_links, heat_links
+    from cortexflow.flows.models import band_links, contact_links
     from cortexflow.mesh import mesh_level_set
     from data_synth.surfaces import folded_sphere
 
     v, f, ls, mask = _hemisphere_case(3, 0.1)
     plain, masked = ls.levelsets[0].manifold, ls.with_mask(mask).levelsets[0].manifold
     assert np.sum(band_links(masked) != band_links(plain)) > 100  # the border cuts faces
-    assert np.array_equal(heat_links(masked), band_links(masked))  # and heat keeps them closed
+    assert np.array_equal(contact_links(masked), band_links(masked))  # and heat keeps them closed
     fs = folded_sphere(gap=0.06, depth=0.4, spacing=0.02)
     folded = mesh_level_set(fs.vertices, fs.faces, spacing=0.05, unit="m")
-    links, heat = band_links(folded.manifold), heat_links(folded.manifold)
+    links, heat = band_links(folded.manifold), contact_links(folded.manifold)
     changed = np.flatnonzero(links != heat)
     assert np.all((heat & ~links) == 0)  # bits are only cleared
     assert len(changed) > 0.8 * len(folded.folds.contact_nodes) and np.isin(changed, folded.folds.contact_nodes).all()

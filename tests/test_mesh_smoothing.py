@@ -174,7 +174,7 @@ def test_the_laplacian_between_two_banks_converges_whatever_the_axes():
     the normal and its Laplace-Beltrami operator on the flat banks is 2."""
     from scipy.spatial.transform import Rotation
 
-    from cortexflow.flows.models import ContactClosure, contact_closure, heat_links
+    from cortexflow.flows.models import ContactClosure, contact_closure, contact_links
     from cortexflow.kernels import fused
 
     fs = folded_sphere(gap=0.06, depth=0.4, spacing=0.02)
@@ -191,7 +191,7 @@ def test_the_laplacian_between_two_banks_converges_whatever_the_axes():
         u = ((dom.closest @ along) ** 2)[:, None]
         w = dom.extend(u)
         kept = np.empty_like(u)
-        fused.heat_velocity(u, w, dom.neighbors, heat_links(dom), 1.0 / np.asarray(dom.spacing) ** 2, 0.0, kept)
+        fused.heat_velocity(u, w, dom.neighbors, contact_links(dom), 1.0 / np.asarray(dom.spacing) ** 2, 0.0, kept)
         closure = contact_closure(dom)
         tangent = closure.apply(u, w, 0.0, kept.copy())
         nodes = np.intersect1d(closure.nodes, np.flatnonzero(on_banks))

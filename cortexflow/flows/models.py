@@ -19,7 +19,7 @@ from ..kernels import fused, fused3, implicit, sheets
 from ..utils import Registry
 
 __all__ = ["Flow", "Heat", "Beltrami", "PHarmonic", "TotalVariation", "Isotropic", "JointBeltrami", "JointPHarmonic",
-           "JointTotalVariation", "FLOWS", "CHANNEL_COUPLINGS", "flow_from_name", "band_links", "heat_links"]
+           "JointTotalVariation", "FLOWS", "CHANNEL_COUPLINGS", "flow_from_name", "band_links", "contact_links"]
 
 # beta^2 must stay finite (and leave room for |grad u|^2)
 _BETA_MAX = 1e150
@@ -106,10 +106,11 @@ def band_links(domain) -> np.ndarray:
     return memo[min_dot]
 
 
-def heat_links(domain) -> np.ndarray:
-    """The heat Laplacian's link bits: :func:`band_links` with the axes along which a node meets another
-    sheet of its own label dropped (:func:`cortexflow.kernels.sheets.drop_contact_axes`); a region's
-    border stays a closed face. Cached per domain."""
+def contact_links(domain) -> np.ndarray:
+    """The compact stencils' link bits (the heat Laplacian's and the compact p-harmonic operator's):
+    :func:`band_links` with the axes along which a node meets another sheet of its own label dropped
+    (:func:`cortexflow.kernels.sheets.drop_contact_axes`); a region's border stays a closed face.
+    Cached per domain."""
     links = band_links(domain)
     memo = _LINKS[domain]
     key = ("heat", float(domain.tag_min_dot))
@@ -196,7 +197,7 @@ class ContactClosure:
 
 def contact_closure(domain) -> "ContactClosure | None":
     """The heat flow's :class:`ContactClosure` of a domain (None where no node needs it), cached per domain."""
-    heat_links(domain)
+    contact_links(domain)
     memo = _LINKS[domain]
     key = ("contact closure", float(domain.tag_min_dot))
     if key not in memo:
@@ -252,7 +253,7 @@ class Heat(Flow):
     operator on M (the closest point principle), so no projection is needed.
     Along an axis that meets another sheet of the surface (two banks of a fold)
     the second difference is dropped; a region's border is a closed face
-    (:func:`heat_links`).
+    (:func:`contact_links`).
     """
 
     hops = 1
@@ -260,7 +261,7 @@ class Heat(Flow):
     is_linear = True
 
     def penalized_velocity(self, domain, u, w, work, penalty, out):
-        fused.heat_velocity(u, w, domain.neighbors, heat_links(domain),
+        fused.heat_velocity(u, w, domain.neighbors, contact_links(domain),
                             1.0 / np.asarray(domain.spacing, dtype=float) ** 2, float(penalty), out)
         closure = contact_closure(domain)
         if closure is not None:
@@ -347,7 +348,7 @@ class PHarmonic(_Projected):
     def penalized_velocity(self, bm, u, w, work, penalty, out):
         if self.stencil != "compact":
             return super().penalized_velocity(bm, u, w, work, penalty, out)
-        implicit.frozen_operator(w, u, bm.neighbors, 1.0 / np.asarray(bm.spacing, dtype=float) ** 2,
+        implicit.frozen_operator(w, u, bm.neighbors, contact_links(bm), 1.0 / np.asarray(bm.spacing, dtype=float) ** 2,
                                  self.face_coefficients(bm, w, work), out)
         return out
 

@@ -49,6 +49,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..kernels import implicit
+from .models import contact_links
 
 __all__ = ["LaggedDiffusivity", "SolverError", "DEFAULT_TOLERANCE", "DEFAULT_MAX_ITERATIONS", "PRECONDITIONERS"]
 
@@ -96,6 +97,7 @@ class LaggedDiffusivity:
         self.preconditioner = preconditioner
         domain = op.domain
         self.nbr = domain.neighbors
+        self.links = contact_links(domain)
         self.inv_h2 = 1.0 / np.asarray(domain.spacing, dtype=float) ** 2
         shape = op.work.extended.shape
         self.k = np.zeros((len(domain), len(domain.spacing), shape[1]))  # a coefficient per face and channel
@@ -109,7 +111,7 @@ class LaggedDiffusivity:
     def _apply(self, x, tau, out):
         """out = (I - tau A(k)) x, with the plain extension (the bounded one's clip is frozen in b)."""
         self.op.domain.extend(x, self.ext)
-        implicit.frozen_operator(self.ext, x, self.nbr, self.inv_h2, self.k, self.av)
+        implicit.frozen_operator(self.ext, x, self.nbr, self.links, self.inv_h2, self.k, self.av)
         np.subtract(x, tau * self.av, out=out)
         return out
 
@@ -122,7 +124,7 @@ class LaggedDiffusivity:
 
     def _setup(self, tau, channels):
         """The preconditioner of the frozen system: Jacobi's diagonal, or a hierarchy per channel solved."""
-        implicit.frozen_diagonal(self.nbr, self.inv_h2, self.k, self.diag)
+        implicit.frozen_diagonal(self.nbr, self.links, self.inv_h2, self.k, self.diag)
         self.diag *= tau
         self.diag += 1.0
         if self.preconditioner == "multigrid":
@@ -151,7 +153,7 @@ class LaggedDiffusivity:
         if op.bounded:
             # the clip of the bounded extension at the lagged state, frozen for the step: E_b(u*) - E(u*)
             clip = w - op.domain.extend(lagged, self.ext)
-            implicit.frozen_operator(clip, np.zeros_like(b), self.nbr, self.inv_h2, self.k, self.av)
+            implicit.frozen_operator(clip, np.zeros_like(b), self.nbr, self.links, self.inv_h2, self.k, self.av)
             b += tau * self.av
         active = np.ones(b.shape[1], bool) if channels is None else np.asarray(channels, bool)
         self._setup(tau, active)

@@ -14,6 +14,13 @@ Macdonald and Ruuth, diag L + (L - diag L) E), so
 
 whose weights on E u are all non-negative: with a bounded extension an explicit step with
 ``dt D_i <= 1`` and an implicit step are convex combinations (a discrete maximum principle).
+
+The faces are those of the compact stencils' links (the heat Laplacian's): along an axis on which
+a node meets the other bank of a fold both of its faces drop out of its row, as the heat
+Laplacian's second difference does there (:func:`.sheets.drop_contact_axes`: the linear
+extrapolation of the node's own sheet stands for the neighbour across, so the face fluxes of
+that axis cancel, an error of order |d(k du)| instead of k |du| / h for the closed face). The
+face coefficients themselves are computed on the band's links (0 on a face to another sheet).
 """
 import numba as nb
 import numpy as np
@@ -80,10 +87,21 @@ def _low_face(k, nbr, i, d, j):
     return k[lo, d, j] if lo >= 0 else 0.0
 
 
+@nb.njit(inline="always", cache=True)
+def _faces(links, nbr, k, i, d, j):
+    """(k of the +e_d face, k of the -e_d face) of node i as its own row takes them: 0 where node i's
+    links close the face (an axis dropped at a contact, :func:`.sheets.drop_contact_axes`)."""
+    li = np.int64(links[i])
+    k_hi = k[i, d, j] if (li & (1 << (FACE + 2 * d + 1))) != 0 else 0.0
+    k_lo = _low_face(k, nbr, i, d, j) if (li & (1 << (FACE + 2 * d))) != 0 else 0.0
+    return k_hi, k_lo
+
+
 @nb.njit(parallel=True, cache=True)
-def frozen_operator(w, u, nbr, inv_h2, k, out):
+def frozen_operator(w, u, nbr, links, inv_h2, k, out):
     """out = sum_faces k_f w_j / h^2 - D u with D = sum_faces k_f / h^2 (w = E u): the compact
-    p-harmonic velocity with coefficients k frozen, stabilised by its own diagonal."""
+    p-harmonic velocity with coefficients k frozen, stabilised by its own diagonal. Each row takes
+    the faces its node's ``links`` open (the compact stencils' links: :func:`.sheets.drop_contact_axes`)."""
     n_pts, m = w.shape
     n = inv_h2.size
     n_chunks, size = chunk_bounds(n_pts)
@@ -93,14 +111,11 @@ def frozen_operator(w, u, nbr, inv_h2, k, out):
                 s = 0.0
                 diag = 0.0
                 for d in range(n):
-                    hi = nbr[i, 2 * d + 1]
-                    lo = nbr[i, 2 * d]
-                    k_hi = k[i, d, j]
-                    k_lo = _low_face(k, nbr, i, d, j)
+                    k_hi, k_lo = _faces(links, nbr, k, i, d, j)
                     if k_hi != 0.0:
-                        s += k_hi * w[hi, j] * inv_h2[d]
+                        s += k_hi * w[nbr[i, 2 * d + 1], j] * inv_h2[d]
                     if k_lo != 0.0:
-                        s += k_lo * w[lo, j] * inv_h2[d]
+                        s += k_lo * w[nbr[i, 2 * d], j] * inv_h2[d]
                     diag += (k_hi + k_lo) * inv_h2[d]
                 out[i, j] = s - diag * u[i, j]
 
@@ -155,8 +170,9 @@ def frozen_matrix(nbr, inv_h2, k, j, tau, indptr, indices, data):
 
 
 @nb.njit(parallel=True, cache=True)
-def frozen_diagonal(nbr, inv_h2, k, out):
-    """out[i, j] = D_i = sum of node i's face coefficients / h^2 (the Jacobi preconditioner's part)."""
+def frozen_diagonal(nbr, links, inv_h2, k, out):
+    """out[i, j] = D_i = sum of the face coefficients node i's links open / h^2 (the Jacobi
+    preconditioner's part)."""
     n_pts, n, m = k.shape
     n_chunks, size = chunk_bounds(n_pts)
     for c in nb.prange(n_chunks):
@@ -164,5 +180,6 @@ def frozen_diagonal(nbr, inv_h2, k, out):
             for j in range(m):
                 diag = 0.0
                 for d in range(inv_h2.size):
-                    diag += (k[i, d, j] + _low_face(k, nbr, i, d, j)) * inv_h2[d]
+                    k_hi, k_lo = _faces(links, nbr, k, i, d, j)
+                    diag += (k_hi + k_lo) * inv_h2[d]
                 out[i, j] = diag
