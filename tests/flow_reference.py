@@ -2,11 +2,14 @@
 
 An independent statement of the discretisation of docs/math.md: central gradients
 (one-sided towards the node's own sheet), face fluxes from the face-averaged level-set
-gradients, divergence on interior nodes, the penalty with the flow's local coefficient.
+gradients, divergence on interior nodes (without the axes dropped at contacts), the penalty with the flow's local coefficient.
 Dense linear algebra (numpy.linalg) instead of the kernels' closed forms. Slow; for small
 bands.
 """
 import numpy as np
+
+from cortexflow.flows.models import contact_links
+from cortexflow.kernels.sheets import FACE
 
 PHARMONIC, BELTRAMI, JOINT = "pharmonic", "beltrami", "joint"
 
@@ -91,9 +94,14 @@ def velocity(bm, u, kind, group, beta=0.0, p=2.0, eps=0.0):
             coef[full] = np.einsum("fbii->fbi", Minv) / np.sqrt(gamma)[:, :, None]
         else:
             coef[full] = (1.0 / ((1.0 + beta ** 2 * norm2) * np.sqrt(gamma)))[:, :, None]
+    # the faces each node's divergence takes: the package's contact links (both faces of an axis along
+    # which the node meets another bank drop out; tests/test_core_flows.py checks that rule)
+    taken = contact_links(bm).astype(np.int64)
     div = np.zeros((N, C))
     for d in range(n_axes):
         lo = np.maximum(nbr[:, 2 * d], 0)
-        div[interior] += ((flux[:, d] - flux[lo, d]) / h[d])[interior]
+        hi_on = ((taken >> (FACE + 2 * d + 1)) & 1).astype(float)[:, None]
+        lo_on = ((taken >> (FACE + 2 * d)) & 1).astype(float)[:, None]
+        div[interior] += ((hi_on * flux[:, d] - lo_on * flux[lo, d]) / h[d])[interior]
     div /= np.repeat(sqrt_g, group, axis=1)
     return div - np.sum(2.0 / h ** 2) * coef.reshape(N, C) * (u - w)

@@ -204,7 +204,7 @@ def test_fused_velocity_equals_the_numpy_statement_of_the_scheme(domains, domain
 
 
 def test_three_axis_fast_path_equals_the_general_kernel_and_ignores_the_block_size(domains):
-    from cortexflow.flows.models import band_links
+    from cortexflow.flows.models import band_links, contact_links
     from cortexflow.kernels import fused, fused3
 
     bm = domains["cut sphere"]
@@ -220,8 +220,8 @@ def test_three_axis_fast_path_equals_the_general_kernel_and_ignores_the_block_si
         # the default blocks, and blocks of a few dozen nodes: (nearly) every face between two blocks
         for kernels, floats in ((fused, shape[1]), (fused3, shape[1]), (fused3, 60 * 9 * m + 8 * max(m, 16))):
             out = np.empty_like(u)
-            kernels.velocity(u, w, bm.band.neighbors, band_links(bm), bm.normals, 1 / h, 0.5 / h, kind, group, 2.0, p,
-                             0.05, 600.0, np.empty((2, floats)), out)
+            kernels.velocity(u, w, bm.band.neighbors, band_links(bm), contact_links(bm), bm.normals, 1 / h, 0.5 / h,
+                             kind, group, 2.0, p, 0.05, 600.0, np.empty((2, floats)), out)
             density = np.empty(len(bm))
             kernels.energy_density(w, bm.band.neighbors, band_links(bm), bm.normals, 0.5 / h, kind, group, 2.0, p,
                                    0.05, density)
@@ -237,7 +237,7 @@ def test_three_axis_channel_groups_equal_the_general_tangent_space_kernel_for_an
     """fused3's Beltrami fluxes of channel groups, vectorised over chunks of faces (groups of a few
     channels) or over the channels (groups of one, of LANES and more), against the general kernel's
     Householder tangent-space form, to rounding, from near-heat to near-TV beta."""
-    from cortexflow.flows.models import band_links
+    from cortexflow.flows.models import band_links, contact_links
     from cortexflow.kernels import fused, fused3
 
     bm = domains["cut sphere"]
@@ -252,8 +252,8 @@ def test_three_axis_channel_groups_equal_the_general_tangent_space_kernel_for_an
         results = []
         for kernels in (fused, fused3):
             out = np.empty_like(u)
-            kernels.velocity(u, w, bm.band.neighbors, band_links(bm), bm.normals, 1 / h, 0.5 / h, kind, group, beta,
-                             2.0, 0.0, 600.0, np.empty(shape), out)
+            kernels.velocity(u, w, bm.band.neighbors, band_links(bm), contact_links(bm), bm.normals, 1 / h, 0.5 / h,
+                             kind, group, beta, 2.0, 0.0, 600.0, np.empty(shape), out)
             results.append(out)
         general, fast = results
         assert np.max(np.abs(fast - general)) <= 1e-12 * np.max(np.abs(general)), (kind, group, m)
@@ -295,9 +295,9 @@ def test_default_steps_damp_grid_scale_noise_like_the_exact_flow(sphere_band):
 
 def test_labels_never_mix_regions_and_cut_like_tags():
     """A region label on the sphere (z > 0.2): data constant on each region stay constant under heat and
-    Beltrami (no value crosses), and the same cut made by tags gives the same bits, except for heat at the
-    cut: a label is a region's border (closed face, Neumann), differing tags a contact of two sheets
-    (the axis drops out, kernels.sheets.drop_contact_axes)."""
+    Beltrami (no value crosses), and the same cut made by tags gives the same bits, except at the cut: a
+    label is a region's border (closed face, Neumann), differing tags a contact of two sheets (the axis
+    drops out of the divergence, kernels.sheets.drop_contact_axes)."""
     from cortexflow.flows.models import band_links, contact_links
 
     base = cf.BandedManifold.from_implicit(SPHERE, 0.1, [-1] * 3, [1] * 3)
@@ -311,11 +311,8 @@ def test_labels_never_mix_regions_and_cut_like_tags():
         assert np.max(np.abs(res.u - u0)) < 1e-10, flow
         v_labels = _velocity(by_labels, flow, u0 + 0.1 * base.closest[:, :2])
         v_tags = _velocity(by_tags, flow, u0 + 0.1 * base.closest[:, :2])
-        if isinstance(flow, cf.Heat):
-            same = contact_links(by_tags) == band_links(by_tags)
-            assert np.array_equal(contact_links(by_labels), band_links(by_labels)) and not same.all()
-            assert np.array_equal(v_labels[same], v_tags[same]) and not np.allclose(v_labels, v_tags)
-        else:
-            assert np.array_equal(v_labels, v_tags)
+        same = contact_links(by_tags) == band_links(by_tags)
+        assert np.array_equal(contact_links(by_labels), band_links(by_labels)) and not same.all()
+        assert np.array_equal(v_labels[same], v_tags[same]) and not np.allclose(v_labels, v_tags), flow
     # without the label the regions mix
     assert np.max(np.abs(cf.regularize(base, u0, cf.Heat(), 0.05, record_energy=False).u - u0)) > 0.1

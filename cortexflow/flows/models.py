@@ -231,9 +231,9 @@ class _Projected(Flow):
     def penalized_velocity(self, domain, u, w, work, penalty, out):
         kind, group, beta, p, eps = self._flux(w.shape[1])
         spacing = np.asarray(domain.spacing, dtype=float)
-        self._kernels(domain, kind).velocity(u, w, domain.neighbors, band_links(domain), domain.normals,
-                                             1.0 / spacing, 0.5 / spacing, kind, group, beta, p, eps,
-                                             float(penalty), _scratch(work, domain, w.shape[1]), out)
+        self._kernels(domain, kind).velocity(u, w, domain.neighbors, band_links(domain), contact_links(domain),
+                                             domain.normals, 1.0 / spacing, 0.5 / spacing, kind, group, beta, p,
+                                             eps, float(penalty), _scratch(work, domain, w.shape[1]), out)
         return out
 
     def energy_density(self, domain, w, work):

@@ -441,7 +441,7 @@ def _carve(row, count, n, n_axes, C):
 
 
 @nb.njit(cache=True, fastmath={"contract"}, error_model="numpy", _nrt=False)
-def _velocity_body(a0, a1, u, w, nbr, links, G, inv_h, inv_2h, kind, group, beta, p, eps, penalty, out,
+def _velocity_body(a0, a1, u, w, nbr, links, div_links, G, inv_h, inv_2h, kind, group, beta, p, eps, penalty, out,
                    gbuf, fbuf, X, Gf, Q, dots, R, V, tau, e, t, M, Mj, L, z, rhs, zero, part, Wgs, y,
                    inv_sg, coef):
     # No reference counting here (_nrt=False, scratch allocated by the caller): the array
@@ -492,10 +492,21 @@ def _velocity_body(a0, a1, u, w, nbr, links, G, inv_h, inv_2h, kind, group, beta
             X[0, j] = 0.0
         for d in range(n_axes):
             r, side = _plus_face(nbr, i, d, a0, a1, l)
+            s_hi, s_lo = _face_signs(div_links, i, d)
             for j in range(C):
-                X[0, j] += (fbuf[r, side, d, j] - fbuf[l, 0, d, j]) * inv_h[d]
+                X[0, j] += (s_hi * fbuf[r, side, d, j] - s_lo * fbuf[l, 0, d, j]) * inv_h[d]
         for j in range(C):
             out[i, j] = X[0, j] * inv_sg[j] - penalty * coef[j] * (u[i, j] - w[i, j])
+
+
+@nb.njit(inline="always", cache=True)
+def _face_signs(div_links, i, d):
+    """(1.0 or 0.0 for the +e_d face, the same for the -e_d face): whether node i's divergence takes
+    the face's flux. The compact links (:func:`.sheets.drop_contact_axes`) drop both faces of an axis
+    at a contact of two banks; a face the band's links close carries no flux either way."""
+    f = np.int64(div_links[i])
+    return (1.0 if (f & (1 << (FACE + 2 * d + 1))) != 0 else 0.0,
+            1.0 if (f & (1 << (FACE + 2 * d))) != 0 else 0.0)
 
 
 @nb.njit(inline="always", cache=True)
@@ -508,11 +519,13 @@ def _plus_face(nbr, i, d, a0, a1, l):
 
 
 @nb.njit(parallel=True, cache=True)
-def velocity(u, w, nbr, links, G, inv_h, inv_2h, kind, group, beta, p, eps, penalty, scratch, out):
+def velocity(u, w, nbr, links, div_links, G, inv_h, inv_2h, kind, group, beta, p, eps, penalty, scratch, out):
     """out = div-form flow of w - penalty coef (u - w): the stabilised closest-point velocity.
 
     u, w : (N, C) state and its extension; nbr : (N, 2n) int32; links : (N,) uint32
-    (:func:`cortexflow.kernels.sheets.neighbour_links`); G : (N, n', k) level-set gradients
+    (:func:`cortexflow.kernels.sheets.neighbour_links`; the gradients and face fluxes); div_links :
+    (N,) uint32, the faces each node's divergence takes (``links`` with the axes at contacts
+    dropped, :func:`cortexflow.kernels.sheets.drop_contact_axes`); G : (N, n', k) level-set gradients
     (n' >= n stencil axes: a graph domain's height axis has no stencil); inv_h, inv_2h :
     (n,) 1/h and 1/(2h); kind, group, beta, p, eps: the flux (module docstring); scratch :
     (threads, floats) from :func:`scratch_shape`; out : (N, C).
@@ -529,7 +542,7 @@ def velocity(u, w, nbr, links, G, inv_h, inv_2h, kind, group, beta, p, eps, pena
         a0 = blk * size
         a1 = min(n_pts, a0 + size)
         gbuf, fbuf, vectors = _carve(scratch[nb.get_thread_id()], a1 - a0, n, n_axes, C)
-        _velocity_body(a0, a1, u, w, nbr, links, G, inv_h, inv_2h, kind, group, beta, p, eps, penalty, out,
+        _velocity_body(a0, a1, u, w, nbr, links, div_links, G, inv_h, inv_2h, kind, group, beta, p, eps, penalty, out,
                        gbuf, fbuf, np.empty((n, C)), np.empty((n, k)), np.empty((n, k)), np.empty((k, C)),
                        np.empty((n, k)), np.empty((n, k)), np.empty(k), np.empty(n), np.empty(dt),
                        np.empty((dt, dt)), np.empty((dt, dt)), np.empty((dt, dt)), np.empty(dt), np.empty(dt),

@@ -7,8 +7,8 @@ many. Kinds and groups as in :mod:`.fused`; the Gram-Schmidt form is only there.
 import numba as nb
 import numpy as np
 
-from .fused import (BELTRAMI_JOINT, LANES, PHARMONIC, _block_size, _carve, _gradient, _gradient_c, _plus_face,
-                    block_size)
+from .fused import (BELTRAMI_JOINT, LANES, PHARMONIC, _block_size, _carve, _face_signs, _gradient, _gradient_c,
+                    _plus_face, block_size)
 from .sheets import FACE, FULL, INTERIOR
 
 
@@ -436,7 +436,7 @@ def _velocity_body_for(channels):
     a batch of frames keeps the bits of each frame run alone (the one-channel pass agrees with it)."""
 
     @nb.njit(cache=True, fastmath={"contract"}, error_model="numpy", _nrt=False)
-    def body(a0, a1, u, w, nbr, links, G, inv_h, inv_2h, kind, group, beta, p, eps, penalty, out,
+    def body(a0, a1, u, w, nbr, links, div_links, G, inv_h, inv_2h, kind, group, beta, p, eps, penalty, out,
              gbuf, fbuf, A0, A1, S0, S1, S2, part, inv_sg, coef, fq, fx, fdst, fw, fk, fout, fsg, fcoef):
         # No reference counting here (_nrt=False, scratch allocated by the caller): the array
         # arguments of the inlined helpers otherwise cost atomic increments per face.
@@ -506,21 +506,25 @@ def _velocity_body_for(channels):
                     out[i, j] = 0.0 - penalty * coef[j] * (u[i, j] - w[i, j])
                 continue
             # the +e_d face: the neighbour's -e_d face if it is in the block, else this node's own
+            # (the faces the node's divergence takes: both of an axis drop out at a contact)
             r0, s0 = _plus_face(nbr, i, 0, a0, a1, l)
             r1, s1 = _plus_face(nbr, i, 1, a0, a1, l)
+            hi0, lo0 = _face_signs(div_links, i, 0)
+            hi1, lo1 = _face_signs(div_links, i, 1)
             if n_axes == 3:
                 r2, s2 = _plus_face(nbr, i, 2, a0, a1, l)
+                hi2, lo2 = _face_signs(div_links, i, 2)
                 for j in range(C):
                     acc = 0.0
-                    acc += (fbuf[r0, s0, 0, j] - fbuf[l, 0, 0, j]) * inv_h[0]
-                    acc += (fbuf[r1, s1, 1, j] - fbuf[l, 0, 1, j]) * inv_h[1]
-                    acc += (fbuf[r2, s2, 2, j] - fbuf[l, 0, 2, j]) * inv_h[2]
+                    acc += (hi0 * fbuf[r0, s0, 0, j] - lo0 * fbuf[l, 0, 0, j]) * inv_h[0]
+                    acc += (hi1 * fbuf[r1, s1, 1, j] - lo1 * fbuf[l, 0, 1, j]) * inv_h[1]
+                    acc += (hi2 * fbuf[r2, s2, 2, j] - lo2 * fbuf[l, 0, 2, j]) * inv_h[2]
                     out[i, j] = acc * inv_sg[j] - penalty * coef[j] * (u[i, j] - w[i, j])
             else:
                 for j in range(C):
                     acc = 0.0
-                    acc += (fbuf[r0, s0, 0, j] - fbuf[l, 0, 0, j]) * inv_h[0]
-                    acc += (fbuf[r1, s1, 1, j] - fbuf[l, 0, 1, j]) * inv_h[1]
+                    acc += (hi0 * fbuf[r0, s0, 0, j] - lo0 * fbuf[l, 0, 0, j]) * inv_h[0]
+                    acc += (hi1 * fbuf[r1, s1, 1, j] - lo1 * fbuf[l, 0, 1, j]) * inv_h[1]
                     out[i, j] = acc * inv_sg[j] - penalty * coef[j] * (u[i, j] - w[i, j])
 
     return body
@@ -539,7 +543,7 @@ def _velocity_pass_for(channels):
     identity between processes, and the disk cache would then never hit.)"""
 
     @nb.njit(parallel=True, cache=True)
-    def run(u, w, nbr, links, G, inv_h, inv_2h, kind, group, beta, p, eps, penalty, scratch, out):
+    def run(u, w, nbr, links, div_links, G, inv_h, inv_2h, kind, group, beta, p, eps, penalty, scratch, out):
         n_pts, C = w.shape
         n_axes = inv_h.size
         size = block_size(scratch.shape[1], 3, n_axes, C)
@@ -548,9 +552,9 @@ def _velocity_pass_for(channels):
             a0 = blk * size
             a1 = min(n_pts, a0 + size)
             gbuf, fbuf, vectors = _carve(scratch[nb.get_thread_id()], a1 - a0, 3, n_axes, C)
-            args = (a0, a1, u, w, nbr, links, G, inv_h, inv_2h, kind, group, beta, p, eps, penalty, out, gbuf, fbuf,
-                    vectors[0], vectors[1], vectors[2], vectors[3], vectors[4], vectors[5, :LANES], vectors[6],
-                    vectors[7], np.empty((N_FACE_ROWS, FACES)), np.empty((3, C, FACES)),
+            args = (a0, a1, u, w, nbr, links, div_links, G, inv_h, inv_2h, kind, group, beta, p, eps, penalty, out,
+                    gbuf, fbuf, vectors[0], vectors[1], vectors[2], vectors[3], vectors[4], vectors[5, :LANES],
+                    vectors[6], vectors[7], np.empty((N_FACE_ROWS, FACES)), np.empty((3, C, FACES)),
                     np.empty((3, FACES), dtype=np.int64), np.empty((2, C, FACES)), np.empty((6, FACES)),
                     np.empty((C, FACES)), np.empty((C, FACES)), np.empty((C, FACES)))
             if channels == 1:
@@ -568,7 +572,7 @@ _velocity_1 = _velocity_pass_for(1)
 _velocity_3 = _velocity_pass_for(3)
 
 
-def velocity(u, w, nbr, links, G, inv_h, inv_2h, kind, group, beta, p, eps, penalty, scratch, out):
+def velocity(u, w, nbr, links, div_links, G, inv_h, inv_2h, kind, group, beta, p, eps, penalty, scratch, out):
     """:func:`cortexflow.kernels.fused.velocity` for G (N, 3, 1) and two or three stencil axes."""
     C = w.shape[1]
     if C == 1:
@@ -577,7 +581,7 @@ def velocity(u, w, nbr, links, G, inv_h, inv_2h, kind, group, beta, p, eps, pena
         run = _velocity_3
     else:
         run = _velocity_any
-    run(u, w, nbr, links, G, inv_h, inv_2h, kind, group, beta, p, eps, penalty, scratch, out)
+    run(u, w, nbr, links, div_links, G, inv_h, inv_2h, kind, group, beta, p, eps, penalty, scratch, out)
 
 
 @nb.njit(cache=True, fastmath={"contract"}, error_model="numpy", _nrt=False)
