@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from cortexflow import BandedManifold, Heat, regularize
+from cortexflow import BandedManifold, Beltrami, Heat, JointBeltrami, PHarmonic, TotalVariation, regularize
 from cortexflow.mesh import default_spacing, mesh_level_set, regularize_vertices
 from cortexflow.mesh.smoothing import as_frames, fwhm_to_time, smooth_vertex_values
 from cortexflow.mesh.transfer import band_to_vertices, vertex_to_band
@@ -166,28 +166,34 @@ def test_heat_on_fsaverage5_pial_at_its_default_spacing_has_no_growing_mode(hemi
     assert np.all(np.diff(largest) <= 0), largest  # every step: no mode grows
 
 
+def _turned_folded_sphere(h):
+    """The folded sphere (banks 0.06 apart) turned so that no grid axis is along the banks' normal, at
+    spacing h; returns the domain, a unit direction in the banks' plane and the mask of the nodes whose
+    closest points lie on the flat part of the banks."""
+    from scipy.spatial.transform import Rotation
+
+    fs = folded_sphere(gap=0.06, depth=0.4, spacing=0.02)
+    turn = Rotation.from_euler("xy", [35, 20], degrees=True).as_matrix()
+    # the turned polygon's banks touch at rounding level where the fundus meets them
+    dom = mesh_level_set(fs.vertices @ turn.T, fs.faces, spacing=h, unit="m", allow_self_intersections=True).manifold
+    flat = dom.closest @ turn
+    radius = np.hypot(flat[:, 0], flat[:, 1])
+    on_banks = (np.abs(np.abs(flat[:, 2]) - 0.03) < 1e-9) & (radius > 0.65) & (radius < 0.9)
+    return dom, turn @ np.array([1.0, 0.0, 0.0]), on_banks
+
+
 def test_the_laplacian_between_two_banks_converges_whatever_the_axes():
     """Nodes between the banks of a narrow fold meet the other bank along every axis; the two axes they
     kept have closed faces, an error of order |grad u| / h. Their tangent-plane Laplacian
     (flows.models.ContactClosure) converges instead. Folded sphere turned so that no grid axis is
     along the banks' normal; u = (e . x)^2 for a direction e in the banks' plane is constant along
     the normal and its Laplace-Beltrami operator on the flat banks is 2."""
-    from scipy.spatial.transform import Rotation
-
     from cortexflow.flows.models import ContactClosure, contact_closure, contact_links
     from cortexflow.kernels import fused
 
-    fs = folded_sphere(gap=0.06, depth=0.4, spacing=0.02)
-    turn = Rotation.from_euler("xy", [35, 20], degrees=True).as_matrix()
-    along = turn @ np.array([1.0, 0.0, 0.0])
     errors = {}
     for h in (0.02, 0.01):
-        # the turned polygon's banks touch at rounding level where the fundus meets them
-        dom = mesh_level_set(fs.vertices @ turn.T, fs.faces, spacing=h, unit="m",
-                             allow_self_intersections=True).manifold
-        flat = dom.closest @ turn
-        on_banks = (np.abs(np.abs(flat[:, 2]) - 0.03) < 1e-9) & (np.hypot(flat[:, 0], flat[:, 1]) > 0.65) \
-            & (np.hypot(flat[:, 0], flat[:, 1]) < 0.9)
+        dom, along, on_banks = _turned_folded_sphere(h)
         u = ((dom.closest @ along) ** 2)[:, None]
         w = dom.extend(u)
         kept = np.empty_like(u)
@@ -202,6 +208,50 @@ def test_the_laplacian_between_two_banks_converges_whatever_the_axes():
     assert kept_fine > 1.5 * kept_coarse > 20, errors  # the closed faces' error grows like 1 / h
     # no node to serve: the velocity stays as it was
     assert np.array_equal(ContactClosure(dom, np.zeros(0, dtype=np.int64)).apply(u, w, 0.0, kept.copy()), kept)
+
+
+@pytest.mark.parametrize("flow", [Beltrami(1.0), TotalVariation(0.5), PHarmonic(1.5, 0.1, stencil="projected"),
+                                  JointBeltrami(1.0)], ids=["beltrami", "tv-compact", "pharmonic-projected", "joint"])
+def test_every_flow_drops_the_axes_at_contacts(flow):
+    """At a node that meets the other bank along an axis, the face to the other bank is closed (no flux
+    crosses); the node's divergence leaves out both faces of that axis (flows.models.contact_links), as
+    the heat Laplacian does. A field linear along the flat banks then has zero velocity there, where
+    the one-sided difference of the closed face errs by about |grad u| sin(angle) / h (the turned
+    folded sphere of the test above, h = 0.02)."""
+    from cortexflow.flows.models import band_links, contact_links
+    from cortexflow.flows.operator import ClosestPointOperator
+    from cortexflow.kernels import fused, fused3, implicit, sheets
+
+    dom, along, on_banks = _turned_folded_sphere(0.02)
+    links = band_links(dom)
+    labels = dom.labels if dom.labels is not None else np.zeros(0, dtype=np.int32)
+    dropped, kept = np.empty_like(links), np.empty(len(links), dtype=bool)
+    sheets.drop_contact_axes(links, dom.neighbors, labels, dom.normals, dropped, kept)
+    assert np.array_equal(dropped, contact_links(dom))
+    u = (dom.closest @ along)[:, None]  # |grad u| = 1, constant along the normals
+    w = dom.extend(u)
+    # where the velocity's stencil (two hops) holds only nodes whose extension reproduces u: elsewhere the
+    # extension's stencils reach the curved fundus, where u is not linear in the grid's coordinates
+    exact = np.abs(w - u)[:, 0] < 1e-12
+    for _ in range(2):
+        exact &= np.all(np.where(dom.neighbors >= 0, exact[np.maximum(dom.neighbors, 0)], True), axis=1)
+    # the nodes that dropped an axis (those that kept two axes keep their closed faces)
+    nodes = np.flatnonzero(on_banks & exact & (dropped != links) & ~kept)
+    assert len(nodes) > 1000
+    flow = flow.for_domain(dom)
+    op = ClosestPointOperator(dom, flow, 1)
+    velocity = op(u, np.empty_like(u))
+    closed = np.empty_like(u)  # the same flow with the closed faces in the divergence
+    h = np.asarray(dom.spacing, dtype=float)
+    if getattr(flow, "stencil", None) == "compact":
+        implicit.frozen_operator(w, u, dom.neighbors, links, 1.0 / h ** 2, flow.face_coefficients(dom, w, op.work),
+                                 closed)
+    else:
+        kind, group, beta, p, eps = flow._flux(1)
+        fused3.velocity(u, w, dom.neighbors, links, links, dom.normals, 1.0 / h, 0.5 / h, kind, group, beta, p, eps,
+                        0.0, np.empty(fused.scratch_shape(len(dom), 1, 3, 3, 2)), closed)
+    assert np.max(np.abs(velocity[nodes])) < 1e-9, np.max(np.abs(velocity[nodes]))
+    assert np.min(np.abs(closed[nodes])) > 5.0  # of the order of 1 / h = 50 (Beltrami: 8.55)
 
 
 def test_a_growing_mode_is_an_error_not_a_result():

@@ -20,7 +20,8 @@ not depend on the data's offset (relative to ``|b|`` it did: data far from zero 
 at the extrapolation without one iteration). One of two preconditioners: Jacobi,
 ``(I + tau D)^-1`` (the default),
 or an algebraic multigrid V-cycle (pyamg's Ruge-Stuben, ``preconditioner="multigrid"``) of the
-system with E replaced by the identity, ``I + tau (D - K)``: a symmetric M-matrix, the graph
+system with E replaced by the identity, ``I + tau (D - K)`` (with every face of the band, also
+those of the axes that the operator's rows drop at contacts): a symmetric M-matrix, the graph
 Laplacian of the face coefficients, whose contrast (``epsilon^(p-2)`` on flat data against O(1)
 at edges) multigrid absorbs and Jacobi does not. Its hierarchy is built for every solve: the
 lagged coefficients of TV change by large factors from step to step where the data are nearly

@@ -123,7 +123,9 @@ def frozen_operator(w, u, nbr, links, inv_h2, k, out):
 @nb.njit(cache=True)
 def frozen_matrix(nbr, inv_h2, k, j, tau, indptr, indices, data):
     """CSR rows of ``I + tau (D - K)`` for channel j: the frozen operator with the extension
-    replaced by the identity (a symmetric M-matrix: a face's coefficient serves both its nodes).
+    replaced by the identity (a symmetric M-matrix: a face's coefficient serves both its nodes). It
+    keeps the faces of the axes that the operator's rows drop at contacts (dropping them at one
+    node of a face only would break the symmetry): a preconditioner, not the operator.
 
     indptr (N + 1,), indices and data (N (2n + 1),) are filled; returns the number of entries.
     Columns are sorted within a row. Sequential: the entries' order fixes the multigrid setup.
