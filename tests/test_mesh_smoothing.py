@@ -146,21 +146,24 @@ def test_fsaverage5_heat_matches_mesh_reference(fsaverage5_heat):
     assert errors[0] <= 0.078 and errors[1] <= 0.06, errors
 
 
+@pytest.mark.parametrize("flow", [Heat(), pytest.param(Beltrami(1.0), marks=pytest.mark.slow)],
+                         ids=["heat", "beltrami"])
 @pytest.mark.parametrize("hemisphere", ["left", "right"])
-def test_heat_on_fsaverage5_pial_at_its_default_spacing_has_no_growing_mode(hemisphere):
+def test_no_growing_mode_on_fsaverage5_pial_at_its_default_spacing(hemisphere, flow):
     """Noise decays under the heat flow on the whole band, for a long time: the closest-point operator of
     a folded cortex has no growing mode. With every axis dropped at the nodes between two banks the noise
     grew past ten times its size by t = 20 mm^2 here (the growth check stops the run), and recordings'
     heat runs of t = 100 mm^2 returned maps far beyond their data; with one axis kept at those nodes
     (the one closest to the normal) the largest value on the right hemisphere fell, then grew again
-    from t = 37 mm^2."""
+    from t = 37 mm^2. The face-flux flows drop the same axes (contact_links) and keep closed faces
+    where heat takes its tangent-plane form: Beltrami on noise this small is their linear flow."""
     meshes = {h: load_mesh(f"fsaverage5:pial_{h}") for h in ("left", "right")}
     # the whole cortex's default spacing (the finer of the hemispheres', 0.718 mm), on each hemisphere
     spacing = min(default_spacing(m.vertices, m.faces) for m in meshes.values())
     ls = mesh_level_set(meshes[hemisphere].vertices, meshes[hemisphere].faces, spacing=spacing, unit="mm")
     noise = 1e-6 * np.random.default_rng(0).standard_normal(len(ls.manifold))
     largest = []
-    regularize(ls.manifold, noise, Heat(), 60.0, limiter=False, record_energy=False,
+    regularize(ls.manifold, noise, flow, 60.0, limiter=False, record_energy=False,
                callback=lambda step, t, u: largest.append(np.abs(u).max()))
     assert len(largest) >= 10 and largest[-1] < 0.2 * np.abs(noise).max()
     assert np.all(np.diff(largest) <= 0), largest  # every step: no mode grows

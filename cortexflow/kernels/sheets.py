@@ -95,7 +95,7 @@ def drop_contact_axes(links, nbr, labels, normals, out, kept):
     (sums of |w| well above 1), and the closest-point operator of fsaverage5's pial surfaces at
     the whole cortex's default spacing then has a fast growing mode; with one axis kept a slow one
     remains on the right pial surface
-    (tests/test_mesh_smoothing.py::test_heat_on_fsaverage5_pial_at_its_default_spacing_has_no_growing_mode).
+    (tests/test_mesh_smoothing.py::test_no_growing_mode_on_fsaverage5_pial_at_its_default_spacing).
     The extended data are constant along the normal, so a closed face costs about
     |grad u| sin(angle) / h for the axis's angle to the normal, less on these axes than on the
     third, and their second differences damp what is off the manifold. The heat flow replaces the
