@@ -187,28 +187,46 @@ def _turned_folded_sphere(h):
 
 def test_the_laplacian_between_two_banks_converges_whatever_the_axes():
     """Nodes between the banks of a narrow fold meet the other bank along every axis; the two axes they
-    kept have closed faces, an error of order |grad u| / h. Their tangent-plane Laplacian
-    (flows.models.ContactClosure) converges instead. Folded sphere turned so that no grid axis is
-    along the banks' normal; u = (e . x)^2 for a direction e in the banks' plane is constant along
-    the normal and its Laplace-Beltrami operator on the flat banks is 2."""
+    kept have closed faces, an error of order |grad u| / h. Their tangent-plane forms
+    (flows.models.ContactClosure) converge instead: the heat Laplacian's, and the compact TV stencil's
+    (its face coefficients at the faces between c and c +- r t_k). Folded sphere turned so that no grid
+    axis is along the banks' normal; u = s^2, s = e . x for a direction e in the banks' plane, is
+    constant along the normal; on the flat banks its Laplace-Beltrami operator is 2 and its TV velocity
+    div(grad u / |grad u|_eps) is 2 eps^2 / (4 s^2 + eps^2)^(3/2)."""
     from cortexflow.flows.models import ContactClosure, contact_closure, contact_links
-    from cortexflow.kernels import fused
+    from cortexflow.flows.operator import ClosestPointOperator
+    from cortexflow.kernels import fused, implicit
 
+    eps = 1.0
     errors = {}
     for h in (0.02, 0.01):
         dom, along, on_banks = _turned_folded_sphere(h)
-        u = ((dom.closest @ along) ** 2)[:, None]
+        s = dom.closest @ along
+        u = (s ** 2)[:, None]
         w = dom.extend(u)
+        inv_h2 = 1.0 / np.asarray(dom.spacing) ** 2
         kept = np.empty_like(u)
-        fused.heat_velocity(u, w, dom.neighbors, contact_links(dom), 1.0 / np.asarray(dom.spacing) ** 2, 0.0, kept)
+        fused.heat_velocity(u, w, dom.neighbors, contact_links(dom), inv_h2, 0.0, kept)
         closure = contact_closure(dom)
         tangent = closure.apply(u, w, 0.0, kept.copy())
         nodes = np.intersect1d(closure.nodes, np.flatnonzero(on_banks))
         assert len(nodes) > 1000
         errors[h] = [float(np.sqrt(np.mean((lap[nodes, 0] - 2.0) ** 2))) for lap in (kept, tangent)]
-    (kept_coarse, coarse), (kept_fine, fine) = errors[0.02], errors[0.01]
+        tv = TotalVariation(eps).for_domain(dom)  # the compact stencil
+        op = ClosestPointOperator(dom, tv, 1)
+        tv_tangent = op(u, np.empty_like(u))
+        tv_kept = np.empty_like(u)
+        implicit.frozen_operator(w, u, dom.neighbors, contact_links(dom), inv_h2, tv.face_coefficients(dom, w, op.work),
+                                 tv_kept)
+        nodes = np.intersect1d(contact_closure(dom, diagonals=True).nodes, np.flatnonzero(on_banks))
+        assert len(nodes) > 1000
+        exact = 2 * eps ** 2 * (4 * s[nodes] ** 2 + eps ** 2) ** -1.5
+        errors[h] += [float(np.sqrt(np.mean((v[nodes, 0] - exact) ** 2))) for v in (tv_kept, tv_tangent)]
+    (kept_coarse, coarse, tv_kept_coarse, tv_coarse), (kept_fine, fine, tv_kept_fine, tv_fine) = errors.values()
     assert fine < 0.01 and np.log2(coarse / fine) >= 1.8, errors  # second order (measured 2.97)
     assert kept_fine > 1.5 * kept_coarse > 20, errors  # the closed faces' error grows like 1 / h
+    assert tv_fine < 0.01 and np.log2(tv_coarse / tv_fine) >= 1.8, errors  # measured 0.0194, 0.0026: 2.9
+    assert tv_kept_fine > 1.5 * tv_kept_coarse > 10, errors  # 11.6, 23.2
     # no node to serve: the velocity stays as it was
     assert np.array_equal(ContactClosure(dom, np.zeros(0, dtype=np.int64)).apply(u, w, 0.0, kept.copy()), kept)
 

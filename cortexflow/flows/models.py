@@ -148,9 +148,11 @@ class ContactClosure:
     than ``MAX_TURN`` over r (below).
     """
 
-    def __init__(self, domain, nodes):
+    def __init__(self, domain, nodes, diagonals: bool = False):
         n, k = domain.normals.shape[1:]
-        self.radius, self.directions = float(np.min(domain.spacing)), 2 * (n - k)
+        self.dim = n - k
+        self.radius, self.directions = float(np.min(domain.spacing)), 2 * self.dim
+        self.pairs = [(a, b) for a in range(self.dim) for b in range(a + 1, self.dim)] if diagonals else []
         for _ in range(2):  # the second pass drops the nodes the first could not serve
             if not len(nodes):
                 break
@@ -173,36 +175,92 @@ class ContactClosure:
         at_points = self.plan.apply(domain.normals.reshape(len(domain), n * k), None, self.fallback)
         q_points, _ = np.linalg.qr(at_points.reshape(-1, n, k))
         q_nodes, _ = np.linalg.qr(domain.normals[nodes])
-        cosines = np.matmul(np.repeat(q_nodes, self.directions, axis=0).swapaxes(1, 2), q_points)
+        cosines = np.matmul(np.repeat(q_nodes, self._per_node, axis=0).swapaxes(1, 2), q_points)
         smallest = np.linalg.svd(cosines, compute_uv=False).min(axis=1)  # the largest principal angle's cosine
         return (smallest >= np.cos(np.radians(MAX_TURN))).reshape(len(nodes), -1).all(axis=1)
 
+    @property
+    def _per_node(self):
+        """Points per node: c +- r t_k (2d), then c + r (+-t_a +-t_b) for every pair a < b (4 each)."""
+        return self.directions + 4 * len(self.pairs)
+
     def _points(self, domain, nodes):
-        """(C 2d, n) points c +- r t_k of the nodes, node by node, and their owners."""
+        """(C P, n) points of the nodes (:attr:`_per_node`), node by node, and their owners."""
         n, k = domain.normals.shape[1:]
         q, _ = np.linalg.qr(domain.normals[nodes], mode="complete")
         tangents = np.swapaxes(q[:, :, k:], 1, 2)  # (C, d, n)
-        steps = self.radius * np.concatenate([tangents, -tangents], axis=1)
+        steps = [tangents, -tangents]
+        for a, b in self.pairs:
+            for sa, sb in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+                steps.append((sa * tangents[:, a] + sb * tangents[:, b])[:, None])
+        steps = self.radius * np.concatenate(steps, axis=1)
         return (domain.closest[nodes, None, :] + steps).reshape(-1, n), np.repeat(nodes, steps.shape[1])
+
+    def _samples(self, w):
+        """(C, P, m) the values of w at the nodes' points."""
+        return self.plan.apply(w, None, self.fallback).reshape(len(self.nodes), self._per_node, w.shape[1])
 
     def apply(self, u, w, penalty, out):
         """out[nodes] = the tangent-plane Laplacian of w minus penalty (u - w) there."""
         if not len(self.nodes):
             return out
-        g = self.plan.apply(w, None, self.fallback).reshape(len(self.nodes), self.directions, w.shape[1])
+        g = self._samples(w)[:, :self.directions]
         wc = w[self.nodes]
         out[self.nodes] = (g.sum(axis=1) - self.directions * wc) / self.radius ** 2 - penalty * (u[self.nodes] - wc)
         return out
 
+    def face_coefficients(self, w, p: float, eps: float):
+        """(C, 2d, m) the compact p-harmonic coefficients ``|X|_eps^(p-2)`` of the faces between c and
+        c +- r t_k (the order of the points), X the face gradient in the tangent basis: the difference
+        across the face along t_k, along every other t_l the mean of the central differences at both
+        ends (what :func:`cortexflow.kernels.implicit.face_coefficients` takes on the grid's faces).
+        Needs the diagonal points (``diagonals=True``) for d >= 2."""
+        g = self._samples(w)
+        wc = w[self.nodes]
+        d, r = self.dim, self.radius
+        pair = {ab: 2 * d + 4 * q for q, ab in enumerate(self.pairs)}
 
-def contact_closure(domain) -> "ContactClosure | None":
-    """The heat flow's :class:`ContactClosure` of a domain (None where no node needs it), cached per domain."""
+        def at(a, sa, b, sb):  # the value at c + r (sa t_a + sb t_b), a != b
+            base, first = (pair[(a, b)], sa) if a < b else (pair[(b, a)], sb)
+            second = sb if a < b else sa
+            return g[:, base + (0 if first > 0 else 2) + (0 if second > 0 else 1)]
+
+        central = [(g[:, l] - g[:, d + l]) / (2 * r) for l in range(d)]
+        k = np.empty((len(self.nodes), 2 * d, w.shape[1]))
+        for face in range(2 * d):
+            a, sa = face % d, (1 if face < d else -1)
+            norm2 = ((g[:, face] - wc) / r) ** 2 + eps * eps
+            for b in range(d):
+                if b != a:
+                    far = (at(a, sa, b, 1) - at(a, sa, b, -1)) / (2 * r)
+                    norm2 += (0.5 * (central[b] + far)) ** 2
+            k[:, face] = norm2 ** (0.5 * p - 1.0)
+        return k
+
+    def frozen_rows(self, w, u, k, out):
+        """out[nodes] = sum_faces k w(c +- r t_k) / r^2 - D u with D = sum_faces k / r^2: the compact
+        operator's rows (:func:`cortexflow.kernels.implicit.frozen_operator`) in tangent-plane form."""
+        if not len(self.nodes):
+            return out
+        g = self._samples(w)[:, :self.directions]
+        out[self.nodes] = np.sum(k * g, axis=1) / self.radius ** 2 - self.diagonal(k) * u[self.nodes]
+        return out
+
+    def diagonal(self, k):
+        """(C, m) D = sum_faces k / r^2 of the tangent-plane rows."""
+        return np.sum(k, axis=1) / self.radius ** 2
+
+
+def contact_closure(domain, diagonals: bool = False) -> "ContactClosure | None":
+    """The :class:`ContactClosure` of a domain (None where no node needs it), cached per domain: the heat
+    flow's, or with ``diagonals`` the compact p-harmonic stencil's (its face gradients need the points
+    c + r (+-t_a +-t_b) too)."""
     contact_links(domain)
     memo = _LINKS[domain]
-    key = ("contact closure", float(domain.tag_min_dot))
+    key = ("contact closure", float(domain.tag_min_dot), bool(diagonals))
     if key not in memo:
         nodes = np.flatnonzero(memo[("kept", float(domain.tag_min_dot))])
-        memo[key] = ContactClosure(domain, nodes) if nodes.size else None
+        memo[key] = ContactClosure(domain, nodes, diagonals) if nodes.size else None
     return memo[key]
 
 
@@ -350,6 +408,9 @@ class PHarmonic(_Projected):
             return super().penalized_velocity(bm, u, w, work, penalty, out)
         implicit.frozen_operator(w, u, bm.neighbors, contact_links(bm), 1.0 / np.asarray(bm.spacing, dtype=float) ** 2,
                                  self.face_coefficients(bm, w, work), out)
+        closure = contact_closure(bm, diagonals=True)
+        if closure is not None:
+            closure.frozen_rows(w, u, closure.face_coefficients(w, float(self.p), float(self.epsilon)), out)
         return out
 
     def _flux(self, m):

@@ -50,7 +50,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..kernels import implicit
-from .models import contact_links
+from .models import contact_closure, contact_links
 
 __all__ = ["LaggedDiffusivity", "SolverError", "DEFAULT_TOLERANCE", "DEFAULT_MAX_ITERATIONS", "PRECONDITIONERS"]
 
@@ -99,6 +99,8 @@ class LaggedDiffusivity:
         domain = op.domain
         self.nbr = domain.neighbors
         self.links = contact_links(domain)
+        self.closure = contact_closure(domain, diagonals=True)  # the tangent-plane rows between two banks
+        self.k_closure = None
         self.inv_h2 = 1.0 / np.asarray(domain.spacing, dtype=float) ** 2
         shape = op.work.extended.shape
         self.k = np.zeros((len(domain), len(domain.spacing), shape[1]))  # a coefficient per face and channel
@@ -112,9 +114,16 @@ class LaggedDiffusivity:
     def _apply(self, x, tau, out):
         """out = (I - tau A(k)) x, with the plain extension (the bounded one's clip is frozen in b)."""
         self.op.domain.extend(x, self.ext)
-        implicit.frozen_operator(self.ext, x, self.nbr, self.links, self.inv_h2, self.k, self.av)
+        self._frozen(self.ext, x)
         np.subtract(x, tau * self.av, out=out)
         return out
+
+    def _frozen(self, w, x):
+        """self.av = A(k) x from w = E x: the frozen operator, its tangent-plane rows between two banks."""
+        implicit.frozen_operator(w, x, self.nbr, self.links, self.inv_h2, self.k, self.av)
+        if self.closure is not None:
+            self.closure.frozen_rows(w, x, self.k_closure, self.av)
+        return self.av
 
     def _symmetric_part(self, tau, j):
         """``I + tau (D - K)`` of channel j in CSR: the system with the extension replaced by the identity."""
@@ -126,6 +135,8 @@ class LaggedDiffusivity:
     def _setup(self, tau, channels):
         """The preconditioner of the frozen system: Jacobi's diagonal, or a hierarchy per channel solved."""
         implicit.frozen_diagonal(self.nbr, self.links, self.inv_h2, self.k, self.diag)
+        if self.closure is not None:
+            self.diag[self.closure.nodes] = self.closure.diagonal(self.k_closure)
         self.diag *= tau
         self.diag += 1.0
         if self.preconditioner == "multigrid":
@@ -151,11 +162,12 @@ class LaggedDiffusivity:
         tau = np.broadcast_to(np.asarray(tau, dtype=float), (b.shape[1],))
         w = op.extend(lagged, op.work.extended)
         self.k[...] = op.flow.face_coefficients(op.domain, w, op.work)
+        if self.closure is not None:
+            self.k_closure = self.closure.face_coefficients(w, float(op.flow.p), float(op.flow.epsilon))
         if op.bounded:
             # the clip of the bounded extension at the lagged state, frozen for the step: E_b(u*) - E(u*)
             clip = w - op.domain.extend(lagged, self.ext)
-            implicit.frozen_operator(clip, np.zeros_like(b), self.nbr, self.links, self.inv_h2, self.k, self.av)
-            b += tau * self.av
+            b += tau * self._frozen(clip, np.zeros_like(b))
         active = np.ones(b.shape[1], bool) if channels is None else np.asarray(channels, bool)
         self._setup(tau, active)
         x = guess.copy()
