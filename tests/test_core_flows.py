@@ -316,3 +316,53 @@ def test_labels_never_mix_regions_and_cut_like_tags():
         assert np.array_equal(v_labels[same], v_tags[same]) and not np.allclose(v_labels, v_tags), flow
     # without the label the regions mix
     assert np.max(np.abs(cf.regularize(base, u0, cf.Heat(), 0.05, record_energy=False).u - u0)) > 0.1
+
+
+def test_tangent_plane_forms_at_contacts_agree_with_the_grid_forms_on_a_sphere():
+    """flows.models.ContactClosure replaces, between two banks of a fold, the grid's divergence by
+    its tangent-plane form (heat, the compact stencil's rows, every face-flux kind with its node
+    metric). Where both apply (nodes near a plain sphere) they agree, and closer as h halves: the
+    fluxes' and metrics' formulas are the kernels'. The penalty coefficients are compared through
+    a perturbation of u at fixed w (the term penalty coef (u - w))."""
+    from cortexflow.flows.models import ContactClosure, contact_links
+    from cortexflow.kernels import fused
+
+    rng = np.random.default_rng(12)
+    flows = [(cf.Beltrami(2.0), 1), (cf.Beltrami(2.0), 3), (cf.Beltrami(1.0, group=1), 4),
+             (cf.JointBeltrami(1.5), 3), (cf.PHarmonic(1.5, 0.3, stencil="projected"), 2),
+             (cf.JointPHarmonic(1.3, 0.3), 3)]
+    gaps = {}
+    for h in (0.1, 0.05):
+        bm = cf.BandedManifold.from_implicit(SPHERE, h, [-1] * 3, [1] * 3)
+        x = bm.closest
+        closure = ContactClosure(bm, np.flatnonzero(np.linalg.norm(bm.points - x, axis=1) < 0.1 * h), diagonals=True)
+        nodes = closure.nodes
+        data = np.stack([x[:, 0] * x[:, 1] + x[:, 2], np.sin(2 * x[:, 0]), x[:, 2] ** 2 - x[:, 1], np.cos(x[:, 1])], 1)
+        for flow, m in flows:
+            u = bm.extend(data[:, :m])
+            w = bm.extend(u)
+            du = 1e-3 * rng.standard_normal(u.shape)
+            op = ClosestPointOperator(bm, flow, m)
+            kind, group, beta, p, eps = flow._flux(m)
+            grid, grid_du = (flow.penalized_velocity(bm, v, w, op.work, op.penalty, np.empty_like(u)) for v in (u, u + du))
+            tangent, tangent_du = (closure.flux_velocity(v, w, kind, group, beta, p, eps, op.penalty, g.copy())
+                                   for v, g in ((u, grid), (u + du, grid_du)))
+            scale = np.abs(grid[nodes]).max()
+            coef_grid, coef_tangent = ((a - b)[nodes] / (-op.penalty * du[nodes]) for a, b in
+                                       ((grid_du, grid), (tangent_du, tangent)))
+            gaps.setdefault(repr(flow) + f" m={m}", []).append(
+                (np.abs(tangent - grid)[nodes].max() / scale, np.abs(coef_tangent - coef_grid).max()))
+        tv = cf.TotalVariation(0.3).for_domain(bm)
+        u = bm.extend(data[:, :2])
+        w = bm.extend(u)
+        grid = tv.penalized_velocity(bm, u, w, ClosestPointOperator(bm, tv, 2).work, 0.0, np.empty_like(u))
+        tangent = closure.frozen_rows(w, u, closure.face_coefficients(w, 1.0, 0.3), grid.copy())
+        gaps.setdefault("tv compact", []).append((np.abs(tangent - grid)[nodes].max() / np.abs(grid[nodes]).max(), 0.0))
+        heat = np.empty_like(u)
+        fused.heat_velocity(u, w, bm.neighbors, contact_links(bm), 1.0 / np.asarray(bm.spacing) ** 2, 0.0, heat)
+        tangent = ContactClosure(bm, nodes).apply(u, w, 0.0, heat.copy())
+        gaps.setdefault("heat", []).append((np.abs(tangent - heat)[nodes].max() / np.abs(heat[nodes]).max(), 0.0))
+    for name, ((coarse, coef_coarse), (fine, coef_fine)) in gaps.items():
+        # measured: 1.5-3.1% at h = 0.1, 0.55-0.93% at 0.05 (first order where nodes lie off the surface)
+        assert fine < 0.012 and coarse > 1.5 * fine, (name, gaps[name])
+        assert coef_fine < 0.01, (name, gaps[name])  # the penalty's coefficients, of order 1

@@ -146,8 +146,9 @@ def test_fsaverage5_heat_matches_mesh_reference(fsaverage5_heat):
     assert errors[0] <= 0.078 and errors[1] <= 0.06, errors
 
 
-@pytest.mark.parametrize("flow", [Heat(), pytest.param(Beltrami(1.0), marks=pytest.mark.slow)],
-                         ids=["heat", "beltrami"])
+@pytest.mark.parametrize("flow", [Heat(), pytest.param(Beltrami(1.0), marks=pytest.mark.slow),
+                                  pytest.param(TotalVariation(1.0), marks=pytest.mark.slow)],
+                         ids=["heat", "beltrami", "tv"])
 @pytest.mark.parametrize("hemisphere", ["left", "right"])
 def test_no_growing_mode_on_fsaverage5_pial_at_its_default_spacing(hemisphere, flow):
     """Noise decays under the heat flow on the whole band, for a long time: the closest-point operator of
@@ -156,7 +157,9 @@ def test_no_growing_mode_on_fsaverage5_pial_at_its_default_spacing(hemisphere, f
     heat runs of t = 100 mm^2 returned maps far beyond their data; with one axis kept at those nodes
     (the one closest to the normal) the largest value on the right hemisphere fell, then grew again
     from t = 37 mm^2. The face-flux flows drop the same axes (contact_links) and keep closed faces
-    where heat takes its tangent-plane form: Beltrami on noise this small is their linear flow."""
+    where heat takes its tangent-plane form: Beltrami on noise this small is their linear flow. TV's
+    compact stencil takes the tangent-plane form there too (semi-implicit steps; epsilon 1: noise this
+    small sees a uniform coefficient)."""
     meshes = {h: load_mesh(f"fsaverage5:pial_{h}") for h in ("left", "right")}
     # the whole cortex's default spacing (the finer of the hemispheres', 0.718 mm), on each hemisphere
     spacing = min(default_spacing(m.vertices, m.faces) for m in meshes.values())
@@ -191,9 +194,10 @@ def test_the_laplacian_between_two_banks_converges_whatever_the_axes():
     (flows.models.ContactClosure) converge instead: the heat Laplacian's, and the compact TV stencil's
     (its face coefficients at the faces between c and c +- r t_k). Folded sphere turned so that no grid
     axis is along the banks' normal; u = s^2, s = e . x for a direction e in the banks' plane, is
-    constant along the normal; on the flat banks its Laplace-Beltrami operator is 2 and its TV velocity
-    div(grad u / |grad u|_eps) is 2 eps^2 / (4 s^2 + eps^2)^(3/2)."""
-    from cortexflow.flows.models import ContactClosure, contact_closure, contact_links
+    constant along the normal; on the flat banks its Laplace-Beltrami operator is 2, its TV velocity
+    div(grad u / |grad u|_eps) is 2 eps^2 / (4 s^2 + eps^2)^(3/2) and its Beltrami velocity (beta 1)
+    g^-1/2 div(grad u / g^1/2), g = 1 + |grad u|^2, is 2 / (1 + 4 s^2)^2."""
+    from cortexflow.flows.models import ContactClosure, band_links, contact_closure, contact_links
     from cortexflow.flows.operator import ClosestPointOperator
     from cortexflow.kernels import fused, implicit
 
@@ -222,11 +226,23 @@ def test_the_laplacian_between_two_banks_converges_whatever_the_axes():
         assert len(nodes) > 1000
         exact = 2 * eps ** 2 * (4 * s[nodes] ** 2 + eps ** 2) ** -1.5
         errors[h] += [float(np.sqrt(np.mean((v[nodes, 0] - exact) ** 2))) for v in (tv_kept, tv_tangent)]
-    (kept_coarse, coarse, tv_kept_coarse, tv_coarse), (kept_fine, fine, tv_kept_fine, tv_fine) = errors.values()
+        beltrami = Beltrami(1.0)
+        op = ClosestPointOperator(dom, beltrami, 1)
+        b_tangent = op(u, np.empty_like(u))
+        b_kept = np.empty_like(u)
+        spacing = np.asarray(dom.spacing)
+        fused.velocity(u, w, dom.neighbors, band_links(dom), contact_links(dom), dom.normals, 1 / spacing,
+                       0.5 / spacing, *beltrami._flux(1), op.penalty, op.work.scratch, b_kept)
+        exact = 2.0 / (1.0 + 4.0 * s[nodes] ** 2) ** 2  # u_ss / g^2, g = 1 + beta^2 u_s^2
+        errors[h] += [float(np.sqrt(np.mean((v[nodes, 0] - exact) ** 2))) for v in (b_kept, b_tangent)]
+    ((kept_coarse, coarse, tv_kept_coarse, tv_coarse, b_kept_coarse, b_coarse),
+     (kept_fine, fine, tv_kept_fine, tv_fine, b_kept_fine, b_fine)) = errors.values()
     assert fine < 0.01 and np.log2(coarse / fine) >= 1.8, errors  # second order (measured 2.97)
     assert kept_fine > 1.5 * kept_coarse > 20, errors  # the closed faces' error grows like 1 / h
     assert tv_fine < 0.01 and np.log2(tv_coarse / tv_fine) >= 1.8, errors  # measured 0.0194, 0.0026: 2.9
     assert tv_kept_fine > 1.5 * tv_kept_coarse > 10, errors  # 11.6, 23.2
+    assert b_fine < 0.02 and np.log2(b_coarse / b_fine) >= 1.8, errors
+    assert b_kept_fine > 1.5 * b_kept_coarse > 5, errors
     # no node to serve: the velocity stays as it was
     assert np.array_equal(ContactClosure(dom, np.zeros(0, dtype=np.int64)).apply(u, w, 0.0, kept.copy()), kept)
 

@@ -173,11 +173,13 @@ class ContactClosure:
         """
         n, k = domain.normals.shape[1:]
         at_points = self.plan.apply(domain.normals.reshape(len(domain), n * k), None, self.fallback)
+        finite = np.all(np.isfinite(at_points), axis=1)  # the rows of points that cannot be served are not
+        at_points[~finite] = domain.normals[nodes].reshape(len(nodes), -1).repeat(self._per_node, axis=0)[~finite]
         q_points, _ = np.linalg.qr(at_points.reshape(-1, n, k))
         q_nodes, _ = np.linalg.qr(domain.normals[nodes])
         cosines = np.matmul(np.repeat(q_nodes, self._per_node, axis=0).swapaxes(1, 2), q_points)
         smallest = np.linalg.svd(cosines, compute_uv=False).min(axis=1)  # the largest principal angle's cosine
-        return (smallest >= np.cos(np.radians(MAX_TURN))).reshape(len(nodes), -1).all(axis=1)
+        return ((smallest >= np.cos(np.radians(MAX_TURN))) & finite).reshape(len(nodes), -1).all(axis=1)
 
     @property
     def _per_node(self):
@@ -209,12 +211,11 @@ class ContactClosure:
         out[self.nodes] = (g.sum(axis=1) - self.directions * wc) / self.radius ** 2 - penalty * (u[self.nodes] - wc)
         return out
 
-    def face_coefficients(self, w, p: float, eps: float):
-        """(C, 2d, m) the compact p-harmonic coefficients ``|X|_eps^(p-2)`` of the faces between c and
-        c +- r t_k (the order of the points), X the face gradient in the tangent basis: the difference
-        across the face along t_k, along every other t_l the mean of the central differences at both
-        ends (what :func:`cortexflow.kernels.implicit.face_coefficients` takes on the grid's faces).
-        Needs the diagonal points (``diagonals=True``) for d >= 2."""
+    def _gradients(self, w):
+        """The tangent gradients of w in the basis t_1 .. t_d at the nodes' points: (C, 2d, d, m) at the
+        faces between c and c +- r t_k (the order of the points; along t_k the difference across the
+        face, along every other t_l the mean of the central differences at its two ends, the rule of
+        the grid's faces), and (C, d, m) at c (central differences). Needs ``diagonals`` for d >= 2."""
         g = self._samples(w)
         wc = w[self.nodes]
         d, r = self.dim, self.radius
@@ -225,17 +226,38 @@ class ContactClosure:
             second = sb if a < b else sa
             return g[:, base + (0 if first > 0 else 2) + (0 if second > 0 else 1)]
 
-        central = [(g[:, l] - g[:, d + l]) / (2 * r) for l in range(d)]
-        k = np.empty((len(self.nodes), 2 * d, w.shape[1]))
+        central = np.stack([(g[:, l] - g[:, d + l]) / (2 * r) for l in range(d)], axis=1)
+        faces = np.empty((len(self.nodes), 2 * d, d, w.shape[1]))
         for face in range(2 * d):
             a, sa = face % d, (1 if face < d else -1)
-            norm2 = ((g[:, face] - wc) / r) ** 2 + eps * eps
             for b in range(d):
-                if b != a:
-                    far = (at(a, sa, b, 1) - at(a, sa, b, -1)) / (2 * r)
-                    norm2 += (0.5 * (central[b] + far)) ** 2
-            k[:, face] = norm2 ** (0.5 * p - 1.0)
-        return k
+                if b == a:
+                    faces[:, face, a] = sa * (g[:, face] - wc) / r
+                else:
+                    faces[:, face, b] = 0.5 * (central[:, b] + (at(a, sa, b, 1) - at(a, sa, b, -1)) / (2 * r))
+        return faces, central
+
+    def face_coefficients(self, w, p: float, eps: float):
+        """(C, 2d, m) the compact p-harmonic coefficients ``|X|_eps^(p-2)`` of the faces between c and
+        c +- r t_k, X their tangent gradients (:meth:`_gradients`; the grid's faces:
+        :func:`cortexflow.kernels.implicit.face_coefficients`)."""
+        faces, _ = self._gradients(w)
+        return (np.sum(faces ** 2, axis=2) + eps * eps) ** (0.5 * p - 1.0)
+
+    def flux_velocity(self, u, w, kind, group, beta, p, eps, penalty, out):
+        """out[nodes] = a face-flux flow's velocity (:func:`cortexflow.kernels.fused.velocity`: the
+        divergence of the fluxes over the node's volume element, minus penalty coef (u - w)) with the
+        divergence taken over the faces between c and c +- r t_k, every flux from that face's tangent
+        gradient (:meth:`_gradients`) and the node's metric from its central differences."""
+        if not len(self.nodes):
+            return out
+        faces, central = self._gradients(w)
+        flux = _tangent_flux(faces, kind, group, beta, p, eps)
+        d = self.dim
+        div = sum(flux[:, a, a] - flux[:, d + a, a] for a in range(d)) / self.radius
+        volume, coef = _tangent_metric(central, kind, group, beta, p, eps)
+        out[self.nodes] = div / volume - penalty * coef * (u[self.nodes] - w[self.nodes])
+        return out
 
     def frozen_rows(self, w, u, k, out):
         """out[nodes] = sum_faces k w(c +- r t_k) / r^2 - D u with D = sum_faces k / r^2: the compact
@@ -249,6 +271,61 @@ class ContactClosure:
     def diagonal(self, k):
         """(C, m) D = sum_faces k / r^2 of the tangent-plane rows."""
         return np.sum(k, axis=1) / self.radius ** 2
+
+
+def _grouped(X, group):
+    """(..., d, m) -> (..., m / group, d, group): the channels' groups of one metric."""
+    *lead, d, m = X.shape
+    return np.moveaxis(X.reshape(*lead, d, m // group, group), -2, -3)
+
+
+def _ungrouped(Xg):
+    """The inverse of :func:`_grouped`."""
+    moved = np.moveaxis(Xg, -3, -2)
+    return moved.reshape(*moved.shape[:-2], -1)
+
+
+def _beltrami_system(Xg, beta):
+    """S = I_d + beta^2 X X^T (..., B, d, d) of grouped tangent gradients, and gamma = det S: the
+    push-through form of det(I_g + beta^2 X^T X), with X (I + beta^2 X^T X)^-1 = S^-1 X."""
+    S = beta * beta * np.matmul(Xg, np.swapaxes(Xg, -1, -2))
+    S += np.eye(Xg.shape[-2])
+    return S, np.linalg.det(S)
+
+
+def _tangent_flux(X, kind, group, beta, p, eps):
+    """(..., d, m) the fluxes of a face-flux flow (:mod:`cortexflow.kernels.fused`'s kinds) from tangent
+    gradients X (..., d, m) in an orthonormal tangent basis."""
+    Xg = _grouped(X, group)
+    if kind == fused.PHARMONIC:
+        if p == 2.0:
+            return X.copy()
+        factor = (np.sum(Xg ** 2, axis=(-2, -1)) + eps * eps) ** (0.5 * p - 1.0)
+        return _ungrouped(Xg * factor[..., None, None])
+    S, gamma = _beltrami_system(Xg, beta)
+    return _ungrouped(np.sqrt(gamma)[..., None, None] * np.linalg.solve(S, Xg))
+
+
+def _tangent_metric(J, kind, group, beta, p, eps):
+    """(volume element, penalty coefficient), each (..., m), of node gradients J (..., d, m): what
+    :func:`cortexflow.kernels.fused.velocity` divides the divergence by and weights the penalty with."""
+    Jg = _grouped(J, group)  # (..., B, d, g)
+    ones = np.ones(Jg.shape[:-2] + (1, Jg.shape[-1]))  # (..., B, 1, g): a value per channel
+
+    def per_channel(a):  # (..., B, 1, 1 or g) -> (..., m)
+        return _ungrouped(a * ones)[..., 0, :]
+
+    norm2 = np.sum(Jg ** 2, axis=(-2, -1))[..., None, None]
+    if kind == fused.PHARMONIC:
+        coef = 1.0 if p == 2.0 else (norm2 + eps * eps) ** (0.5 * p - 1.0)
+        return per_channel(1.0), per_channel(coef)
+    S, gamma = _beltrami_system(Jg, beta)
+    root = np.sqrt(gamma)[..., None, None]
+    if kind == fused.BELTRAMI_JOINT:
+        coef = 1.0 / ((1.0 + beta * beta * norm2) * root)
+    else:  # the diagonal of (I + beta^2 J^T J)^-1 = I - beta^2 J^T S^-1 J, over sqrt(gamma)
+        coef = (1.0 - beta * beta * np.sum(Jg * np.linalg.solve(S, Jg), axis=-2))[..., None, :] / root
+    return per_channel(root), per_channel(coef)
 
 
 def contact_closure(domain, diagonals: bool = False) -> "ContactClosure | None":
@@ -292,6 +369,9 @@ class _Projected(Flow):
         self._kernels(domain, kind).velocity(u, w, domain.neighbors, band_links(domain), contact_links(domain),
                                              domain.normals, 1.0 / spacing, 0.5 / spacing, kind, group, beta, p,
                                              eps, float(penalty), _scratch(work, domain, w.shape[1]), out)
+        closure = contact_closure(domain, diagonals=True)
+        if closure is not None:
+            closure.flux_velocity(u, w, kind, group, beta, p, eps, float(penalty), out)
         return out
 
     def energy_density(self, domain, w, work):
