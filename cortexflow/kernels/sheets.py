@@ -98,9 +98,10 @@ def drop_contact_axes(links, nbr, labels, normals, out, kept):
     (tests/test_mesh_smoothing.py::test_no_growing_mode_on_fsaverage5_pial_at_its_default_spacing).
     The extended data are constant along the normal, so a closed face costs about
     |grad u| sin(angle) / h for the axis's angle to the normal, less on these axes than on the
-    third, and their second differences damp what is off the manifold. The heat flow replaces the
-    Laplacian of the ``kept`` nodes by its tangent-plane form (:class:`cortexflow.flows.models.ContactClosure`);
-    these links stay where that form cannot be taken.
+    third, and their second differences damp what is off the manifold. Every flow replaces its
+    divergence at the ``kept`` nodes by the tangent-plane form (:class:`cortexflow.flows.models.ContactClosure`);
+    these links stay where that form cannot be taken. The other flows take these links as the heat
+    Laplacian does (``flows.models.contact_links``).
 
     links (N,) from :func:`neighbour_links`, nbr (N, 2n), labels (N,) or (0,) int32: an existing
     neighbour off the node's sheet with the node's label is across a contact; normals (N, n, k).
