@@ -8,7 +8,7 @@ bands.
 """
 import numpy as np
 
-from cortexflow.flows.models import contact_links
+from cortexflow.flows.contacts import contact_links
 from cortexflow.kernels.sheets import FACE
 
 PHARMONIC, BELTRAMI, JOINT = "pharmonic", "beltrami", "joint"

@@ -204,7 +204,7 @@ def test_fused_velocity_equals_the_numpy_statement_of_the_scheme(domains, domain
 
 
 def test_three_axis_fast_path_equals_the_general_kernel_and_ignores_the_block_size(domains):
-    from cortexflow.flows.models import band_links, contact_links
+    from cortexflow.flows.contacts import band_links, contact_links
     from cortexflow.kernels import fused, fused3
 
     bm = domains["cut sphere"]
@@ -237,7 +237,7 @@ def test_three_axis_channel_groups_equal_the_general_tangent_space_kernel_for_an
     """fused3's Beltrami fluxes of channel groups, vectorised over chunks of faces (groups of a few
     channels) or over the channels (groups of one, of LANES and more), against the general kernel's
     Householder tangent-space form, to rounding, from near-heat to near-TV beta."""
-    from cortexflow.flows.models import band_links, contact_links
+    from cortexflow.flows.contacts import band_links, contact_links
     from cortexflow.kernels import fused, fused3
 
     bm = domains["cut sphere"]
@@ -298,7 +298,7 @@ def test_labels_never_mix_regions_and_cut_like_tags():
     Beltrami (no value crosses), and the same cut made by tags gives the same bits, except at the cut: a
     label is a region's border (closed face, Neumann), differing tags a contact of two sheets (the axis
     drops out of the divergence, kernels.sheets.drop_contact_axes)."""
-    from cortexflow.flows.models import band_links, contact_links
+    from cortexflow.flows.contacts import band_links, contact_links
 
     base = cf.BandedManifold.from_implicit(SPHERE, 0.1, [-1] * 3, [1] * 3)
     region = base.closest[:, 2] > 0.2
@@ -319,12 +319,12 @@ def test_labels_never_mix_regions_and_cut_like_tags():
 
 
 def test_tangent_plane_forms_at_contacts_agree_with_the_grid_forms_on_a_sphere():
-    """flows.models.ContactClosure replaces, between two banks of a fold, the grid's divergence by
+    """flows.contacts.ContactClosure replaces, between two banks of a fold, the grid's divergence by
     its tangent-plane form (heat, the compact stencil's rows, every face-flux kind with its node
     metric). Where both apply (nodes near a plain sphere) they agree, and closer as h halves: the
     fluxes' and metrics' formulas are the kernels'. The penalty coefficients are compared through
     a perturbation of u at fixed w (the term penalty coef (u - w))."""
-    from cortexflow.flows.models import ContactClosure, contact_links
+    from cortexflow.flows.contacts import ContactClosure, contact_links
     from cortexflow.kernels import fused
 
     rng = np.random.default_rng(12)

@@ -38,7 +38,7 @@ def test_heat_inside_a_mask_is_the_neumann_problem():
 def test_heat_drops_axes_at_contacts_of_two_sheets_not_at_a_mask_border():
     """The heat Laplacian's links: at a mask border (labels differ) the face stays closed, the Neumann
     condition above; between the two banks of a narrow fold (tags differ) the axis drops out."""
-    from cortexflow.flows.models import band_links, contact_links
+    from cortexflow.flows.contacts import band_links, contact_links
     from cortexflow.mesh import mesh_level_set
     from data_synth.surfaces import folded_sphere
 

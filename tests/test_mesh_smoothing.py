@@ -140,7 +140,7 @@ def test_fsaverage5_heat_matches_mesh_reference(fsaverage5_heat):
     errors = np.linalg.norm(out - ref, axis=0) / np.linalg.norm(ref - u0, axis=0)
     # measured 7.3% and 5.4% here (refine 2; 7.2% and 5.1% against refine 3 in bench_accuracy), with the
     # axes at contacts of two banks dropped and, where every axis would go, the Laplacian in tangent-plane
-    # form (flows.models.ContactClosure; 8.8% and 6.4% with the two axes closest to the normal kept there
+    # form (flows.contacts.ContactClosure; 8.8% and 6.4% with the two axes closest to the normal kept there
     # instead); the bounds leave half a point for the reference and the platform. The issue's goal at
     # 0.5 mm, 3%, is not reached
     assert errors[0] <= 0.078 and errors[1] <= 0.06, errors
@@ -191,13 +191,13 @@ def _turned_folded_sphere(h):
 def test_the_laplacian_between_two_banks_converges_whatever_the_axes():
     """Nodes between the banks of a narrow fold meet the other bank along every axis; the two axes they
     kept have closed faces, an error of order |grad u| / h. Their tangent-plane forms
-    (flows.models.ContactClosure) converge instead: the heat Laplacian's, and the compact TV stencil's
+    (flows.contacts.ContactClosure) converge instead: the heat Laplacian's, and the compact TV stencil's
     (its face coefficients at the faces between c and c +- r t_k). Folded sphere turned so that no grid
     axis is along the banks' normal; u = s^2, s = e . x for a direction e in the banks' plane, is
     constant along the normal; on the flat banks its Laplace-Beltrami operator is 2, its TV velocity
     div(grad u / |grad u|_eps) is 2 eps^2 / (4 s^2 + eps^2)^(3/2) and its Beltrami velocity (beta 1)
     g^-1/2 div(grad u / g^1/2), g = 1 + |grad u|^2, is 2 / (1 + 4 s^2)^2."""
-    from cortexflow.flows.models import ContactClosure, band_links, contact_closure, contact_links
+    from cortexflow.flows.contacts import ContactClosure, band_links, contact_closure, contact_links
     from cortexflow.flows.operator import ClosestPointOperator
     from cortexflow.kernels import fused, implicit
 
@@ -251,11 +251,11 @@ def test_the_laplacian_between_two_banks_converges_whatever_the_axes():
                                   JointBeltrami(1.0)], ids=["beltrami", "tv-compact", "pharmonic-projected", "joint"])
 def test_every_flow_drops_the_axes_at_contacts(flow):
     """At a node that meets the other bank along an axis, the face to the other bank is closed (no flux
-    crosses); the node's divergence leaves out both faces of that axis (flows.models.contact_links), as
+    crosses); the node's divergence leaves out both faces of that axis (flows.contacts.contact_links), as
     the heat Laplacian does. A field linear along the flat banks then has zero velocity there, where
     the one-sided difference of the closed face errs by about |grad u| sin(angle) / h (the turned
     folded sphere of the test above, h = 0.02)."""
-    from cortexflow.flows.models import band_links, contact_links
+    from cortexflow.flows.contacts import band_links, contact_links
     from cortexflow.flows.operator import ClosestPointOperator
     from cortexflow.kernels import fused, fused3, implicit, sheets
 

@@ -50,7 +50,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..kernels import implicit
-from .models import contact_closure, contact_links
+from .contacts import contact_closure, contact_links
 
 __all__ = ["LaggedDiffusivity", "SolverError", "DEFAULT_TOLERANCE", "DEFAULT_MAX_ITERATIONS", "PRECONDITIONERS"]
 

@@ -99,9 +99,9 @@ def drop_contact_axes(links, nbr, labels, normals, out, kept):
     The extended data are constant along the normal, so a closed face costs about
     |grad u| sin(angle) / h for the axis's angle to the normal, less on these axes than on the
     third, and their second differences damp what is off the manifold. Every flow replaces its
-    divergence at the ``kept`` nodes by the tangent-plane form (:class:`cortexflow.flows.models.ContactClosure`);
+    divergence at the ``kept`` nodes by the tangent-plane form (:class:`cortexflow.flows.contacts.ContactClosure`);
     these links stay where that form cannot be taken. The other flows take these links as the heat
-    Laplacian does (``flows.models.contact_links``).
+    Laplacian does (``flows.contacts.contact_links``).
 
     links (N,) from :func:`neighbour_links`, nbr (N, 2n), labels (N,) or (0,) int32: an existing
     neighbour off the node's sheet with the node's label is across a contact; normals (N, n, k).
