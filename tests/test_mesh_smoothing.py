@@ -291,6 +291,23 @@ def test_every_flow_drops_the_axes_at_contacts(flow):
     assert np.min(np.abs(closed[nodes])) > 5.0  # of the order of 1 / h = 50 (Beltrami: 8.55)
 
 
+def test_frames_batched_between_two_banks_equal_frames_one_at_a_time():
+    """The tangent-plane forms at contacts (numpy, per channel group) keep a batch of frames (Beltrami
+    groups of one, TV channel by channel) bit for bit equal to each frame run alone."""
+    from cortexflow.flows.contacts import contact_closure
+
+    dom, along, _ = _turned_folded_sphere(0.02)
+    assert len(contact_closure(dom, diagonals=True).nodes) > 1000
+    s = dom.closest @ along
+    rng = np.random.default_rng(1)
+    u0 = dom.extend(np.stack([np.sin(3 * s), (s > 0.2).astype(float)], 1) + 0.05 * rng.standard_normal((len(dom), 2)))
+    for batch, single in ((Beltrami(2.0, group=1), Beltrami(2.0)), (TotalVariation(0.1), TotalVariation(0.1))):
+        together = regularize(dom, u0, batch, 0.002, record_energy=False)
+        for j in range(2):
+            alone = regularize(dom, u0[:, j], single, 0.002, record_energy=False)
+            assert np.array_equal(alone.u[:, 0], together.u[:, j]), (batch, j)
+
+
 def test_a_growing_mode_is_an_error_not_a_result():
     """Banks 0.4 spacings apart: the band cannot tell them apart and its operator has a growing mode;
     the run stops with the reason instead of returning values far outside the data's."""
