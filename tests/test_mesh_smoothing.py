@@ -165,10 +165,14 @@ def test_no_growing_mode_on_fsaverage5_pial_at_its_default_spacing(hemisphere, f
     spacing = min(default_spacing(m.vertices, m.faces) for m in meshes.values())
     ls = mesh_level_set(meshes[hemisphere].vertices, meshes[hemisphere].faces, spacing=spacing, unit="mm")
     noise = 1e-6 * np.random.default_rng(0).standard_normal(len(ls.manifold))
+    # the nodes the extension reads, whose values every result depends on (the compact stencil's rows
+    # leave the band's outer nodes, which nothing reads, as they are)
+    read = np.zeros(len(ls.manifold), dtype=bool)
+    read[ls.manifold.plan.nodes()] = True
     largest = []
     regularize(ls.manifold, noise, flow, 60.0, limiter=False, record_energy=False,
-               callback=lambda step, t, u: largest.append(np.abs(u).max()))
-    assert len(largest) >= 10 and largest[-1] < 0.2 * np.abs(noise).max()
+               callback=lambda step, t, u: largest.append(np.abs(u[read]).max()))
+    assert len(largest) >= 10 and largest[-1] < 0.2 * np.abs(noise[read]).max()
     assert np.all(np.diff(largest) <= 0), largest  # every step: no mode grows
 
 
