@@ -4,7 +4,8 @@ The explicit stable step of the p-harmonic flows shrinks like ``epsilon^(2-p)`` 
 diffusion coefficient ``|Du|_eps^(p-2)`` reaches ``epsilon^(p-2)`` where the data are
 flat). These steps freeze the compact stencil's face coefficients ``k`` at the current
 (extrapolated) state (Vogel and Oman's lagged diffusivity) and integrate the frozen linear
-closest-point operator ``A(k) u = K(k) E u - D(k) u`` (:mod:`cortexflow.kernels.implicit`)
+closest-point operator ``A(k) u = K(k) E u - D(k) u`` (:mod:`cortexflow.kernels.implicit`; at the
+contacts of two banks with the rows of :mod:`cortexflow.flows.contacts`, frozen the same way)
 implicitly: a first implicit Euler step,
 
     (I - dt A(k(u^n))) u^{n+1} = u^n,
