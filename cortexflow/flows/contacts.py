@@ -155,13 +155,12 @@ class ContactClosure:
         out[self.nodes] = (g.sum(axis=1) - self.directions * wc) / self.radius ** 2 - penalty * (u[self.nodes] - wc)
         return out
 
-    def _gradients(self, w):
-        """The tangent gradients of w in the basis t_1 .. t_d at the nodes' points: (C, 2d, d, m) at the
-        faces between c and c +- r t_k (the order of the points; along t_k the difference across the
-        face, along every other t_l the mean of the central differences at its two ends, the rule of
-        the grid's faces), and (C, d, m) at c (central differences). Needs ``diagonals`` for d >= 2."""
-        g = self._samples(w)
-        wc = w[self.nodes]
+    def _gradients(self, g, wc):
+        """The tangent gradients in the basis t_1 .. t_d, from the samples g (:meth:`_samples`) and the
+        nodes' own values wc: (C, 2d, d, m) at the faces between c and c +- r t_k (the order of the
+        points; along t_k the difference across the face, along every other t_l the mean of the
+        central differences at its two ends, the rule of the grid's faces), and (C, d, m) at c
+        (central differences). Needs ``diagonals`` for d >= 2."""
         d, r = self.dim, self.radius
         pair = {ab: 2 * d + 4 * q for q, ab in enumerate(self.pairs)}
 
@@ -171,7 +170,7 @@ class ContactClosure:
             return g[:, base + (0 if first > 0 else 2) + (0 if second > 0 else 1)]
 
         central = np.stack([(g[:, l] - g[:, d + l]) / (2 * r) for l in range(d)], axis=1)
-        faces = np.empty((len(self.nodes), 2 * d, d, w.shape[1]))
+        faces = np.empty((len(self.nodes), 2 * d, d, g.shape[2]))
         for face in range(2 * d):
             a, sa = face % d, (1 if face < d else -1)
             for b in range(d):
@@ -185,7 +184,10 @@ class ContactClosure:
         """(C, 2d, m) the compact p-harmonic coefficients ``|X|_eps^(p-2)`` of the faces between c and
         c +- r t_k, X their tangent gradients (:meth:`_gradients`; the grid's faces:
         :func:`cortexflow.kernels.implicit.face_coefficients`)."""
-        faces, _ = self._gradients(w)
+        return self._coefficients(self._samples(w), w[self.nodes], p, eps)
+
+    def _coefficients(self, g, wc, p, eps):
+        faces, _ = self._gradients(g, wc)
         return (np.sum(faces ** 2, axis=2) + eps * eps) ** (0.5 * p - 1.0)
 
     def flux_velocity(self, u, w, kind, group, beta, p, eps, penalty, out):
@@ -195,7 +197,7 @@ class ContactClosure:
         gradient (:meth:`_gradients`) and the node's metric from its central differences."""
         if not len(self.nodes):
             return out
-        faces, central = self._gradients(w)
+        faces, central = self._gradients(self._samples(w), w[self.nodes])
         flux = _tangent_flux(faces, kind, group, beta, p, eps)
         d = self.dim
         div = sum(flux[:, a, a] - flux[:, d + a, a] for a in range(d)) / self.radius
@@ -208,7 +210,17 @@ class ContactClosure:
         operator's rows (:func:`cortexflow.kernels.implicit.frozen_operator`) in tangent-plane form."""
         if not len(self.nodes):
             return out
-        g = self._samples(w)[:, :self.directions]
+        return self._rows(self._samples(w), u, k, out)
+
+    def compact_velocity(self, w, u, p: float, eps: float, out):
+        """:meth:`frozen_rows` with the coefficients of w itself (the explicit compact flow), w sampled once."""
+        if not len(self.nodes):
+            return out
+        g = self._samples(w)
+        return self._rows(g, u, self._coefficients(g, w[self.nodes], p, eps), out)
+
+    def _rows(self, g, u, k, out):
+        g = g[:, :self.directions]
         out[self.nodes] = np.sum(k * g, axis=1) / self.radius ** 2 - self.diagonal(k) * u[self.nodes]
         return out
 

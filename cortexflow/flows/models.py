@@ -228,7 +228,7 @@ class PHarmonic(_Projected):
                                  self.face_coefficients(bm, w, work), out)
         closure = contact_closure(bm, diagonals=True)
         if closure is not None:
-            closure.frozen_rows(w, u, closure.face_coefficients(w, float(self.p), float(self.epsilon)), out)
+            closure.compact_velocity(w, u, float(self.p), float(self.epsilon), out)
         return out
 
     def _flux(self, m):
