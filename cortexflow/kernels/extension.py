@@ -34,14 +34,24 @@ def _row(values, line_start, q, weights, r, out):
     for kk in range(4 * n_lines):
         if weights[r, kk] != 0.0:
             empty = False
-    for j in range(C):
-        out[q, j] = 0.0
-    for line in range(n_lines):
-        s = line_start[q, line]
-        for kk in range(4):
-            wt = weights[r, 4 * line + kk]
-            for j in range(C):
-                out[q, j] += wt * values[s + kk, j]
+    if C < 4:  # a few channels: each summed in a register (out may alias values as far as the compiler
+        # knows, so summing into out[q, j] stores and reloads it at every term), in the same order
+        for j in range(C):
+            total = 0.0
+            for line in range(n_lines):
+                s = line_start[q, line]
+                for kk in range(4):
+                    total += weights[r, 4 * line + kk] * values[s + kk, j]
+            out[q, j] = total
+    else:
+        for j in range(C):
+            out[q, j] = 0.0
+        for line in range(n_lines):
+            s = line_start[q, line]
+            for kk in range(4):
+                wt = weights[r, 4 * line + kk]
+                for j in range(C):
+                    out[q, j] += wt * values[s + kk, j]
     if empty:
         for j in range(C):
             out[q, j] = np.nan
