@@ -1,6 +1,6 @@
 """The stiff flows: semi-implicit TV and p-harmonic against Beltrami, the explicit scheme and a flat-grid TV solver.
 
-    python benchmarks/bench_stiff.py --case cortex [--spacing 0.75] [--time 4] [--preconditioner multigrid]
+    python benchmarks/bench_stiff.py --case cortex [--spacing 0.75] [--time 4] [--preconditioner jacobi multigrid]
         [--implicit-reference | --no-reference]
     python benchmarks/bench_stiff.py --case sphere
     python benchmarks/bench_stiff.py --case linear [--spacing 0.75] [--time 100] [--channels 4] [--max-stages 20 30]
@@ -14,10 +14,11 @@ cortex
     step, at least 8 times the run's steps), or, with --implicit-reference, semi-implicit steps
     eight times shorter with a 1e-8 solver tolerance (for epsilon 1e-3 at fine spacings, where
     the explicit run takes hours), or none with --no-reference (timings and iterations alone: at the
-    default spacing both references take hours). --preconditioner: BiCGStab's, for the semi-implicit runs and
-    their references (default Jacobi). Accuracy: relative L2 at the vertices of (result -
-    reference) over the change (reference - input). Range: the output's minimum and maximum
-    against the input's, and the vertex that moved most below the input's minimum.
+    default spacing both references take hours). --preconditioner: BiCGStab's, for the semi-implicit
+    runs and their references (default multigrid; several: every semi-implicit flow runs with each).
+    Accuracy: relative L2 at the vertices of (result - reference) over the change (reference -
+    input). Range: the output's minimum and maximum against the input's, and the vertex that
+    moved most below the input's minimum.
 sphere
     Unit sphere, h = 0.05, a noisy cap indicator (sigma 0.2), TV (epsilon 1e-2) for t = 0.02:
     semi-implicit and explicit RKL2 against a fine explicit reference; scikit-image's
@@ -85,7 +86,7 @@ def _warm_up():
         cf.regularize(bm, u0, flow, 0.001, scheme="rkl2", max_stages=4)
 
 
-def cortex(spacing=0.75, time_=4.0, implicit_reference=False, preconditioner="jacobi", reference=True):
+def cortex(spacing=0.75, time_=4.0, implicit_reference=False, preconditioners=("jacobi",), reference=True):
     from nilearn import datasets
 
     from cortexflow.mesh import mesh_level_set
@@ -103,8 +104,12 @@ def cortex(spacing=0.75, time_=4.0, implicit_reference=False, preconditioner="ja
     rows = []
     cases = [("beltrami beta=1", cf.Beltrami(1.0)), ("tv eps=1e-2", cf.TotalVariation(1e-2)),
              ("tv eps=1e-3", cf.TotalVariation(1e-3)), ("p=1.5 eps=1e-2", cf.PHarmonic(1.5, 1e-2))]
+    runs = []
     for label, flow in cases:
         semi = flow.for_domain(bm).default_scheme == "semi-implicit"  # the stencil is chosen per domain
+        runs += [(label, flow, pc) for pc in preconditioners] if semi else [(label, flow, None)]
+    for label, flow, preconditioner in runs:
+        semi = preconditioner is not None
         pre = {"preconditioner": preconditioner} if semi else {}
         seconds, res = _timed(cf.regularize, bm, u0, flow, time_, record_energy=True, **pre)
         # again, with the stable-step estimate remembered for the domain (a recording's later frames)
@@ -292,7 +297,8 @@ def _row(r):
                 f"{widened} of {r['channels']} channels  {r['seconds']:7.1f} s  error of the change vs rkl2 4x "
                 f"{r['error_vs_rkl2_4x']:.2e}, vs chebyshev {r['error_vs_chebyshev']:.2e}  load {r['load']}")
     if r["case"] == "cortex":
-        return (f"{r['flow']:<16} {r['scheme']:<13} {r['steps']:>3} steps x {r['stages']:>2} "
+        return (f"{r['flow']:<16} {r['scheme']:<13} {r['preconditioner'] or '':<9} {r['steps']:>3} steps x "
+                f"{r['stages']:>2} "
                 f"(krylov {r['krylov_iterations']:>4} in {r['solves']:>2} solves)  {r['seconds']:7.1f} s "
                 f"(repeated {r['repeat_seconds']:.1f} s)  "
                 + ("" if r["reference"] is None else f"error {r['error_vs_reference']:.3f} vs {r['reference']} "
@@ -313,8 +319,9 @@ def main(argv=None):
                         help="linear case: RKL2 runs with these stage caps, next to the default 12")
     parser.add_argument("--spacing", type=float, default=0.75, help="grid spacing in mm (range case: 1.5)")
     parser.add_argument("--time", type=float, default=None, help="flow time (default 4, linear case 100)")
-    parser.add_argument("--preconditioner", choices=["jacobi", "multigrid"], default="jacobi",
-                        help="cortex case: BiCGStab's preconditioner in the semi-implicit runs")
+    parser.add_argument("--preconditioner", choices=["jacobi", "multigrid"], nargs="+", default=["multigrid"],
+                        help="cortex case: BiCGStab's preconditioner(s) in the semi-implicit runs (each flow "
+                             "runs with each, in the same process)")
     parser.add_argument("--implicit-reference", action="store_true",
                         help="reference of the semi-implicit flows: 8x shorter semi-implicit steps (see the docstring)")
     parser.add_argument("--no-reference", action="store_true",

@@ -27,7 +27,7 @@ from ..kernels import stencils
 from ..utils import Registry, check_number
 from .exponential import DEFAULT_TOLERANCE as CHEBYSHEV_TOLERANCE
 from .exponential import ChebyshevExponential
-from .semi_implicit import DEFAULT_MAX_ITERATIONS, DEFAULT_TOLERANCE, LaggedDiffusivity
+from .semi_implicit import DEFAULT_MAX_ITERATIONS, DEFAULT_PRECONDITIONER, DEFAULT_TOLERANCE, LaggedDiffusivity
 
 __all__ = ["Integrator", "Euler", "RKL2", "SemiImplicit", "Chebyshev", "Schedule", "INTEGRATORS", "rkl2_stages",
            "EULER_SAFETY", "DEFAULT_MAX_STAGES", "StepDoubling", "ToleranceError"]
@@ -286,7 +286,7 @@ class SemiImplicit(Integrator):
     name = "semi-implicit"
 
     def __init__(self, tol: float = DEFAULT_TOLERANCE, max_iterations: int = DEFAULT_MAX_ITERATIONS,
-                 max_stages: int = DEFAULT_MAX_STAGES, preconditioner: str = "jacobi"):
+                 max_stages: int = DEFAULT_MAX_STAGES, preconditioner: str = DEFAULT_PRECONDITIONER):
         self.tol = check_number("solver_tol", tol, minimum=0.0, maximum=1.0, exclusive_minimum=True,
                                 where="regularize")
         self.max_iterations = check_number("max_iterations", max_iterations, minimum=1, integer=True,

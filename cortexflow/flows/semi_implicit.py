@@ -19,15 +19,25 @@ channel by channel, from the extrapolation ``2 u^n - u^{n-1}``, until the residu
 times that of taking no step (``x = u^n``): the error bound is on the step's change, so it does
 not depend on the data's offset (relative to ``|b|`` it did: data far from zero then stopped
 at the extrapolation without one iteration). One of two preconditioners: Jacobi,
-``(I + tau D)^-1`` (the default),
-or an algebraic multigrid V-cycle (pyamg's Ruge-Stuben, ``preconditioner="multigrid"``) of the
-system with E replaced by the identity, ``I + tau (D - K)`` (with every face of the band, also
-those of the axes that the operator's rows drop at contacts): a symmetric M-matrix, the graph
-Laplacian of the face coefficients, whose contrast (``epsilon^(p-2)`` on flat data against O(1)
-at edges) multigrid absorbs and Jacobi does not. Its hierarchy is built for every solve: the
-lagged coefficients of TV change by large factors from step to step where the data are nearly
-flat, and a reused hierarchy lost what multigrid gains. Both schemes are
-unconditionally stable. Implicit Euler decreases the energy when solved exactly for
+``(I + tau D)^-1`` (``preconditioner="jacobi"``), or multigrid (the default), which sees the extension.
+With ``Dt = I + tau D`` and ``M = I + tau (D - K)`` the system is exactly
+
+    I - tau A = Dt (I - E) + M E,
+
+so on data constant along the normals (``E x = x``) it is ``M``, the graph Laplacian of the face
+coefficients on the band (a symmetric M-matrix whose contrast, ``epsilon^(p-2)`` on flat data
+against O(1) at edges, Jacobi does not absorb), and on what E removes it is the diagonal ``Dt``.
+The preconditioner treats each part with its own inverse:
+
+    P^-1 z = Dt^-1 z + E (V z - Dt^-1 z),
+
+where V is one V-cycle of aggregation multigrid on ``M`` (with every face of the band, also those
+of the axes that the operator's rows drop at contacts): the aggregates are the band's 2^n blocks
+of nodes, level by level (a geometric hierarchy, built once per band), the coarse matrices the
+Galerkin products, one Gauss-Seidel sweep forward before and one backward after, SuperLU on the
+coarsest level. Multigrid of ``M`` alone (E replaced by the identity) gained little: the Krylov
+vectors vary along the normals, where ``M`` is nearly the identity and the system is ``Dt``.
+Both schemes are unconditionally stable. Implicit Euler decreases the energy when solved exactly for
 p <= 2 (``(s + eps^2)^(p/2)`` is concave in ``s = |Du|^2``: the frozen quadratic energy
 majorises the true one) and, with a bounded extension, keeps the range (its weights are a
 convex combination). BDF2 is second order but has neither guarantee: its weights
@@ -47,18 +57,25 @@ reach its tolerance raises :class:`SolverError` naming the flow, the step and th
 """
 from __future__ import annotations
 
+import weakref
+
 import numpy as np
 import scipy.sparse as sp
 
 from ..kernels import implicit
 from .contacts import contact_closure, contact_links
 
-__all__ = ["LaggedDiffusivity", "SolverError", "DEFAULT_TOLERANCE", "DEFAULT_MAX_ITERATIONS", "PRECONDITIONERS"]
+__all__ = ["LaggedDiffusivity", "SolverError", "DEFAULT_TOLERANCE", "DEFAULT_MAX_ITERATIONS", "DEFAULT_PRECONDITIONER",
+           "PRECONDITIONERS", "VCycle"]
 
 DEFAULT_TOLERANCE = 1e-2
 DEFAULT_MAX_ITERATIONS = 300
+DEFAULT_PRECONDITIONER = "multigrid"
 #: BiCGStab's preconditioners (``regularize(preconditioner=...)``)
 PRECONDITIONERS = ("jacobi", "multigrid")
+#: the multigrid hierarchy stops coarsening at this many nodes (solved there by SuperLU)
+COARSEST = 1000
+_AGGREGATES: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 
 class SolverError(FloatingPointError):
@@ -88,7 +105,7 @@ class LaggedDiffusivity:
     """
 
     def __init__(self, op, tol: float = DEFAULT_TOLERANCE, max_iterations: int = DEFAULT_MAX_ITERATIONS,
-                 preconditioner: str = "jacobi"):
+                 preconditioner: str = DEFAULT_PRECONDITIONER):
         if getattr(op.flow, "stencil", None) != "compact":
             raise ValueError(f"regularize: scheme='semi-implicit' needs a flow on the compact stencil "
                              f"(PHarmonic(p, epsilon, stencil='compact'), TotalVariation()), got {op.flow!r}")
@@ -141,15 +158,9 @@ class LaggedDiffusivity:
         self.diag *= tau
         self.diag += 1.0
         if self.preconditioner == "multigrid":
-            import pyamg  # on first use: the default needs none of it
-
+            aggregates = _aggregates(self.op.domain)
             for j in np.flatnonzero(channels):
-                # Gauss-Seidel forward before and backward after keeps the cycle symmetric at half the
-                # default's sweeps; SuperLU on the coarsest level (no threaded BLAS: deterministic)
-                ml = pyamg.ruge_stuben_solver(self._symmetric_part(tau[j], j), max_coarse=500, coarse_solver="splu",
-                                              presmoother=("gauss_seidel", {"sweep": "forward"}),
-                                              postsmoother=("gauss_seidel", {"sweep": "backward"}))
-                self._cycles[j] = ml.aspreconditioner(cycle="V").matvec
+                self._cycles[j] = VCycle(self._symmetric_part(tau[j], j), aggregates)
 
     def solve(self, lagged, b, tau, guess, current, step: int, channels=None):
         """x with ``(I - tau A(k(lagged))) x = b`` (b is modified), from ``guess``; returns (x, iterations).
@@ -189,11 +200,14 @@ class LaggedDiffusivity:
     def _precondition(self, z, active, out):
         """out = the preconditioner applied to z; with multigrid only the active channels' columns
         (0 elsewhere: their updates are off)."""
+        np.divide(z, self.diag, out=out)
         if self.preconditioner == "jacobi":
-            return np.divide(z, self.diag, out=out)
-        out[...] = 0.0
+            return out
+        cycled = np.zeros_like(z)
         for j in np.flatnonzero(active):
-            out[:, j] = self._cycles[j](z[:, j])
+            cycled[:, j] = self._cycles[j](z[:, j]) - out[:, j]
+        out[:, ~active] = 0.0
+        out += self.op.domain.extend(cycled, self.ext)  # Dt^-1 z + E (V z - Dt^-1 z)
         return out
 
     def _bicgstab(self, b, x, current, tau, step, channels):
@@ -243,3 +257,52 @@ class LaggedDiffusivity:
                 f"BiCGStab iterations, tolerance {self.tol:.3g}; use a smaller dt, a larger tolerance or more "
                 f"iterations")
         return iterations
+
+
+def _aggregates(domain):
+    """The band's geometric aggregates, level by level: each node's 2^n block on the level below and
+    the blocks' count, until at most :data:`COARSEST` nodes (cached per domain: they depend on the band alone)."""
+    if domain not in _AGGREGATES:
+        index = np.asarray(domain.band.index)
+        levels = []
+        while len(index) > COARSEST:
+            index, block = np.unique(index // 2, axis=0, return_inverse=True)
+            levels.append((block.reshape(-1).astype(np.intp), len(index)))
+        _AGGREGATES[domain] = levels
+    return _AGGREGATES[domain]
+
+
+class VCycle:
+    """One V-cycle of aggregation multigrid for a symmetric M-matrix ``A`` (CSR), from zero.
+
+    ``aggregates``: per level, each node's aggregate and their count (:func:`_aggregates`). The coarse
+    matrices are the Galerkin products ``P^T A P`` of the piecewise-constant prolongations P; one
+    Gauss-Seidel sweep forward before and one backward after the coarse correction (the cycle is a
+    symmetric operator); SuperLU on the coarsest level. Every part is sequential: deterministic bits.
+    """
+
+    def __init__(self, A, aggregates):
+        from scipy.sparse.linalg import splu
+
+        self.matrices, self.blocks = [A], list(aggregates)
+        for block, count in self.blocks:
+            # P^T A P of the piecewise-constant P: every entry added to its blocks' (duplicates summed in order)
+            fine = self.matrices[-1].tocoo()
+            self.matrices.append(sp.csr_matrix((fine.data, (block[fine.row], block[fine.col])), shape=(count, count)))
+        self.coarsest = splu(self.matrices[-1].tocsc())
+
+    def __call__(self, b):
+        return self._cycle(0, np.ascontiguousarray(b, dtype=float))
+
+    def _cycle(self, level, b):
+        if level == len(self.blocks):
+            return self.coarsest.solve(b)
+        from pyamg.relaxation.relaxation import gauss_seidel  # on first use: Jacobi needs none of it
+
+        A = self.matrices[level]
+        x = np.zeros_like(b)
+        gauss_seidel(A, x, b, iterations=1, sweep="forward")
+        block, count = self.blocks[level]
+        x += self._cycle(level + 1, np.bincount(block, weights=b - A @ x, minlength=count))[block]
+        gauss_seidel(A, x, b, iterations=1, sweep="backward")
+        return x

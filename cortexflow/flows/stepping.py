@@ -24,7 +24,7 @@ from .integrators import (DEFAULT_MAX_STAGES, EULER_SAFETY, INTEGRATORS, RKL2, C
 from .limiter import RangeLimiter, resolve_limiter
 from .models import Flow
 from .operator import ClosestPointOperator
-from .semi_implicit import DEFAULT_MAX_ITERATIONS, DEFAULT_TOLERANCE
+from .semi_implicit import DEFAULT_MAX_ITERATIONS, DEFAULT_PRECONDITIONER, DEFAULT_TOLERANCE
 
 __all__ = ["regularize", "FlowResult", "MAX_STEPS"]
 
@@ -141,7 +141,7 @@ def regularize(domain: Domain, u0, flow: Flow, time: float, *, scheme=None, dt: 
                steady_tol: float | None = None, callback=None, progress: bool | None = None,
                constraint=None, max_steps: int = MAX_STEPS, tolerance: float | None = None,
                limiter: bool | None = None, solver_tol: float = DEFAULT_TOLERANCE,
-               max_iterations: int = DEFAULT_MAX_ITERATIONS, preconditioner: str = "jacobi",
+               max_iterations: int = DEFAULT_MAX_ITERATIONS, preconditioner: str = DEFAULT_PRECONDITIONER,
                chebyshev_tol: float = CHEBYSHEV_TOLERANCE) -> FlowResult:
     """Run a flow on domain data for a physical time.
 
@@ -208,9 +208,10 @@ def regularize(domain: Domain, u0, flow: Flow, time: float, *, scheme=None, dt: 
         taking no step (a bound on the error of the step's change), and the
         BiCGStab iterations allowed before :class:`~cortexflow.flows.semi_implicit.SolverError`.
     preconditioner : {"jacobi", "multigrid"}
-        Semi-implicit scheme: BiCGStab's preconditioner. "multigrid" (an algebraic multigrid
-        V-cycle, pyamg) keeps the iterations from growing with 1/epsilon where flat data meet
-        edges, at a setup per solve; Jacobi is cheaper where its iterations stay few.
+        Semi-implicit scheme: BiCGStab's preconditioner. "multigrid" (the default: a V-cycle of
+        aggregation multigrid on the data constant along the normals, the diagonal on the rest)
+        keeps the iterations from growing with 1/epsilon where flat data meet edges and as the
+        grid is refined; "jacobi" costs less per iteration where its iterations stay few.
     chebyshev_tol : float
         Chebyshev scheme: bound on the neglected coefficients (the error on the spectrum).
 
