@@ -19,7 +19,7 @@ channel by channel, from the extrapolation ``2 u^n - u^{n-1}``, until the residu
 times that of taking no step (``x = u^n``): the error bound is on the step's change, so it does
 not depend on the data's offset (relative to ``|b|`` it did: data far from zero then stopped
 at the extrapolation without one iteration). One of two preconditioners: Jacobi,
-``(I + tau D)^-1`` (``preconditioner="jacobi"``), or multigrid (the default), which sees the extension.
+``(I + tau D)^-1`` (the default), or ``preconditioner="multigrid"``, which sees the extension.
 With ``Dt = I + tau D`` and ``M = I + tau (D - K)`` the system is exactly
 
     I - tau A = Dt (I - E) + M E,
@@ -70,7 +70,7 @@ __all__ = ["LaggedDiffusivity", "SolverError", "DEFAULT_TOLERANCE", "DEFAULT_MAX
 
 DEFAULT_TOLERANCE = 1e-2
 DEFAULT_MAX_ITERATIONS = 300
-DEFAULT_PRECONDITIONER = "multigrid"
+DEFAULT_PRECONDITIONER = "jacobi"
 #: BiCGStab's preconditioners (``regularize(preconditioner=...)``)
 PRECONDITIONERS = ("jacobi", "multigrid")
 #: the multigrid hierarchy stops coarsening at this many nodes (solved there by SuperLU)
