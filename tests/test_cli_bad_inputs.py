@@ -128,9 +128,9 @@ CASES = [
     ("time absurd", _smooth(time="1e300"), 2, "needs 1.9e+297 steps"),
     ("steps over the bound", _smooth() + ["--max-steps", "5"], 2, "more than max_steps = 5"),
     ("beta overflows", _smooth(flow="beltrami") + ["--beta", "1e300"], 2, "out of floating-point range"),
-    # the semi-implicit steps do not shrink with epsilon; their solve cannot converge, and says so
-    ("epsilon underflows", _smooth(flow="tv") + ["--epsilon", "1e-300"], 2, "did not converge: relative residual"),
-    ("epsilon underflows, explicit", _smooth(flow="tv") + ["--epsilon", "1e-300", "--scheme", "rkl2"], 2,
+    ("epsilon underflows", _smooth(flow="tv") + ["--epsilon", "1e-300"], 2, "epsilon must be at least 1.5e-154"),
+    # the explicit steps shrink like epsilon (the semi-implicit ones do not: multigrid solves them)
+    ("epsilon tiny, explicit", _smooth(flow="tv") + ["--epsilon", "1e-100", "--scheme", "rkl2"], 2,
      "more than max_steps = 100000"),
     ("fwhm absurd", _smooth(time=None) + ["--fwhm", "1e300"], 2, "fwhm 1e+300 is out of floating-point range"),
     ("spacing too fine", _smooth(spacing="1e-3"), 2, "band nodes and the run would need about"),

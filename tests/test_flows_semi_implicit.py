@@ -245,6 +245,14 @@ def test_errors_name_the_flow_the_step_and_the_residual(sphere_band):
     with pytest.raises(SolverError, match=r"semi-implicit step 1 of the tv flow did not converge: relative residual "
                                           r"[0-9.e-]+ \(to that of no step; channel 0\) after 1 BiCGStab iterations"):
         cf.regularize(bm, u0, cf.TotalVariation(1e-2), 0.02, solver_tol=1e-12, max_iterations=1)
+    with pytest.raises(ValueError, match="epsilon must be at least 1.5e-154"):
+        cf.TotalVariation(1e-300)
+    underflowing = cf.TotalVariation(1e-2)
+    underflowing.epsilon = 1e-300  # past the check: where Du = 0 the face coefficients are infinite
+    tilted_cap = bm.extend_function(lambda x: (x[:, 2] > 0.3) + 0.1 * x[:, 0])
+    with pytest.raises(SolverError, match=r"semi-implicit step \d+ of the tv flow: the multigrid hierarchy of "
+                                          r"channel 0 cannot be factored"):
+        cf.regularize(bm, tilted_cap, underflowing, 0.02, preconditioner="multigrid")
     with pytest.raises(ValueError, match="needs a flow on the compact stencil"):
         cf.regularize(bm, u0, cf.Heat(), 0.01, scheme="semi-implicit")
     with pytest.raises(ValueError, match="needs a flow on the compact stencil"):

@@ -259,14 +259,17 @@ class StepDoubling:
 #: Overshoot of the input's range (relative to it) past which a semi-implicit channel leaves BDF2
 #: for implicit Euler: more than the limiter's clip should remove
 OVERSHOOT = 1e-4
+#: an overshooting BDF2 step is first solved again to this fraction of the solver's tolerance
+REFINE = 1e-2
 
 
 class SemiImplicit(Integrator):
     """Lagged-diffusivity implicit steps of a compact-stencil p-harmonic flow (:mod:`.semi_implicit`).
 
     The first step is implicit Euler, the next ones BDF2; under the limiter a channel whose BDF2
-    step leaves the input's range by more than ``OVERSHOOT`` (relative) takes the implicit Euler
-    step instead, and then implicit Euler for 1, 2, 4, ... steps (doubling at every overshoot in a
+    step leaves the input's range by more than ``OVERSHOOT`` (relative), also once solved again
+    to ``REFINE`` times the tolerance, takes the implicit Euler step instead, and then implicit
+    Euler for 1, 2, 4, ... steps (doubling at every overshoot in a
     row) before it tries BDF2 again.
     The default step is the RKL2 step of ``max_stages`` stages of the linear flow of the same
     stencil (the heat flow's): it does not depend on epsilon.
@@ -327,6 +330,11 @@ class SemiImplicit(Integrator):
         # channel: channels stay independent)
         tried = ~euler
         over = tried & (op.limiter.excess(x) > OVERSHOOT) if op.limiter is not None else np.zeros_like(euler)
+        if np.any(over):
+            # first what the solve left: near a smooth channel's extremum its residue, within the
+            # tolerance, can exceed OVERSHOOT; solved further, only BDF2's own overshoot stays
+            its += self._solver.refine(x, u, over, REFINE)
+            over &= op.limiter.excess(x) > OVERSHOOT
         self._backoff[tried & ~over] = 1
         if np.any(over):
             self.iterations.append(its)

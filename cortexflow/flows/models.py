@@ -180,6 +180,9 @@ class PHarmonic(_Projected):
             raise ValueError(f"{label}: p must be in [1, 2], got {self.p}")
         if not np.isfinite(self.epsilon) or self.epsilon <= 0:
             raise ValueError(f"{label}: epsilon must be > 0 (it regularizes |Du| near 0), got {self.epsilon}")
+        if self.epsilon ** 2 < np.finfo(float).tiny:  # |Du|^2 + epsilon^2 would not regularize where Du = 0
+            raise ValueError(f"{label}: epsilon must be at least {np.sqrt(np.finfo(float).tiny):.2g} (its square "
+                             f"regularizes |Du|^2 and would underflow to 0), got {self.epsilon}")
         if self.p == 2.0 and self.stencil is None:
             self.stencil = "projected"
         if self.stencil not in (None, "compact", "projected"):

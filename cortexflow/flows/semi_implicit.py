@@ -19,7 +19,7 @@ channel by channel, from the extrapolation ``2 u^n - u^{n-1}``, until the residu
 times that of taking no step (``x = u^n``): the error bound is on the step's change, so it does
 not depend on the data's offset (relative to ``|b|`` it did: data far from zero then stopped
 at the extrapolation without one iteration). One of two preconditioners: Jacobi,
-``(I + tau D)^-1`` (the default), or ``preconditioner="multigrid"``, which sees the extension.
+``(I + tau D)^-1``, or ``preconditioner="multigrid"`` (the default), which sees the extension.
 With ``Dt = I + tau D`` and ``M = I + tau (D - K)`` the system is exactly
 
     I - tau A = Dt (I - E) + M E,
@@ -42,8 +42,10 @@ p <= 2 (``(s + eps^2)^(p/2)`` is concave in ``s = |Du|^2``: the frozen quadratic
 majorises the true one) and, with a bounded extension, keeps the range (its weights are a
 convex combination). BDF2 is second order but has neither guarantee: its weights
 ``4/3, -1/3`` overshoot at a sharp edge. Under the limiter a channel whose BDF2 step leaves the
-input's range by more than ``integrators.OVERSHOOT`` therefore takes the implicit Euler step
-instead (an order switch where the solution is not smooth in time, as in Hundsdorfer and
+input's range by more than ``integrators.OVERSHOOT`` (after the step's system is solved again to
+``integrators.REFINE`` times the tolerance: near a smooth field's extrema the residue a solve may
+leave can exceed OVERSHOOT) therefore takes the implicit Euler step instead (an order switch
+where the solution is not smooth in time, as in Hundsdorfer and
 Verwer's positivity-preserving BDF variants; no linear multistep method of order above one is
 unconditionally positive, Bolley and Crouzeix's bound), and then implicit Euler for 1, 2, 4, ...
 steps, doubling at every overshoot in a row, before it tries BDF2 again: an edge that keeps
@@ -70,7 +72,7 @@ __all__ = ["LaggedDiffusivity", "SolverError", "DEFAULT_TOLERANCE", "DEFAULT_MAX
 
 DEFAULT_TOLERANCE = 1e-2
 DEFAULT_MAX_ITERATIONS = 300
-DEFAULT_PRECONDITIONER = "jacobi"
+DEFAULT_PRECONDITIONER = "multigrid"
 #: BiCGStab's preconditioners (``regularize(preconditioner=...)``)
 PRECONDITIONERS = ("jacobi", "multigrid")
 #: the multigrid hierarchy stops coarsening at this many nodes (solved there by SuperLU)
@@ -125,8 +127,6 @@ class LaggedDiffusivity:
         self.diag = np.empty(shape)
         self.ext = np.empty(shape)
         self.av = np.empty(shape)
-        width = len(domain) * (2 * len(domain.spacing) + 1)
-        self._csr = (np.empty(len(domain) + 1, np.int32), np.empty(width, np.int32), np.empty(width))
         self._cycles = [None] * shape[1]  # a multigrid V-cycle per channel
 
     def _apply(self, x, tau, out):
@@ -145,12 +145,14 @@ class LaggedDiffusivity:
 
     def _symmetric_part(self, tau, j):
         """``I + tau (D - K)`` of channel j in CSR: the system with the extension replaced by the identity."""
-        indptr, indices, data = self._csr
+        n, dim = len(self.nbr), len(self.inv_h2)
+        # fresh arrays, which the V-cycle keeps (views, no copies: a band-wide matrix per channel is enough)
+        width = n * (2 * dim + 1)
+        indptr, indices, data = np.empty(n + 1, np.int32), np.empty(width, np.int32), np.empty(width)
         nnz = implicit.frozen_matrix(self.nbr, self.inv_h2, self.k, j, tau, indptr, indices, data)
-        n = len(indptr) - 1
-        return sp.csr_matrix((data[:nnz].copy(), indices[:nnz].copy(), indptr.copy()), shape=(n, n))
+        return sp.csr_matrix((data[:nnz], indices[:nnz], indptr), shape=(n, n))
 
-    def _setup(self, tau, channels):
+    def _setup(self, tau, channels, step):
         """The preconditioner of the frozen system: Jacobi's diagonal, or a hierarchy per channel solved."""
         implicit.frozen_diagonal(self.nbr, self.links, self.inv_h2, self.k, self.diag)
         if self.closure is not None:
@@ -160,7 +162,13 @@ class LaggedDiffusivity:
         if self.preconditioner == "multigrid":
             aggregates = _aggregates(self.op.domain)
             for j in np.flatnonzero(channels):
-                self._cycles[j] = VCycle(self._symmetric_part(tau[j], j), aggregates)
+                try:
+                    self._cycles[j] = VCycle(self._symmetric_part(tau[j], j), aggregates)
+                except RuntimeError as error:  # SuperLU: a coarsest matrix singular in floating point
+                    raise SolverError(
+                        f"regularize: the semi-implicit step {step} of the {self.op.flow.name} flow: the multigrid "
+                        f"hierarchy of channel {j} cannot be factored ({error}); face coefficients up to "
+                        f"{np.max(self.k[..., j]):.3g}: use a larger epsilon or preconditioner='jacobi'") from error
 
     def solve(self, lagged, b, tau, guess, current, step: int, channels=None):
         """x with ``(I - tau A(k(lagged))) x = b`` (b is modified), from ``guess``; returns (x, iterations).
@@ -181,9 +189,28 @@ class LaggedDiffusivity:
             clip = w - op.domain.extend(lagged, self.ext)
             b += tau * self._frozen(clip, np.zeros_like(b))
         active = np.ones(b.shape[1], bool) if channels is None else np.asarray(channels, bool)
-        self._setup(tau, active)
+        self._setup(tau, active, step)
+        self._system = (b, tau)
         x = guess.copy()
-        return x, self._bicgstab(b, x, current, tau, step, active)
+        iterations, residual = self._bicgstab(b, x, current, tau, active, self.tol)
+        if np.any(residual > self.tol) or not np.all(np.isfinite(residual)):
+            worst = int(np.nanargmax(np.where(np.isfinite(residual), residual, np.inf)))
+            raise SolverError(
+                f"regularize: the semi-implicit step {step} of the {self.op.flow.name} flow did not converge: "
+                f"relative residual {residual[worst]:.3g} (to that of no step; channel {worst}) after {iterations} "
+                f"BiCGStab iterations, tolerance {self.tol:.3g}; use a smaller dt, a larger tolerance or more "
+                f"iterations")
+        return x, iterations
+
+    def refine(self, x, current, channels, factor: float):
+        """Solve the last solve's system again for ``channels``, from ``x`` (modified), to ``factor`` times
+        the tolerance; a channel that does not get there keeps its ``x``. Returns the iterations."""
+        b, tau = self._system
+        start = x.copy()
+        iterations, residual = self._bicgstab(b, x, current, tau, np.asarray(channels, bool), self.tol * factor)
+        missed = ~(residual <= self.tol * factor)
+        x[:, missed] = start[:, missed]
+        return iterations
 
     def step(self, u, previous, dt: float, euler, step: int, channels=None):
         """One step from ``u = u^n``: implicit Euler for the channels in the mask ``euler``, BDF2 with
@@ -210,9 +237,10 @@ class LaggedDiffusivity:
         out += self.op.domain.extend(cycled, self.ext)  # Dt^-1 z + E (V z - Dt^-1 z)
         return out
 
-    def _bicgstab(self, b, x, current, tau, step, channels):
+    def _bicgstab(self, b, x, current, tau, channels, tol):
         """Right-preconditioned BiCGStab, every channel its own scalars; x holds the guess and the result
-        (of the ``channels`` solved; the others are left). Returns the iterations."""
+        (of the ``channels`` solved; the others are left), until the relative residual is ``tol`` or the
+        iterations run out. Returns the iterations and each channel's relative residual (0 if not solved)."""
         m = b.shape[1]
         r = b - self._apply(x, tau, np.empty_like(b))
         r_hat = r.copy()
@@ -228,9 +256,9 @@ class LaggedDiffusivity:
         p_hat, s_hat = np.empty_like(b), np.empty_like(b)
         residual = np.where(channels, np.sqrt(_dots(r, r)) / scale, 0.0)
         iterations = 0
-        while np.any(residual > self.tol) and iterations < self.max_iterations:
+        while np.any(residual > tol) and iterations < self.max_iterations:
             iterations += 1
-            active = residual > self.tol  # converged channels keep their x
+            active = residual > tol  # converged channels keep their x
             rho_new = _dots(r_hat, r)
             if np.any(active & ((rho_new == 0) | (omega == 0))):
                 break  # breakdown: reported below with the residual reached
@@ -249,14 +277,7 @@ class LaggedDiffusivity:
             r = s - omega * t
             rho = np.where(active, rho_new, rho)
             residual = np.where(channels, np.sqrt(_dots(r, r)) / scale, 0.0)
-        if np.any(residual > self.tol) or not np.all(np.isfinite(residual)):
-            worst = int(np.nanargmax(np.where(np.isfinite(residual), residual, np.inf)))
-            raise SolverError(
-                f"regularize: the semi-implicit step {step} of the {self.op.flow.name} flow did not converge: "
-                f"relative residual {residual[worst]:.3g} (to that of no step; channel {worst}) after {iterations} "
-                f"BiCGStab iterations, tolerance {self.tol:.3g}; use a smaller dt, a larger tolerance or more "
-                f"iterations")
-        return iterations
+        return iterations, residual
 
 
 def _aggregates(domain):
@@ -267,7 +288,7 @@ def _aggregates(domain):
         levels = []
         while len(index) > COARSEST:
             index, block = np.unique(index // 2, axis=0, return_inverse=True)
-            levels.append((block.reshape(-1).astype(np.intp), len(index)))
+            levels.append((block.reshape(-1).astype(np.int32), len(index)))
         _AGGREGATES[domain] = levels
     return _AGGREGATES[domain]
 
@@ -287,8 +308,9 @@ class VCycle:
         self.matrices, self.blocks = [A], list(aggregates)
         for block, count in self.blocks:
             # P^T A P of the piecewise-constant P: every entry added to its blocks' (duplicates summed in order)
-            fine = self.matrices[-1].tocoo()
-            self.matrices.append(sp.csr_matrix((fine.data, (block[fine.row], block[fine.col])), shape=(count, count)))
+            fine = self.matrices[-1]
+            rows = np.repeat(block, np.diff(fine.indptr))
+            self.matrices.append(sp.csr_matrix((fine.data, (rows, block[fine.indices])), shape=(count, count)))
         self.coarsest = splu(self.matrices[-1].tocsc())
 
     def __call__(self, b):

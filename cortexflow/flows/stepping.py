@@ -208,11 +208,11 @@ def regularize(domain: Domain, u0, flow: Flow, time: float, *, scheme=None, dt: 
         taking no step (a bound on the error of the step's change), and the
         BiCGStab iterations allowed before :class:`~cortexflow.flows.semi_implicit.SolverError`.
     preconditioner : {"jacobi", "multigrid"}
-        Semi-implicit scheme: BiCGStab's preconditioner. "multigrid" (a V-cycle of aggregation
-        multigrid on the data constant along the normals, the diagonal on the rest) keeps the
-        iterations from growing with 1/epsilon where flat data meet edges and as the grid is
-        refined (on a cortex at 0.75 mm, TV in 0.55-0.7 times Jacobi's seconds); "jacobi" (the
-        default) costs less per iteration where its iterations stay few.
+        Semi-implicit scheme: BiCGStab's preconditioner. "multigrid" (the default: a V-cycle of
+        aggregation multigrid on the data constant along the normals, the diagonal on the rest)
+        keeps the iterations from growing with 1/epsilon where flat data meet edges and as the grid
+        is refined (on a cortex at 0.75 mm, TV in 0.55-0.7 times Jacobi's seconds); "jacobi" costs
+        less per iteration and memory where its iterations stay few (coarse grids, p near 2).
     chebyshev_tol : float
         Chebyshev scheme: bound on the neglected coefficients (the error on the spectrum).
 
