@@ -13,10 +13,11 @@ def pytest_addoption(parser):
 def pytest_collection_modifyitems(config, items):
     if config.getoption("--runslow"):
         return
-    skip = pytest.mark.skip(reason="slow: a lighter case covers the same code and claim; use --runslow")
     for item in items:
-        if "slow" in item.keywords:
-            item.add_marker(skip)
+        slow = item.get_closest_marker("slow")
+        if slow is not None:
+            reason = slow.kwargs.get("reason", "a lighter case covers the same code and claim; use --runslow")
+            item.add_marker(pytest.mark.skip(reason=f"slow: {reason}"))
 
 
 @pytest.fixture(scope="session")
