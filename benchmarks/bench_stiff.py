@@ -15,7 +15,7 @@ cortex
     eight times shorter with a 1e-8 solver tolerance (for epsilon 1e-3 at fine spacings, where
     the explicit run takes hours), or none with --no-reference (timings and iterations alone: at the
     default spacing both references take hours). --preconditioner: BiCGStab's, for the semi-implicit
-    runs and their references (default Jacobi; several: every semi-implicit flow runs with each).
+    runs and their references (default multigrid; several: every semi-implicit flow runs with each).
     Accuracy: relative L2 at the vertices of (result - reference) over the change (reference -
     input). Range: the output's minimum and maximum against the input's, and the vertex that
     moved most below the input's minimum.
@@ -56,6 +56,7 @@ import time
 import numpy as np
 
 import cortexflow as cf
+from cortexflow.flows.semi_implicit import DEFAULT_PRECONDITIONER, PRECONDITIONERS
 
 
 def _load():
@@ -86,7 +87,7 @@ def _warm_up():
         cf.regularize(bm, u0, flow, 0.001, scheme="rkl2", max_stages=4)
 
 
-def cortex(spacing=0.75, time_=4.0, implicit_reference=False, preconditioners=("jacobi",), reference=True):
+def cortex(spacing=0.75, time_=4.0, implicit_reference=False, preconditioners=(DEFAULT_PRECONDITIONER,), reference=True):
     from nilearn import datasets
 
     from cortexflow.mesh import mesh_level_set
@@ -319,7 +320,7 @@ def main(argv=None):
                         help="linear case: RKL2 runs with these stage caps, next to the default 12")
     parser.add_argument("--spacing", type=float, default=0.75, help="grid spacing in mm (range case: 1.5)")
     parser.add_argument("--time", type=float, default=None, help="flow time (default 4, linear case 100)")
-    parser.add_argument("--preconditioner", choices=["jacobi", "multigrid"], nargs="+", default=["jacobi"],
+    parser.add_argument("--preconditioner", choices=PRECONDITIONERS, nargs="+", default=[DEFAULT_PRECONDITIONER],
                         help="cortex case: BiCGStab's preconditioner(s) in the semi-implicit runs (each flow "
                              "runs with each, in the same process)")
     parser.add_argument("--implicit-reference", action="store_true",
