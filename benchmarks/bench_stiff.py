@@ -87,7 +87,8 @@ def _warm_up():
         cf.regularize(bm, u0, flow, 0.001, scheme="rkl2", max_stages=4)
 
 
-def cortex(spacing=0.75, time_=4.0, implicit_reference=False, preconditioners=(DEFAULT_PRECONDITIONER,), reference=True):
+def cortex(spacing=0.75, time_=4.0, implicit_reference=False, preconditioners=(DEFAULT_PRECONDITIONER,),
+           reference=True):
     from nilearn import datasets
 
     from cortexflow.mesh import mesh_level_set
