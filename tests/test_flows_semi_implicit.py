@@ -4,6 +4,7 @@ import sys
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 
 import cortexflow as cf
 from cortexflow.flows import ClosestPointOperator, SolverError
@@ -140,16 +141,34 @@ def test_multigrid_iterations_grow_less_than_jacobis_with_one_over_epsilon_where
 def test_the_multigrid_cycle_is_symmetric_and_contracts_the_error(sphere_band):
     """One V-cycle V of the frozen system's symmetric part M (the band's 2^3 blocks, level by level):
     a symmetric operator, and as a stationary iteration ``e <- (I - V M) e`` a contraction."""
-    from cortexflow.flows.semi_implicit import LaggedDiffusivity, VCycle, _aggregates
+    from cortexflow.flows.semi_implicit import LaggedDiffusivity, VCycle, _hierarchy
 
     bm = sphere_band
     u = _noisy_cap(bm)[:, None]
     solver = LaggedDiffusivity(ClosestPointOperator(bm, cf.TotalVariation(1e-2), 1), 1e-6, 300, "multigrid")
     solver.step(u, None, 0.01, None, 1)  # freezes the face coefficients at u
     M = solver._symmetric_part(0.01, 0)
-    levels = _aggregates(bm)
+    hierarchy = _hierarchy(bm)
+    levels = hierarchy.blocks
     assert len(levels) >= 2 and levels[-1][1] <= 1000 < len(levels[-2][0])
-    cycle = VCycle(M, levels)
+    cycle = VCycle(M, hierarchy)
+    # the coarse matrices from the cached patterns are the Galerkin products P^T A P
+    fine = M
+    for (block, count), coarse in zip(levels, cycle.matrices[1:]):
+        P = sp.csr_matrix((np.ones(len(block)), (np.arange(len(block)), block)), shape=(len(block), count))
+        product = (P.T @ fine @ P).tocsr()
+        assert abs(coarse - product).max() <= 1e-12 * abs(product).max()
+        fine = coarse
+    # another sparsity (a face dropped) finds its own patterns: its products are its own
+    other = M.tolil()
+    i, j = M.nonzero()
+    off = np.flatnonzero(i != j)[0]
+    other[i[off], j[off]] = other[j[off], i[off]] = 0.0
+    other = other.tocsr()
+    other.eliminate_zeros()
+    P = sp.csr_matrix((np.ones(len(levels[0][0])), (np.arange(len(bm)), levels[0][0])), shape=(len(bm), levels[0][1]))
+    assert abs(hierarchy.coarse_matrices(other)[1] - (P.T @ other @ P)).max() <= 1e-12 * abs(M).max()
+    assert abs(hierarchy.coarse_matrices(M)[1] - cycle.matrices[1]).max() == 0.0
     rng = np.random.default_rng(1)
     x, y = rng.standard_normal((2, len(bm)))
     assert abs(x @ cycle(y) - y @ cycle(x)) <= 1e-12 * np.linalg.norm(x) * np.linalg.norm(y)

@@ -220,8 +220,9 @@ class PHarmonic(_Projected):
         if work.faces is None or work.faces.shape != shape:
             work.faces = np.empty(shape)
         spacing = np.asarray(bm.spacing, dtype=float)
+        gradients = np.empty((len(bm), bm.normals.shape[1], w.shape[1]))
         implicit.face_coefficients(w, bm.neighbors, band_links(bm), bm.normals, 1.0 / spacing, 0.5 / spacing,
-                                   float(self.p), float(self.epsilon), work.faces)
+                                   float(self.p), float(self.epsilon), work.faces, gradients)
         return work.faces
 
     def penalized_velocity(self, bm, u, w, work, penalty, out):

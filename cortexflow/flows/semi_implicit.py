@@ -64,7 +64,7 @@ import weakref
 import numpy as np
 import scipy.sparse as sp
 
-from ..kernels import implicit
+from ..kernels import implicit, multigrid
 from .contacts import contact_closure, contact_links
 
 __all__ = ["LaggedDiffusivity", "SolverError", "DEFAULT_TOLERANCE", "DEFAULT_MAX_ITERATIONS", "DEFAULT_PRECONDITIONER",
@@ -77,7 +77,7 @@ DEFAULT_PRECONDITIONER = "multigrid"
 PRECONDITIONERS = ("jacobi", "multigrid")
 #: the multigrid hierarchy stops coarsening at this many nodes (solved there by SuperLU)
 COARSEST = 1000
-_AGGREGATES: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+_HIERARCHIES: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 
 class SolverError(FloatingPointError):
@@ -160,10 +160,10 @@ class LaggedDiffusivity:
         self.diag *= tau
         self.diag += 1.0
         if self.preconditioner == "multigrid":
-            aggregates = _aggregates(self.op.domain)
+            hierarchy = _hierarchy(self.op.domain)
             for j in np.flatnonzero(channels):
                 try:
-                    self._cycles[j] = VCycle(self._symmetric_part(tau[j], j), aggregates)
+                    self._cycles[j] = VCycle(self._symmetric_part(tau[j], j), hierarchy)
                 except RuntimeError as error:  # SuperLU: a coarsest matrix singular in floating point
                     raise SolverError(
                         f"regularize: the semi-implicit step {step} of the {self.op.flow.name} flow: the multigrid "
@@ -280,37 +280,67 @@ class LaggedDiffusivity:
         return iterations, residual
 
 
-def _aggregates(domain):
-    """The band's geometric aggregates, level by level: each node's 2^n block on the level below and
-    the blocks' count, until at most :data:`COARSEST` nodes (cached per domain: they depend on the band alone)."""
-    if domain not in _AGGREGATES:
-        index = np.asarray(domain.band.index)
-        levels = []
+def _hierarchy(domain):
+    """The band's multigrid :class:`Hierarchy` (cached per domain: it depends on the band alone)."""
+    if domain not in _HIERARCHIES:
+        _HIERARCHIES[domain] = Hierarchy(np.asarray(domain.band.index))
+    return _HIERARCHIES[domain]
+
+
+class Hierarchy:
+    """The band's geometric aggregates, level by level, and the sparsity of their Galerkin products.
+
+    ``blocks``: per level, each node's 2^n block on the level below and the blocks' count, until at
+    most :data:`COARSEST` nodes. The coarse matrices ``P^T A P`` of the piecewise-constant
+    prolongations P add every entry of A to its blocks' entry; which entry that is depends on A's
+    sparsity alone, which is the band's faces at every step, so it is found once (the first A, or
+    again for an A of another sparsity) and each product is then one ordered sum per level.
+    """
+
+    def __init__(self, index):
+        self.blocks = []
         while len(index) > COARSEST:
             index, block = np.unique(index // 2, axis=0, return_inverse=True)
-            levels.append((block.reshape(-1).astype(np.int32), len(index)))
-        _AGGREGATES[domain] = levels
-    return _AGGREGATES[domain]
+            self.blocks.append((block.reshape(-1).astype(np.int32), len(index)))
+        self._fine = None  # (indptr, indices) of the A the patterns below are for
+        self._patterns = []  # per level: (each entry's coarse entry, coarse indptr, coarse indices)
+
+    def _find_patterns(self, A):
+        self._fine = (A.indptr.copy(), A.indices.copy())
+        self._patterns = []
+        indptr, indices = A.indptr, A.indices
+        for block, count in self.blocks:
+            key = np.repeat(block.astype(np.int64), np.diff(indptr)) * count + block[indices]
+            keys, entry = np.unique(key, return_inverse=True)
+            indptr = np.concatenate([[0], np.cumsum(np.bincount(keys // count, minlength=count))]).astype(np.int32)
+            indices = (keys % count).astype(np.int32)
+            self._patterns.append((entry.reshape(-1).astype(np.int32), indptr, indices))
+
+    def coarse_matrices(self, A):
+        """[A, P1^T A P1, ...]: the Galerkin products level by level (each entry's sum in A's order)."""
+        if self._fine is None or not (np.array_equal(A.indptr, self._fine[0])
+                                      and np.array_equal(A.indices, self._fine[1])):
+            self._find_patterns(A)
+        matrices = [A]
+        for (_, count), (entry, indptr, indices) in zip(self.blocks, self._patterns):
+            data = np.bincount(entry, weights=matrices[-1].data, minlength=len(indices))
+            matrices.append(sp.csr_matrix((data, indices, indptr), shape=(count, count)))
+        return matrices
 
 
 class VCycle:
     """One V-cycle of aggregation multigrid for a symmetric M-matrix ``A`` (CSR), from zero.
 
-    ``aggregates``: per level, each node's aggregate and their count (:func:`_aggregates`). The coarse
-    matrices are the Galerkin products ``P^T A P`` of the piecewise-constant prolongations P; one
+    ``hierarchy``: the band's aggregates and Galerkin patterns (:class:`Hierarchy`). One
     Gauss-Seidel sweep forward before and one backward after the coarse correction (the cycle is a
     symmetric operator); SuperLU on the coarsest level. Every part is sequential: deterministic bits.
     """
 
-    def __init__(self, A, aggregates):
+    def __init__(self, A, hierarchy):
         from scipy.sparse.linalg import splu
 
-        self.matrices, self.blocks = [A], list(aggregates)
-        for block, count in self.blocks:
-            # P^T A P of the piecewise-constant P: every entry added to its blocks' (duplicates summed in order)
-            fine = self.matrices[-1]
-            rows = np.repeat(block, np.diff(fine.indptr))
-            self.matrices.append(sp.csr_matrix((fine.data, (rows, block[fine.indices])), shape=(count, count)))
+        self.blocks = hierarchy.blocks
+        self.matrices = hierarchy.coarse_matrices(A)
         self.coarsest = splu(self.matrices[-1].tocsc())
 
     def __call__(self, b):
@@ -319,12 +349,12 @@ class VCycle:
     def _cycle(self, level, b):
         if level == len(self.blocks):
             return self.coarsest.solve(b)
-        from pyamg.relaxation.relaxation import gauss_seidel  # on first use: Jacobi needs none of it
-
         A = self.matrices[level]
         x = np.zeros_like(b)
-        gauss_seidel(A, x, b, iterations=1, sweep="forward")
+        multigrid.gauss_seidel(A.indptr, A.indices, A.data, x, b, True)
         block, count = self.blocks[level]
-        x += self._cycle(level + 1, np.bincount(block, weights=b - A @ x, minlength=count))[block]
-        gauss_seidel(A, x, b, iterations=1, sweep="backward")
+        coarse = np.empty(count)
+        multigrid.restrict_residual(A.indptr, A.indices, A.data, x, b, block, coarse)
+        x += self._cycle(level + 1, coarse)[block]
+        multigrid.gauss_seidel(A.indptr, A.indices, A.data, x, b, False)
         return x

@@ -32,13 +32,14 @@ from .sheets import FACE
 
 
 @nb.njit(parallel=True, cache=True)
-def face_coefficients(w, nbr, links, G, inv_h, inv_2h, p, eps, k):
+def face_coefficients(w, nbr, links, G, inv_h, inv_2h, p, eps, k, grad):
     """k[i, d, j] = |P X|_eps^(p-2) on the face between node i and its +e_d neighbour, 0 where
     the face is closed (a node lacks neighbours, or the nodes are on different sheets).
 
     w (N, m) extended data, links (N,) the band's link bits (:mod:`.sheets`), G (N, n, q)
-    level-set gradients. Central gradients are taken at both ends of every face, as the
-    fused kernels take them (one-sided towards a node's own sheet).
+    level-set gradients, grad (N, n, m) scratch (written: the nodes' central gradients, taken
+    as the fused kernels take them, one-sided towards a node's own sheet, once per node rather
+    than once per face end).
     """
     n_pts, m = w.shape
     n_axes = inv_h.size
@@ -46,24 +47,20 @@ def face_coefficients(w, nbr, links, G, inv_h, inv_2h, p, eps, k):
     q = G.shape[2]
     n_chunks, size = chunk_bounds(n_pts)
     for c in nb.prange(n_chunks):
+        for i in range(c * size, min(n_pts, (c + 1) * size)):
+            _gradient(w, nbr, links, inv_2h, i, grad[i])
+    for c in nb.prange(n_chunks):
         Gf = np.empty((n, q))
         Q = np.empty((n, q))
         X = np.empty((n, m))
         J = np.empty((n, m))
-        gi = np.empty((n, m))
-        gj = np.empty((n, m))
         for i in range(c * size, min(n_pts, (c + 1) * size)):
-            computed = False
             for d in range(n_axes):
                 jn = nbr[i, 2 * d + 1]
                 if (np.int64(links[i]) & (1 << (FACE + 2 * d + 1))) == 0:
                     for j in range(m):
                         k[i, d, j] = 0.0
                     continue
-                if not computed:
-                    _gradient(w, nbr, links, inv_2h, i, gi)
-                    computed = True
-                _gradient(w, nbr, links, inv_2h, jn, gj)
                 for a in range(n):
                     for l in range(q):
                         Gf[a, l] = 0.5 * (G[i, a, l] + G[jn, a, l])
@@ -71,7 +68,7 @@ def face_coefficients(w, nbr, links, G, inv_h, inv_2h, p, eps, k):
                         if a == d:
                             X[a, j] = (w[jn, j] - w[i, j]) * inv_h[d]
                         else:
-                            X[a, j] = 0.5 * (gi[a, j] + gj[a, j])
+                            X[a, j] = 0.5 * (grad[i, a, j] + grad[jn, a, j])
                 orthonormalize(Gf, Q)
                 project(Q, X, J)
                 for j in range(m):
