@@ -1,7 +1,7 @@
 """The stiff flows: semi-implicit TV and p-harmonic against Beltrami, the explicit scheme and a flat-grid TV solver.
 
     python benchmarks/bench_stiff.py --case cortex [--spacing 0.75] [--time 4] [--preconditioner jacobi multigrid]
-        [--implicit-reference | --no-reference]
+        [--implicit-reference | --no-reference] [--flows beltrami tv-1e-2 tv-1e-3 p-1.5] [--repeats 1] [--profile]
     python benchmarks/bench_stiff.py --case sphere
     python benchmarks/bench_stiff.py --case linear [--spacing 0.75] [--time 100] [--channels 4] [--max-stages 20 30]
     python benchmarks/bench_stiff.py --case range [--spacing 1.5] [--time 4]
@@ -16,6 +16,11 @@ cortex
     the explicit run takes hours), or none with --no-reference (timings and iterations alone: at the
     default spacing both references take hours). --preconditioner: BiCGStab's, for the semi-implicit
     runs and their references (default multigrid; several: every semi-implicit flow runs with each).
+    --flows: a subset of the four (the ratios to Beltrami need Beltrami's run); --repeats: repeated
+    runs after the first (their median is "repeated"; all are in the JSON), for comparing two
+    states of the package run alternately (``PYTHONPATH`` of a worktree) on a noisy machine;
+    --profile: the first repeated run of each flow under cProfile, its 15 costliest functions
+    (their own time) printed after the flow's row.
     Accuracy: relative L2 at the vertices of (result - reference) over the change (reference -
     input). Range: the output's minimum and maximum against the input's, and the vertex that
     moved most below the input's minimum.
@@ -49,8 +54,10 @@ lines; the load average is in every row.
 from __future__ import annotations
 
 import argparse
+import cProfile
 import json
 import os
+import pstats
 import time
 
 import numpy as np
@@ -87,8 +94,15 @@ def _warm_up():
         cf.regularize(bm, u0, flow, 0.001, scheme="rkl2", max_stages=4)
 
 
+#: the cortex case's flows, by their command-line names
+CORTEX_FLOWS = {"beltrami": ("beltrami beta=1", lambda: cf.Beltrami(1.0)),
+                "tv-1e-2": ("tv eps=1e-2", lambda: cf.TotalVariation(1e-2)),
+                "tv-1e-3": ("tv eps=1e-3", lambda: cf.TotalVariation(1e-3)),
+                "p-1.5": ("p=1.5 eps=1e-2", lambda: cf.PHarmonic(1.5, 1e-2))}
+
+
 def cortex(spacing=0.75, time_=4.0, implicit_reference=False, preconditioners=(DEFAULT_PRECONDITIONER,),
-           reference=True):
+           reference=True, flows=tuple(CORTEX_FLOWS), repeats=1, profile=False):
     from nilearn import datasets
 
     from cortexflow.mesh import mesh_level_set
@@ -104,8 +118,7 @@ def cortex(spacing=0.75, time_=4.0, implicit_reference=False, preconditioners=(D
     u0 = vertex_to_band(ls, thickness)
     _warm_up()
     rows = []
-    cases = [("beltrami beta=1", cf.Beltrami(1.0)), ("tv eps=1e-2", cf.TotalVariation(1e-2)),
-             ("tv eps=1e-3", cf.TotalVariation(1e-3)), ("p=1.5 eps=1e-2", cf.PHarmonic(1.5, 1e-2))]
+    cases = [(CORTEX_FLOWS[name][0], CORTEX_FLOWS[name][1]()) for name in CORTEX_FLOWS if name in flows]
     runs = []
     for label, flow in cases:
         semi = flow.for_domain(bm).default_scheme == "semi-implicit"  # the stencil is chosen per domain
@@ -115,7 +128,14 @@ def cortex(spacing=0.75, time_=4.0, implicit_reference=False, preconditioners=(D
         pre = {"preconditioner": preconditioner} if semi else {}
         seconds, res = _timed(cf.regularize, bm, u0, flow, time_, record_energy=True, **pre)
         # again, with the stable-step estimate remembered for the domain (a recording's later frames)
-        repeat_seconds, _ = _timed(cf.regularize, bm, u0, flow, time_, record_energy=True, **pre)
+        profiler = cProfile.Profile() if profile else None
+        repeats_seconds = []
+        for i in range(repeats):
+            if profiler is not None and i == 0:
+                profiler.enable()
+            repeats_seconds.append(_timed(cf.regularize, bm, u0, flow, time_, record_energy=True, **pre)[0])
+            if profiler is not None and i == 0:
+                profiler.disable()
         out = band_to_vertices(ls, res.u, bounded=res.limited)[:, 0]
         if not reference:
             ref_kw, ref_label = None, None
@@ -135,7 +155,7 @@ def cortex(spacing=0.75, time_=4.0, implicit_reference=False, preconditioners=(D
             "case": "cortex", "flow": label, "spacing": spacing, "time": time_, "band_points": len(bm),
             "scheme": res.scheme, "preconditioner": preconditioner if semi else None, "steps": res.steps,
             "stages": res.stages, "krylov_iterations": _krylov(res), "solves": _solves(res), "seconds": seconds,
-            "repeat_seconds": repeat_seconds,
+            "repeat_seconds": float(np.median(repeats_seconds)), "repeats_seconds": repeats_seconds,
             "euler_steps": res.diagnostics.get("euler_steps", np.zeros(0)).tolist(),
             "error_vs_reference": error, "reference": ref_label,
             "reference_steps": None if ref is None else ref.steps, "reference_seconds": ref_seconds,
@@ -144,9 +164,12 @@ def cortex(spacing=0.75, time_=4.0, implicit_reference=False, preconditioners=(D
             "output_range": [float(out.min()), float(out.max())], "largest_clip": res.largest_clip,
             "worst_vertex": [float(thickness[worst]), float(out[worst])], "load": _load()})
         print(_row(rows[-1]), flush=True)
-    for r in rows:
-        r["ratio_to_beltrami"] = r["seconds"] / rows[0]["seconds"]
-        r["repeat_ratio_to_beltrami"] = r["repeat_seconds"] / rows[0]["repeat_seconds"]
+        if profiler is not None:
+            pstats.Stats(profiler).sort_stats("tottime").print_stats(15)
+    if "beltrami" in flows:
+        for r in rows:
+            r["ratio_to_beltrami"] = r["seconds"] / rows[0]["seconds"]
+            r["repeat_ratio_to_beltrami"] = r["repeat_seconds"] / rows[0]["repeat_seconds"]
     return rows
 
 
@@ -302,7 +325,7 @@ def _row(r):
         return (f"{r['flow']:<16} {r['scheme']:<13} {r['preconditioner'] or '':<9} {r['steps']:>3} steps x "
                 f"{r['stages']:>2} "
                 f"(krylov {r['krylov_iterations']:>4} in {r['solves']:>2} solves)  {r['seconds']:7.1f} s "
-                f"(repeated {r['repeat_seconds']:.1f} s)  "
+                f"(repeated {' '.join(f'{x:.1f}' for x in r['repeats_seconds'])} s)  "
                 + ("" if r["reference"] is None else f"error {r['error_vs_reference']:.3f} vs {r['reference']} "
                    f"({r['reference_steps']} steps, {r['reference_seconds']:.0f} s)  ")
                 + f"range [{r['output_range'][0]:.3f}, {r['output_range'][1]:.3f}] of "
@@ -328,17 +351,22 @@ def main(argv=None):
                         help="reference of the semi-implicit flows: 8x shorter semi-implicit steps (see the docstring)")
     parser.add_argument("--no-reference", action="store_true",
                         help="cortex case: no reference runs (timings and iterations alone)")
+    parser.add_argument("--flows", choices=list(CORTEX_FLOWS), nargs="+", default=list(CORTEX_FLOWS),
+                        help="cortex case: the flows to run")
+    parser.add_argument("--repeats", type=int, default=1, help="cortex case: repeated runs after the first")
+    parser.add_argument("--profile", action="store_true",
+                        help="cortex case: print where the first repeated run of each flow spends its time")
     args = parser.parse_args(argv)
     if args.case == "cortex":
         rows = cortex(args.spacing, args.time or 4.0, args.implicit_reference, args.preconditioner,
-                      not args.no_reference)
+                      not args.no_reference, args.flows, max(1, args.repeats), args.profile)
     elif args.case == "range":
         rows = value_range(args.spacing, args.time or 4.0)
     elif args.case == "linear":
         rows = linear(args.spacing, args.time or 100.0, args.channels, args.max_stages)
     else:
         rows = sphere()
-    if args.case == "cortex":
+    if args.case == "cortex" and "beltrami" in args.flows:
         print("seconds / Beltrami's (first run, repeated): " + ", ".join(
             f"{r['flow']} {r['ratio_to_beltrami']:.2f}x, {r['repeat_ratio_to_beltrami']:.2f}x" for r in rows))
     for r in rows:

@@ -84,12 +84,11 @@ class SolverError(FloatingPointError):
     """A semi-implicit step whose linear solve did not converge."""
 
 
-def _dots(a, b, scratch):
+def _dots(a, b):
     """Per-channel inner products without BLAS (see ClosestPointOperator.spectral_radius), each a
     1-D pairwise sum: deterministic, and the same bits whether a channel is solved alone or with
-    others (a sum over axis 0 of an (N, m) array adds the rows in order instead). ``scratch`` (N,)
-    holds the products."""
-    return np.array([np.sum(np.multiply(a[:, j], b[:, j], out=scratch)) for j in range(a.shape[1])])
+    others (a sum over axis 0 of an (N, m) array adds the rows in order instead)."""
+    return np.array([np.sum(a[:, j] * b[:, j]) for j in range(a.shape[1])])
 
 
 class LaggedDiffusivity:
@@ -129,14 +128,12 @@ class LaggedDiffusivity:
         self.ext = np.empty(shape)
         self.av = np.empty(shape)
         self._cycles = [None] * shape[1]  # a multigrid V-cycle per channel
-        self._cycled = np.empty(shape)  # V z - Dt^-1 z
 
     def _apply(self, x, tau, out):
         """out = (I - tau A(k)) x, with the plain extension (the bounded one's clip is frozen in b)."""
         self.op.domain.extend(x, self.ext)
         self._frozen(self.ext, x)
-        np.multiply(self.av, tau, out=self.av)
-        np.subtract(x, self.av, out=out)
+        np.subtract(x, tau * self.av, out=out)
         return out
 
     def _frozen(self, w, x):
@@ -233,10 +230,9 @@ class LaggedDiffusivity:
         np.divide(z, self.diag, out=out)
         if self.preconditioner == "jacobi":
             return out
-        cycled = self._cycled
-        cycled[:, ~active] = 0.0
+        cycled = np.zeros_like(z)
         for j in np.flatnonzero(active):
-            np.subtract(self._cycles[j](z[:, j]), out[:, j], out=cycled[:, j])
+            cycled[:, j] = self._cycles[j](z[:, j]) - out[:, j]
         out[:, ~active] = 0.0
         out += self.op.domain.extend(cycled, self.ext)  # Dt^-1 z + E (V z - Dt^-1 z)
         return out
@@ -246,48 +242,41 @@ class LaggedDiffusivity:
         (of the ``channels`` solved; the others are left), until the relative residual is ``tol`` or the
         iterations run out. Returns the iterations and each channel's relative residual (0 if not solved)."""
         m = b.shape[1]
-        dot = np.empty(len(b))
         r = b - self._apply(x, tau, np.empty_like(b))
         r_hat = r.copy()
         t = self._apply(current, tau, np.empty_like(b))  # t (a work vector below) first holds
         np.subtract(b, t, out=t)  # the residual of taking no step
         # floored at rounding of b: on a constant channel (E reproduces constants to rounding) it is
         # rounding itself, and a tolerance relative to it could not be met
-        scale = np.maximum(np.sqrt(_dots(t, t, dot)), 1e-12 * np.sqrt(_dots(b, b, dot)))
+        scale = np.maximum(np.sqrt(_dots(t, t)), 1e-12 * np.sqrt(_dots(b, b)))
         scale[scale == 0] = 1.0
         rho, alpha, omega = np.ones(m), np.ones(m), np.ones(m)
         v = np.zeros_like(b)
         p = np.zeros_like(b)
-        # the updates below write into these (each as the expression's operations, in its order: the
-        # same bits as the expression, without band-wide temporaries at every iteration)
-        p_hat, s, s_hat, work, work2 = (np.empty_like(b) for _ in range(5))
-        residual = np.where(channels, np.sqrt(_dots(r, r, dot)) / scale, 0.0)
+        p_hat, s_hat = np.empty_like(b), np.empty_like(b)
+        residual = np.where(channels, np.sqrt(_dots(r, r)) / scale, 0.0)
         iterations = 0
         while np.any(residual > tol) and iterations < self.max_iterations:
             iterations += 1
             active = residual > tol  # converged channels keep their x
-            rho_new = _dots(r_hat, r, dot)
+            rho_new = _dots(r_hat, r)
             if np.any(active & ((rho_new == 0) | (omega == 0))):
                 break  # breakdown: reported below with the residual reached
             beta = np.where(active, rho_new * alpha / np.where(active, rho * omega, 1.0), 0.0)
-            np.subtract(p, np.multiply(v, omega, out=work), out=p)  # p = r + beta (p - omega v)
-            p *= beta
-            p += r
+            p = r + beta * (p - omega * v)
             self._precondition(p, active, p_hat)
             self._apply(p_hat, tau, v)
-            rv = _dots(r_hat, v, dot)
+            rv = _dots(r_hat, v)
             alpha = np.where(active & (rv != 0), rho_new / np.where(rv != 0, rv, 1.0), 0.0)
-            np.subtract(r, np.multiply(v, alpha, out=work), out=s)  # s = r - alpha v
+            s = r - alpha * v
             self._precondition(s, active, s_hat)
             self._apply(s_hat, tau, t)
-            tt = _dots(t, t, dot)
-            omega = np.where(active & (tt > 0), _dots(t, s, dot) / np.where(tt > 0, tt, 1.0), 0.0)
-            np.multiply(p_hat, alpha, out=work)  # x += alpha p_hat + omega s_hat
-            work += np.multiply(s_hat, omega, out=work2)
-            x += work
-            np.subtract(s, np.multiply(t, omega, out=work), out=r)  # r = s - omega t
+            tt = _dots(t, t)
+            omega = np.where(active & (tt > 0), _dots(t, s) / np.where(tt > 0, tt, 1.0), 0.0)
+            x += alpha * p_hat + omega * s_hat
+            r = s - omega * t
             rho = np.where(active, rho_new, rho)
-            residual = np.where(channels, np.sqrt(_dots(r, r, dot)) / scale, 0.0)
+            residual = np.where(channels, np.sqrt(_dots(r, r)) / scale, 0.0)
         return iterations, residual
 
 
