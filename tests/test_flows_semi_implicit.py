@@ -138,6 +138,32 @@ def test_multigrid_iterations_grow_less_than_jacobis_with_one_over_epsilon_where
     assert growth["multigrid"] < growth["jacobi"], its
 
 
+def test_the_sweeps_are_gauss_seidel_and_the_restriction_sums_the_residual_by_block():
+    """From zero, a forward sweep solves the lower triangle (D + L) x = b and a backward one the upper;
+    the restriction adds b - A x over each block."""
+    from scipy.linalg import solve_triangular
+
+    from cortexflow.kernels import multigrid
+
+    rng = np.random.default_rng(3)
+    n = 300
+    A = sp.random(n, n, density=0.02, random_state=4)
+    A = (A + A.T + 8.0 * sp.eye(n)).tocsr()
+    A.sort_indices()
+    indptr, indices = A.indptr.astype(np.int32), A.indices.astype(np.int32)
+    b = rng.standard_normal(n)
+    dense = A.toarray()
+    for forward, part in ((True, np.tril(dense)), (False, np.triu(dense))):
+        x = np.zeros(n)
+        multigrid.gauss_seidel(indptr, indices, A.data, x, b, forward)
+        assert np.allclose(x, solve_triangular(part, b, lower=forward), rtol=0, atol=1e-12)
+    x = rng.standard_normal(n)
+    block = (np.arange(n) // 7).astype(np.int32)
+    out = np.empty(block.max() + 1)
+    multigrid.restrict_residual(indptr, indices, A.data, x, b, block, out)
+    assert np.allclose(out, np.bincount(block, weights=b - A @ x), rtol=0, atol=1e-12)
+
+
 def test_the_multigrid_cycle_is_symmetric_and_contracts_the_error(sphere_band):
     """One V-cycle V of the frozen system's symmetric part M (the band's 2^3 blocks, level by level):
     a symmetric operator, and as a stationary iteration ``e <- (I - V M) e`` a contraction."""

@@ -68,7 +68,7 @@ from ..kernels import implicit, multigrid
 from .contacts import contact_closure, contact_links
 
 __all__ = ["LaggedDiffusivity", "SolverError", "DEFAULT_TOLERANCE", "DEFAULT_MAX_ITERATIONS", "DEFAULT_PRECONDITIONER",
-           "PRECONDITIONERS", "VCycle"]
+           "PRECONDITIONERS", "Hierarchy", "VCycle"]
 
 DEFAULT_TOLERANCE = 1e-2
 DEFAULT_MAX_ITERATIONS = 300
