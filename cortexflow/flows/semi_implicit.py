@@ -18,25 +18,35 @@ solved matrix-free by BiCGStab (the operator is not symmetric: the extension E i
 channel by channel, from the extrapolation ``2 u^n - u^{n-1}``, until the residual is ``tol``
 times that of taking no step (``x = u^n``): the error bound is on the step's change, so it does
 not depend on the data's offset (relative to ``|b|`` it did: data far from zero then stopped
-at the extrapolation without one iteration). One of two preconditioners: Jacobi,
-``(I + tau D)^-1``, or ``preconditioner="multigrid"`` (the default), which sees the extension.
-With ``Dt = I + tau D`` and ``M = I + tau (D - K)`` the system is exactly
+at the extrapolation without one iteration). With ``Dt = I + tau D`` and ``M = I + tau (D - K)``
+the system is exactly
 
     I - tau A = Dt (I - E) + M E,
 
 so on data constant along the normals (``E x = x``) it is ``M``, the graph Laplacian of the face
 coefficients on the band (a symmetric M-matrix whose contrast, ``epsilon^(p-2)`` on flat data
-against O(1) at edges, Jacobi does not absorb), and on what E removes it is the diagonal ``Dt``.
-The preconditioner treats each part with its own inverse:
+against O(1) at edges, a diagonal does not absorb), and on what E removes it is the diagonal ``Dt``.
+BiCGStab iterates on the extended unknown ``y = E x``: the system is ``Dt x = b + tau K y``, so
 
-    P^-1 z = Dt^-1 z + E (V z - Dt^-1 z),
+    B y = y - E Dt^-1 tau K y = E Dt^-1 b,    x = Dt^-1 (b + tau K y),
+
+exactly (each product with B costs one extension, as one with ``I - tau A`` does), and the
+residual of x in the system above is ``tau K`` times B's, on which the tolerance is tested. On
+data constant along the normals B is ``Dt^-1 M``; on what E removes it is the identity. One of
+two preconditioners: ``preconditioner="jacobi"``, none beyond the ``Dt^-1`` that B holds (the
+Jacobi-scaled system), or ``"multigrid"`` (the default), which treats each part with its own
+inverse:
+
+    P^-1 z = z + E (V Dt z - z),
 
 where V is one V-cycle of aggregation multigrid on ``M`` (with every face of the band, also those
 of the axes that the operator's rows drop at contacts): the aggregates are the band's 2^n blocks
 of nodes, level by level (a geometric hierarchy, built once per band), the coarse matrices the
 Galerkin products, one Gauss-Seidel sweep forward before and one backward after, SuperLU on the
 coarsest level. Multigrid of ``M`` alone (E replaced by the identity) gained little: the Krylov
-vectors vary along the normals, where ``M`` is nearly the identity and the system is ``Dt``.
+vectors vary along the normals, where ``M`` is nearly the identity and the system is ``Dt``. The
+same preconditioner on the system in x, ``P^-1 z = Dt^-1 z + E (V z - Dt^-1 z)``, took a quarter to
+a third more iterations (docs/benchmarks.md).
 Both schemes are unconditionally stable. Implicit Euler decreases the energy when solved exactly for
 p <= 2 (``(s + eps^2)^(p/2)`` is concave in ``s = |Du|^2``: the frozen quadratic energy
 majorises the true one) and, with a bounded extension, keeps the range (its weights are a
@@ -127,6 +137,7 @@ class LaggedDiffusivity:
         self.diag = np.empty(shape)
         self.ext = np.empty(shape)
         self.av = np.empty(shape)
+        self.zero = np.zeros(shape)  # the frozen operator's diagonal term left out (its coupling alone)
         self._cycles = [None] * shape[1]  # a multigrid V-cycle per channel
 
     def _apply(self, x, tau, out):
@@ -224,37 +235,63 @@ class LaggedDiffusivity:
         b = np.where(euler, u, (4.0 * u - previous) / 3.0)
         return self.solve(lagged, b, np.where(euler, dt, 2.0 * dt / 3.0), extrapolated, u, step, channels)
 
-    def _precondition(self, z, active, out):
-        """out = the preconditioner applied to z; with multigrid only the active channels' columns
-        (0 elsewhere: their updates are off)."""
-        np.divide(z, self.diag, out=out)
-        if self.preconditioner == "jacobi":
-            return out
-        cycled = np.zeros_like(z)
-        for j in np.flatnonzero(active):
-            cycled[:, j] = self._cycles[j](z[:, j]) - out[:, j]
-        out[:, ~active] = 0.0
-        out += self.op.domain.extend(cycled, self.ext)  # Dt^-1 z + E (V z - Dt^-1 z)
+    def _coupling(self, y, tau, out):
+        """out = tau K y: the frozen operator's neighbour part (its rows with a zero diagonal term)."""
+        self._frozen(y, self.zero)
+        np.multiply(tau, self.av, out=out)
         return out
+
+    def _matvec(self, y, tau, out):
+        """out = B y = y - E Dt^-1 tau K y, the system on the extended unknown y = E x."""
+        np.divide(self._coupling(y, tau, out), self.diag, out=out)
+        self.op.domain.extend(out, self.ext)
+        np.subtract(y, self.ext, out=out)
+        return out
+
+    def _precondition(self, z, active, out):
+        """out = the preconditioner applied to z: z itself (Jacobi: B already holds Dt^-1), or
+        ``z + E (V Dt z - z)``; only the active channels' columns (0 elsewhere: their updates are off)."""
+        if self.preconditioner == "jacobi":
+            out[...] = z
+        else:
+            cycled = np.zeros_like(z)
+            for j in np.flatnonzero(active):
+                cycled[:, j] = self._cycles[j](self.diag[:, j] * z[:, j]) - z[:, j]
+            np.add(z, self.op.domain.extend(cycled, self.ext), out=out)
+        out[:, ~active] = 0.0
+        return out
+
+    def _residual(self, r, tau, channels, scale, work):
+        """Each channel's residual of the system in x, ``tau K r`` for the residual r of B (below),
+        relative to ``scale`` (0 for the channels not solved)."""
+        self._coupling(r, tau, work)
+        return np.where(channels, np.sqrt(_dots(work, work)) / scale, 0.0)
 
     def _bicgstab(self, b, x, current, tau, channels, tol):
         """Right-preconditioned BiCGStab, every channel its own scalars; x holds the guess and the result
         (of the ``channels`` solved; the others are left), until the relative residual is ``tol`` or the
-        iterations run out. Returns the iterations and each channel's relative residual (0 if not solved)."""
+        iterations run out. Returns the iterations and each channel's relative residual (0 if not solved).
+
+        It solves for y = E x: with ``Dt x = b + tau K E x``, ``B y = y - E Dt^-1 tau K y = E Dt^-1 b``
+        (one extension per product, as ``I - tau A``), then ``x = Dt^-1 (b + tau K y)``. The residual of
+        x in ``(I - tau A) x = b`` is then ``tau K`` times B's residual, so the stopping test is on the
+        system in x, as if it were solved directly."""
         m = b.shape[1]
-        r = b - self._apply(x, tau, np.empty_like(b))
-        r_hat = r.copy()
         t = self._apply(current, tau, np.empty_like(b))  # t (a work vector below) first holds
         np.subtract(b, t, out=t)  # the residual of taking no step
         # floored at rounding of b: on a constant channel (E reproduces constants to rounding) it is
         # rounding itself, and a tolerance relative to it could not be met
         scale = np.maximum(np.sqrt(_dots(t, t)), 1e-12 * np.sqrt(_dots(b, b)))
         scale[scale == 0] = 1.0
+        extend = self.op.domain.extend
+        y = extend(x, np.empty_like(b))
+        r = extend(b / self.diag, np.empty_like(b)) - self._matvec(y, tau, t)
+        r_hat = r.copy()
         rho, alpha, omega = np.ones(m), np.ones(m), np.ones(m)
         v = np.zeros_like(b)
         p = np.zeros_like(b)
         p_hat, s_hat = np.empty_like(b), np.empty_like(b)
-        residual = np.where(channels, np.sqrt(_dots(r, r)) / scale, 0.0)
+        residual = self._residual(r, tau, channels, scale, t)
         iterations = 0
         while np.any(residual > tol) and iterations < self.max_iterations:
             iterations += 1
@@ -265,18 +302,20 @@ class LaggedDiffusivity:
             beta = np.where(active, rho_new * alpha / np.where(active, rho * omega, 1.0), 0.0)
             p = r + beta * (p - omega * v)
             self._precondition(p, active, p_hat)
-            self._apply(p_hat, tau, v)
+            self._matvec(p_hat, tau, v)
             rv = _dots(r_hat, v)
             alpha = np.where(active & (rv != 0), rho_new / np.where(rv != 0, rv, 1.0), 0.0)
             s = r - alpha * v
             self._precondition(s, active, s_hat)
-            self._apply(s_hat, tau, t)
+            self._matvec(s_hat, tau, t)
             tt = _dots(t, t)
             omega = np.where(active & (tt > 0), _dots(t, s) / np.where(tt > 0, tt, 1.0), 0.0)
-            x += alpha * p_hat + omega * s_hat
+            y += alpha * p_hat + omega * s_hat
             r = s - omega * t
             rho = np.where(active, rho_new, rho)
-            residual = np.where(channels, np.sqrt(_dots(r, r)) / scale, 0.0)
+            residual = self._residual(r, tau, channels, scale, t)
+        solved = (b + self._coupling(y, tau, t)) / self.diag
+        x[:, channels] = solved[:, channels]
         return iterations, residual
 
 
