@@ -285,7 +285,8 @@ class LaggedDiffusivity:
         scale[scale == 0] = 1.0
         extend = self.op.domain.extend
         y = extend(x, np.empty_like(b))
-        r = extend(b / self.diag, np.empty_like(b)) - self._matvec(y, tau, t)
+        r = extend(self._solution(b, y, tau, t), np.empty_like(b))  # E Dt^-1 b - B y = E x(y) - y:
+        r -= y  # one extension
         r_hat = r.copy()
         rho, alpha, omega = np.ones(m), np.ones(m), np.ones(m)
         v = np.zeros_like(b)
@@ -314,9 +315,16 @@ class LaggedDiffusivity:
             r = s - omega * t
             rho = np.where(active, rho_new, rho)
             residual = self._residual(r, tau, channels, scale, t)
-        solved = (b + self._coupling(y, tau, t)) / self.diag
+        solved = self._solution(b, y, tau, t)
         x[:, channels] = solved[:, channels]
         return iterations, residual
+
+    def _solution(self, b, y, tau, out):
+        """out = x(y) = Dt^-1 (b + tau K y): the unknown x of an extended unknown y."""
+        self._coupling(y, tau, out)
+        out += b
+        out /= self.diag
+        return out
 
 
 def _hierarchy(domain):
