@@ -2,14 +2,17 @@
 
     python benchmarks/bench_stiff.py --case cortex [--spacing 0.75] [--time 4] [--preconditioner jacobi multigrid]
         [--implicit-reference | --no-reference] [--flows beltrami tv-1e-2 tv-1e-3 p-1.5] [--repeats 1] [--profile]
+        [--hemisphere left]
     python benchmarks/bench_stiff.py --case sphere
     python benchmarks/bench_stiff.py --case linear [--spacing 0.75] [--time 100] [--channels 4] [--max-stages 20 30]
     python benchmarks/bench_stiff.py --case range [--spacing 1.5] [--time 4]
 
 cortex
-    FreeSurfer thickness on fsaverage5's left pial surface (nilearn, offline), its medial wall
-    included. In one run: Beltrami (beta 1, default scheme), TV (epsilon 1e-2 and 1e-3) and
-    p = 1.5 (epsilon 1e-2) with their default scheme (semi-implicit, compact stencil), each
+    FreeSurfer thickness on fsaverage5's left (--hemisphere right: right) pial surface (nilearn,
+    offline), its medial wall included; the right one has 4 intersecting faces, with which its
+    level set is built (``allow_self_intersections``). In one run: Beltrami (beta 1, default
+    scheme), TV (epsilon 1e-2 and 1e-3) and p = 1.5 (epsilon 1e-2) with their default scheme
+    (semi-implicit, compact stencil), each
     against a converged reference of the same flow: fine explicit RKL2 steps (4 stages per
     step, at least 8 times the run's steps), or, with --implicit-reference, semi-implicit steps
     eight times shorter with a 1e-8 solver tolerance (for epsilon 1e-3 at fine spacings, where
@@ -102,18 +105,19 @@ CORTEX_FLOWS = {"beltrami": ("beltrami beta=1", lambda: cf.Beltrami(1.0)),
 
 
 def cortex(spacing=0.75, time_=4.0, implicit_reference=False, preconditioners=(DEFAULT_PRECONDITIONER,),
-           reference=True, flows=tuple(CORTEX_FLOWS), repeats=1, profile=False):
+           reference=True, flows=tuple(CORTEX_FLOWS), repeats=1, profile=False, hemisphere="left"):
     from nilearn import datasets
 
     from cortexflow.mesh import mesh_level_set
     from cortexflow.mesh.transfer import band_to_vertices, vertex_to_band
 
     fs = datasets.load_fsaverage("fsaverage5")
-    pial = fs["pial"].parts["left"]
+    pial = fs["pial"].parts[hemisphere]
     v, f = np.asarray(pial.coordinates, float), np.asarray(pial.faces, np.int64)
-    thickness = np.asarray(datasets.load_fsaverage_data("fsaverage5", data_type="thickness").data.parts["left"],
+    thickness = np.asarray(datasets.load_fsaverage_data("fsaverage5", data_type="thickness").data.parts[hemisphere],
                            float)
-    ls = mesh_level_set(v, f, spacing, name="fsaverage5 lh.pial")
+    ls = mesh_level_set(v, f, spacing, name=f"fsaverage5 {hemisphere} pial",
+                        allow_self_intersections=hemisphere == "right")
     bm = ls.manifold
     u0 = vertex_to_band(ls, thickness)
     _warm_up()
@@ -152,7 +156,8 @@ def cortex(spacing=0.75, time_=4.0, implicit_reference=False, preconditioners=(D
             error = float(np.linalg.norm(out - ref_out) / np.linalg.norm(ref_out - thickness))
         worst = int(np.argmin(out))
         rows.append({
-            "case": "cortex", "flow": label, "spacing": spacing, "time": time_, "band_points": len(bm),
+            "case": "cortex", "hemisphere": hemisphere, "flow": label, "spacing": spacing, "time": time_,
+            "band_points": len(bm),
             "scheme": res.scheme, "preconditioner": preconditioner if semi else None, "steps": res.steps,
             "stages": res.stages, "krylov_iterations": _krylov(res), "solves": _solves(res), "seconds": seconds,
             "repeat_seconds": float(np.median(repeats_seconds)), "repeats_seconds": repeats_seconds,
@@ -356,10 +361,11 @@ def main(argv=None):
     parser.add_argument("--repeats", type=int, default=1, help="cortex case: repeated runs after the first")
     parser.add_argument("--profile", action="store_true",
                         help="cortex case: print where the first repeated run of each flow spends its time")
+    parser.add_argument("--hemisphere", choices=["left", "right"], default="left", help="cortex case: the hemisphere")
     args = parser.parse_args(argv)
     if args.case == "cortex":
         rows = cortex(args.spacing, args.time or 4.0, args.implicit_reference, args.preconditioner,
-                      not args.no_reference, args.flows, max(1, args.repeats), args.profile)
+                      not args.no_reference, args.flows, max(1, args.repeats), args.profile, args.hemisphere)
     elif args.case == "range":
         rows = value_range(args.spacing, args.time or 4.0)
     elif args.case == "linear":
