@@ -2,7 +2,7 @@
 
     python benchmarks/bench_stiff.py --case cortex [--spacing 0.75] [--time 4] [--preconditioner jacobi multigrid]
         [--implicit-reference | --no-reference] [--flows beltrami tv-1e-2 tv-1e-3 p-1.5] [--repeats 1] [--profile]
-        [--hemisphere left]
+        [--hemisphere left] [--steps N]
     python benchmarks/bench_stiff.py --case sphere
     python benchmarks/bench_stiff.py --case linear [--spacing 0.75] [--time 100] [--channels 4] [--max-stages 20 30]
     python benchmarks/bench_stiff.py --case range [--spacing 1.5] [--time 4]
@@ -23,7 +23,9 @@ cortex
     runs after the first (their median is "repeated"; all are in the JSON), for comparing two
     states of the package run alternately (``PYTHONPATH`` of a worktree) on a noisy machine;
     --profile: the first repeated run of each flow under cProfile, its 15 costliest functions
-    (their own time) printed after the flow's row.
+    (their own time) printed after the flow's row; --steps: the semi-implicit runs take that many
+    equal steps instead of their default (the time error against the step count, with a
+    reference of 8 times the steps).
     Accuracy: relative L2 at the vertices of (result - reference) over the change (reference -
     input). Range: the output's minimum and maximum against the input's, and the vertex that
     moved most below the input's minimum.
@@ -105,7 +107,7 @@ CORTEX_FLOWS = {"beltrami": ("beltrami beta=1", lambda: cf.Beltrami(1.0)),
 
 
 def cortex(spacing=0.75, time_=4.0, implicit_reference=False, preconditioners=(DEFAULT_PRECONDITIONER,),
-           reference=True, flows=tuple(CORTEX_FLOWS), repeats=1, profile=False, hemisphere="left"):
+           reference=True, flows=tuple(CORTEX_FLOWS), repeats=1, profile=False, hemisphere="left", steps=None):
     from nilearn import datasets
 
     from cortexflow.mesh import mesh_level_set
@@ -130,14 +132,15 @@ def cortex(spacing=0.75, time_=4.0, implicit_reference=False, preconditioners=(D
     for label, flow, preconditioner in runs:
         semi = preconditioner is not None
         pre = {"preconditioner": preconditioner} if semi else {}
-        seconds, res = _timed(cf.regularize, bm, u0, flow, time_, record_energy=True, **pre)
+        run_kw = dict(pre, dt=time_ / steps) if semi and steps else pre
+        seconds, res = _timed(cf.regularize, bm, u0, flow, time_, record_energy=True, **run_kw)
         # again, with the stable-step estimate remembered for the domain (a recording's later frames)
         profiler = cProfile.Profile() if profile else None
         repeats_seconds = []
         for i in range(repeats):
             if profiler is not None and i == 0:
                 profiler.enable()
-            repeats_seconds.append(_timed(cf.regularize, bm, u0, flow, time_, record_energy=True, **pre)[0])
+            repeats_seconds.append(_timed(cf.regularize, bm, u0, flow, time_, record_energy=True, **run_kw)[0])
             if profiler is not None and i == 0:
                 profiler.disable()
         out = band_to_vertices(ls, res.u, bounded=res.limited)[:, 0]
@@ -362,10 +365,12 @@ def main(argv=None):
     parser.add_argument("--profile", action="store_true",
                         help="cortex case: print where the first repeated run of each flow spends its time")
     parser.add_argument("--hemisphere", choices=["left", "right"], default="left", help="cortex case: the hemisphere")
+    parser.add_argument("--steps", type=int, default=None, help="cortex case: equal steps of the semi-implicit runs")
     args = parser.parse_args(argv)
     if args.case == "cortex":
         rows = cortex(args.spacing, args.time or 4.0, args.implicit_reference, args.preconditioner,
-                      not args.no_reference, args.flows, max(1, args.repeats), args.profile, args.hemisphere)
+                      not args.no_reference, args.flows, max(1, args.repeats), args.profile, args.hemisphere,
+                      args.steps)
     elif args.case == "range":
         rows = value_range(args.spacing, args.time or 4.0)
     elif args.case == "linear":
