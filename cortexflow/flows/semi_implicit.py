@@ -45,8 +45,8 @@ of nodes, level by level (a geometric hierarchy, built once per band), the coars
 Galerkin products, one Gauss-Seidel sweep forward before and one backward after, SuperLU on the
 coarsest level. Multigrid of ``M`` alone (E replaced by the identity) gained little: the Krylov
 vectors vary along the normals, where ``M`` is nearly the identity and the system is ``Dt``. The
-same preconditioner on the system in x, ``P^-1 z = Dt^-1 z + E (V z - Dt^-1 z)``, took a quarter to
-a third more iterations (docs/benchmarks.md).
+same preconditioner on the system in x, ``P^-1 z = Dt^-1 z + E (V z - Dt^-1 z)``, took a fifth to
+three quarters more iterations (docs/benchmarks.md, docs/math.md).
 Both schemes are unconditionally stable. Implicit Euler decreases the energy when solved exactly for
 p <= 2 (``(s + eps^2)^(p/2)`` is concave in ``s = |Du|^2``: the frozen quadratic energy
 majorises the true one) and, with a bounded extension, keeps the range (its weights are a
