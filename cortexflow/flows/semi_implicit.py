@@ -198,7 +198,7 @@ class LaggedDiffusivity:
         if op.bounded:
             # the clip of the bounded extension at the lagged state, frozen for the step: E_b(u*) - E(u*)
             clip = w - op.domain.extend(lagged, self.ext)
-            b += tau * self._frozen(clip, np.zeros_like(b))
+            b += self._coupling(clip, tau, clip)
         active = np.ones(b.shape[1], bool) if channels is None else np.asarray(channels, bool)
         self._setup(tau, active, step)
         self._system = (b, tau)
