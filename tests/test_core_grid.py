@@ -69,6 +69,28 @@ def test_interpolation_plan_reproduces_cubics_exactly():
     assert np.max(np.abs(plan.apply(f(x)) - f(targets))) < 1e-12
 
 
+@pytest.mark.parametrize("n", [2, 3, 4])
+def test_multilinear_extension_is_exact_for_multilinear_data_and_second_order(n):
+    """The preconditioners' extension: the interpolant over the central cell (n = 3 has its own unrolled
+    branch), which products of affine functions of each axis determine uniquely."""
+    rng = np.random.default_rng(n)
+    coefficients = rng.standard_normal((n, 2))
+    multilinear = lambda p: np.prod(coefficients[:, 0] + coefficients[:, 1] * p, axis=1)
+    smooth = lambda p: np.sin(2 * p[:, 0] + p[:, 1]) * np.cos(np.sum(p[:, 1:], axis=1))
+    errors = []
+    for h in (0.2, 0.1):
+        size = int(round(2 / h)) + 1
+        grid = Grid([-1.0] * n, h, [size] * n)
+        band = Band(grid, np.arange(np.prod(grid.shape)))
+        targets = rng.uniform(-0.5, 0.5, (300, n))
+        plan = InterpolationPlan.build(band, targets)
+        values = np.column_stack([multilinear(band.points), smooth(band.points)])
+        got = plan.apply_multilinear(values, np.empty((300, 2)))
+        assert np.max(np.abs(got[:, 0] - multilinear(targets))) < 1e-12
+        errors.append(np.max(np.abs(got[:, 1] - smooth(targets))))
+    assert 1.8 < np.log2(errors[0] / errors[1]) < 2.3
+
+
 def test_plan_outside_band_raises_a_clear_error():
     sphere = cf.ImplicitManifold.sphere()
     bm = cf.BandedManifold.from_implicit(sphere, 0.2, [-1] * 3, [1] * 3)

@@ -184,6 +184,12 @@ class BandedManifold(Domain):
         """
         return self._plan.apply(u, out, self._extension_fallback(), bounded)
 
+    def extend_multilinear(self, u: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """A second-order extension of (N, m) band values, multilinear over the cell of each closest point
+        (least-squares rows where the cubic takes them), for preconditioners
+        (:class:`~cortexflow.flows.semi_implicit.LaggedDiffusivity`)."""
+        return self._plan.apply_multilinear(u, out, self._extension_fallback())
+
     def _extension_fallback(self) -> "TagFallback | None":
         """The extension's least-squares rows (cached per threshold: they depend on the geometry alone)."""
         if self.tags is None and self.labels is None:

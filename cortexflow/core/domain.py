@@ -87,6 +87,10 @@ class Domain(abc.ABC):
         A domain that cannot bound its extension leaves the keyword out, and limited runs
         on it are refused (:attr:`bounded_extension`)."""
 
+    def extend_multilinear(self, u: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """A cheaper extension of lower order (N, m) -> (N, m), for preconditioners; E itself by default."""
+        return self.extend(u, out)
+
     @abc.abstractmethod
     def active(self, hops: int) -> np.ndarray:
         """(N,) mask of the nodes where a flow with a stencil of reach ``hops`` (1 or 2) is

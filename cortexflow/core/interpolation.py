@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..kernels.extension import extend, extend_3d
+from ..kernels.extension import extend, extend_3d, extend_multilinear
 from ..kernels.interpolation import quadratic_fit_weights, stencil_tags_agree
 from ..kernels.bounded import central_lines, clip_rows_to_cells, clip_to_cells
 from .grid import Band, StencilError, as_points
@@ -159,6 +159,17 @@ class InterpolationPlan:
         if bounded:
             self._bound(values, fallback, out)
         return out[:, 0] if squeeze else out
+
+    def apply_multilinear(self, values: np.ndarray, out: np.ndarray, fallback: "TagFallback | None" = None):
+        """(N, m) band values interpolated multilinearly over each target's central cell (a fallback
+        row where given): first order and a sixteenth of the cubic's reads in 3-D, for preconditioners."""
+        values = np.ascontiguousarray(values, dtype=float)
+        lines = central_lines(self.frac.shape[1])
+        if fallback is not None and len(fallback.targets):
+            extend_multilinear(values, self.line_start, self.frac, lines, fallback.rows, fallback.weights, out)
+        else:
+            extend_multilinear(values, self.line_start, self.frac, lines, _NO_ROWS, _NO_WEIGHTS, out)
+        return out
 
     def _bound(self, values, fallback, out):
         lines = central_lines(self.frac.shape[1])

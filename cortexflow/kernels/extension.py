@@ -134,3 +134,44 @@ def extend(values, line_start, frac, rows, weights, out):
                 for j in range(C):
                     out[q, j] += wl[line] * (z0 * values[s, j] + z1 * values[s + 1, j]
                                              + z2 * values[s + 2, j] + z3 * values[s + 3, j])
+
+
+@nb.njit(parallel=True, cache=True, fastmath={"contract"})
+def extend_multilinear(values, line_start, frac, lines, rows, weights, out):
+    """``out[q]`` = the multilinear interpolant over the central cell of q's stencil (its 2^n nodes), or
+    its least-squares row where rows[q] >= 0: a first-order extension, for preconditioners.
+
+    lines : the central lines (:func:`cortexflow.kernels.bounded.central_lines`); the rest as
+    :func:`extend`.
+    """
+    n_targets = line_start.shape[0]
+    n = frac.shape[1]
+    C = values.shape[1]
+    has_rows = rows.size != 0
+    n_chunks, size = chunk_bounds(n_targets)
+    for c in nb.prange(n_chunks):
+        for q in range(c * size, min(n_targets, (c + 1) * size)):
+            if has_rows and rows[q] >= 0:
+                _row(values, line_start, q, weights, rows[q], out)
+                continue
+            fz = frac[q, n - 1]
+            if n == 3:  # the 4 central lines (digits 11, 12, 21, 22) in registers
+                fx, fy = frac[q, 0], frac[q, 1]
+                s11, s12, s21, s22 = line_start[q, 5], line_start[q, 6], line_start[q, 9], line_start[q, 10]
+                for j in range(C):
+                    out[q, j] = ((1.0 - fx) * ((1.0 - fy) * ((1.0 - fz) * values[s11 + 1, j] + fz * values[s11 + 2, j])
+                                               + fy * ((1.0 - fz) * values[s12 + 1, j] + fz * values[s12 + 2, j]))
+                                 + fx * ((1.0 - fy) * ((1.0 - fz) * values[s21 + 1, j] + fz * values[s21 + 2, j])
+                                         + fy * ((1.0 - fz) * values[s22 + 1, j] + fz * values[s22 + 2, j])))
+                continue
+            for j in range(C):
+                out[q, j] = 0.0
+            for line in lines:
+                wl = 1.0
+                digits = line
+                for d in range(n - 2, -1, -1):  # the line's digit on axis d: 1 (weight 1 - f) or 2 (f)
+                    wl *= frac[q, d] if digits % 4 == 2 else 1.0 - frac[q, d]
+                    digits //= 4
+                s = line_start[q, line]
+                for j in range(C):
+                    out[q, j] += wl * ((1.0 - fz) * values[s + 1, j] + fz * values[s + 2, j])
