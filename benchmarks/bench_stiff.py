@@ -2,7 +2,7 @@
 
     python benchmarks/bench_stiff.py --case cortex [--spacing 0.75] [--time 4] [--preconditioner jacobi multigrid]
         [--implicit-reference | --no-reference] [--flows beltrami tv-1e-2 tv-1e-3 p-1.5] [--repeats 1] [--profile]
-        [--hemisphere left] [--steps N]
+        [--hemisphere left] [--steps N] [--preconditioner-extension multilinear cubic]
     python benchmarks/bench_stiff.py --case sphere
     python benchmarks/bench_stiff.py --case linear [--spacing 0.75] [--time 100] [--channels 4] [--max-stages 20 30]
     python benchmarks/bench_stiff.py --case range [--spacing 1.5] [--time 4]
@@ -25,7 +25,9 @@ cortex
     --profile: the first repeated run of each flow under cProfile, its 15 costliest functions
     (their own time) printed after the flow's row; --steps: the semi-implicit runs take that many
     equal steps instead of their default (the time error against the step count, with a
-    reference of 8 times the steps).
+    reference of 8 times the steps); --preconditioner-extension: the multigrid preconditioner's
+    extension, the band's multilinear one (the default) or the cubic E itself (what a domain
+    without a multilinear extension uses), each semi-implicit flow with each in the same process.
     Accuracy: relative L2 at the vertices of (result - reference) over the change (reference -
     input). Range: the output's minimum and maximum against the input's, and the vertex that
     moved most below the input's minimum.
@@ -107,7 +109,8 @@ CORTEX_FLOWS = {"beltrami": ("beltrami beta=1", lambda: cf.Beltrami(1.0)),
 
 
 def cortex(spacing=0.75, time_=4.0, implicit_reference=False, preconditioners=(DEFAULT_PRECONDITIONER,),
-           reference=True, flows=tuple(CORTEX_FLOWS), repeats=1, profile=False, hemisphere="left", steps=None):
+           reference=True, flows=tuple(CORTEX_FLOWS), repeats=1, profile=False, hemisphere="left", steps=None,
+           extensions=("multilinear",)):
     from nilearn import datasets
 
     from cortexflow.mesh import mesh_level_set
@@ -128,9 +131,14 @@ def cortex(spacing=0.75, time_=4.0, implicit_reference=False, preconditioners=(D
     runs = []
     for label, flow in cases:
         semi = flow.for_domain(bm).default_scheme == "semi-implicit"  # the stencil is chosen per domain
-        runs += [(label, flow, pc) for pc in preconditioners] if semi else [(label, flow, None)]
-    for label, flow, preconditioner in runs:
+        runs += ([(label, flow, pc, ext) for pc in preconditioners for ext in extensions] if semi
+                 else [(label, flow, None, None)])
+    for label, flow, preconditioner, extension in runs:
         semi = preconditioner is not None
+        if extension == "cubic":  # the Domain's default: its extension E itself
+            bm.extend_multilinear = bm.extend
+        else:
+            bm.__dict__.pop("extend_multilinear", None)
         pre = {"preconditioner": preconditioner} if semi else {}
         run_kw = dict(pre, dt=time_ / steps) if semi and steps else pre
         seconds, res = _timed(cf.regularize, bm, u0, flow, time_, record_energy=True, **run_kw)
@@ -161,7 +169,8 @@ def cortex(spacing=0.75, time_=4.0, implicit_reference=False, preconditioners=(D
         rows.append({
             "case": "cortex", "hemisphere": hemisphere, "flow": label, "spacing": spacing, "time": time_,
             "band_points": len(bm),
-            "scheme": res.scheme, "preconditioner": preconditioner if semi else None, "steps": res.steps,
+            "scheme": res.scheme, "preconditioner": preconditioner if semi else None,
+            "preconditioner_extension": extension, "steps": res.steps,
             "stages": res.stages, "krylov_iterations": _krylov(res), "solves": _solves(res), "seconds": seconds,
             "repeat_seconds": float(np.median(repeats_seconds)), "repeats_seconds": repeats_seconds,
             "euler_steps": res.diagnostics.get("euler_steps", np.zeros(0)).tolist(),
@@ -330,7 +339,8 @@ def _row(r):
                 f"{widened} of {r['channels']} channels  {r['seconds']:7.1f} s  error of the change vs rkl2 4x "
                 f"{r['error_vs_rkl2_4x']:.2e}, vs chebyshev {r['error_vs_chebyshev']:.2e}  load {r['load']}")
     if r["case"] == "cortex":
-        return (f"{r['flow']:<16} {r['scheme']:<13} {r['preconditioner'] or '':<9} {r['steps']:>3} steps x "
+        return (f"{r['flow']:<16} {r['scheme']:<13} {r['preconditioner'] or '':<9} "
+                f"{'cubic E ' if r['preconditioner_extension'] == 'cubic' else '':<8}{r['steps']:>3} steps x "
                 f"{r['stages']:>2} "
                 f"(krylov {r['krylov_iterations']:>4} in {r['solves']:>2} solves)  {r['seconds']:7.1f} s "
                 f"(repeated {' '.join(f'{x:.1f}' for x in r['repeats_seconds'])} s)  "
@@ -366,11 +376,14 @@ def main(argv=None):
                         help="cortex case: print where the first repeated run of each flow spends its time")
     parser.add_argument("--hemisphere", choices=["left", "right"], default="left", help="cortex case: the hemisphere")
     parser.add_argument("--steps", type=int, default=None, help="cortex case: equal steps of the semi-implicit runs")
+    parser.add_argument("--preconditioner-extension", choices=["multilinear", "cubic"], nargs="+",
+                        default=["multilinear"],
+                        help="cortex case: the multigrid preconditioner's extension(s) (each flow runs with each)")
     args = parser.parse_args(argv)
     if args.case == "cortex":
         rows = cortex(args.spacing, args.time or 4.0, args.implicit_reference, args.preconditioner,
                       not args.no_reference, args.flows, max(1, args.repeats), args.profile, args.hemisphere,
-                      args.steps)
+                      args.steps, args.preconditioner_extension)
     elif args.case == "range":
         rows = value_range(args.spacing, args.time or 4.0)
     elif args.case == "linear":

@@ -37,9 +37,11 @@ two preconditioners: ``preconditioner="jacobi"``, none beyond the ``Dt^-1`` that
 Jacobi-scaled system), or ``"multigrid"`` (the default), which treats each part with its own
 inverse:
 
-    P^-1 z = z + E (V Dt z - z),
+    P^-1 z = z + E_1 (V Dt z - z),
 
-where V is one V-cycle of aggregation multigrid on ``M`` (with every face of the band, also those
+where E_1 is the band's multilinear extension (second order, a fraction of the cubic's reads; a
+preconditioner need not be E itself, and on these iterates it takes no more iterations than E
+did: docs/benchmarks.md), V is one V-cycle of aggregation multigrid on ``M`` (with every face of the band, also those
 of the axes that the operator's rows drop at contacts): the aggregates are the band's 2^n blocks
 of nodes, level by level (a geometric hierarchy, built once per band), the coarse matrices the
 Galerkin products, one Gauss-Seidel sweep forward before and one backward after, SuperLU on the
@@ -195,15 +197,19 @@ class LaggedDiffusivity:
         self.k[...] = op.flow.face_coefficients(op.domain, w, op.work)
         if self.closure is not None:
             self.k_closure = self.closure.face_coefficients(w, float(op.flow.p), float(op.flow.epsilon))
+        plain = w  # E(lagged)
         if op.bounded:
             # the clip of the bounded extension at the lagged state, frozen for the step: E_b(u*) - E(u*)
-            clip = w - op.domain.extend(lagged, self.ext)
+            plain = op.domain.extend(lagged, self.ext)
+            clip = w - plain
             b += self._coupling(clip, tau, clip)
+        # the first extended unknown E(guess): E(lagged) when they agree (a BDF2 or a first step), one extension less
+        y = plain.copy() if np.array_equal(guess, lagged) else op.domain.extend(guess)
         active = np.ones(b.shape[1], bool) if channels is None else np.asarray(channels, bool)
         self._setup(tau, active, step)
         self._system = (b, tau)
         x = guess.copy()
-        iterations, residual = self._bicgstab(b, x, current, tau, active, self.tol)
+        iterations, residual = self._bicgstab(b, x, y, current, tau, active, self.tol)
         if np.any(residual > self.tol) or not np.all(np.isfinite(residual)):
             worst = int(np.nanargmax(np.where(np.isfinite(residual), residual, np.inf)))
             raise SolverError(
@@ -218,7 +224,8 @@ class LaggedDiffusivity:
         the tolerance; a channel that does not get there keeps its ``x``. Returns the iterations."""
         b, tau = self._system
         start = x.copy()
-        iterations, residual = self._bicgstab(b, x, current, tau, np.asarray(channels, bool), self.tol * factor)
+        y = self.op.domain.extend(x)
+        iterations, residual = self._bicgstab(b, x, y, current, tau, np.asarray(channels, bool), self.tol * factor)
         missed = ~(residual <= self.tol * factor)
         x[:, missed] = start[:, missed]
         return iterations
@@ -250,14 +257,14 @@ class LaggedDiffusivity:
 
     def _precondition(self, z, active, out):
         """out = the preconditioner applied to z: z itself (Jacobi: B already holds Dt^-1), or
-        ``z + E (V Dt z - z)``; only the active channels' columns (0 elsewhere: their updates are off)."""
+        ``z + E_1 (V Dt z - z)`` (E_1 the domain's multilinear extension); only the active channels' columns (0 elsewhere: their updates are off)."""
         if self.preconditioner == "jacobi":
             out[...] = z
         else:
             cycled = np.zeros_like(z)
             for j in np.flatnonzero(active):
                 cycled[:, j] = self._cycles[j](self.diag[:, j] * z[:, j]) - z[:, j]
-            np.add(z, self.op.domain.extend(cycled, self.ext), out=out)
+            np.add(z, self.op.domain.extend_multilinear(cycled, self.ext), out=out)
         out[:, ~active] = 0.0
         return out
 
@@ -267,10 +274,11 @@ class LaggedDiffusivity:
         self._coupling(r, tau, work)
         return np.where(channels, np.sqrt(_dots(work, work)) / scale, 0.0)
 
-    def _bicgstab(self, b, x, current, tau, channels, tol):
+    def _bicgstab(self, b, x, y, current, tau, channels, tol):
         """Right-preconditioned BiCGStab, every channel its own scalars; x holds the guess and the result
-        (of the ``channels`` solved; the others are left), until the relative residual is ``tol`` or the
-        iterations run out. Returns the iterations and each channel's relative residual (0 if not solved).
+        (of the ``channels`` solved; the others are left), y the guess's extension (modified), until the
+        relative residual is ``tol`` or the iterations run out. Returns the iterations and each channel's
+        relative residual (0 if not solved).
 
         It solves for y = E x: with ``Dt x = b + tau K E x``, ``B y = y - E Dt^-1 tau K y = E Dt^-1 b``
         (one extension per product, as ``I - tau A``), then ``x = Dt^-1 (b + tau K y)``. The residual of
@@ -283,9 +291,7 @@ class LaggedDiffusivity:
         # rounding itself, and a tolerance relative to it could not be met
         scale = np.maximum(np.sqrt(_dots(t, t)), 1e-12 * np.sqrt(_dots(b, b)))
         scale[scale == 0] = 1.0
-        extend = self.op.domain.extend
-        y = extend(x, np.empty_like(b))
-        r = extend(self._solution(b, y, tau, t), np.empty_like(b))  # E Dt^-1 b - B y = E x(y) - y:
+        r = self.op.domain.extend(self._solution(b, y, tau, t), np.empty_like(b))  # E Dt^-1 b - B y = E x(y) - y:
         r -= y  # one extension
         r_hat = r.copy()
         rho, alpha, omega = np.ones(m), np.ones(m), np.ones(m)
