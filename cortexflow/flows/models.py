@@ -219,10 +219,12 @@ class PHarmonic(_Projected):
         shape = (len(bm), len(bm.spacing), w.shape[1])
         if work.faces is None or work.faces.shape != shape:
             work.faces = np.empty(shape)
+        gradient_shape = (len(bm), bm.normals.shape[1], w.shape[1])
+        if work.gradients is None or work.gradients.shape != gradient_shape:
+            work.gradients = np.empty(gradient_shape)  # kept: a fresh array per call costs its page faults
         spacing = np.asarray(bm.spacing, dtype=float)
-        gradients = np.empty((len(bm), bm.normals.shape[1], w.shape[1]))
         implicit.face_coefficients(w, bm.neighbors, band_links(bm), bm.normals, 1.0 / spacing, 0.5 / spacing,
-                                   float(self.p), float(self.epsilon), work.faces, gradients)
+                                   float(self.p), float(self.epsilon), work.faces, work.gradients)
         return work.faces
 
     def penalized_velocity(self, bm, u, w, work, penalty, out):

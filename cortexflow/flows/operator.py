@@ -48,6 +48,7 @@ class Workspace:
         self.extended = np.zeros((N, m))
         self.scratch = None  # the fused kernels' per-thread blocks, sized by the flow
         self.faces = None  # the compact stencil's face coefficients (N, n, m), when a flow uses it
+        self.gradients = None  # and the nodes' central gradients they are made of (N, n, m)
 
 
 class ClosestPointOperator:

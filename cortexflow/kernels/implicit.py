@@ -75,7 +75,8 @@ def face_coefficients(w, nbr, links, G, inv_h, inv_2h, p, eps, k, grad):
                     norm2 = eps * eps
                     for a in range(n):
                         norm2 += J[a, j] * J[a, j]
-                    k[i, d, j] = norm2 ** (0.5 * p - 1.0)
+                    # TV's power by the square root: a general power is several times its cost
+                    k[i, d, j] = 1.0 / np.sqrt(norm2) if p == 1.0 else norm2 ** (0.5 * p - 1.0)
 
 
 @nb.njit(inline="always", cache=True)
