@@ -27,7 +27,8 @@ cortex
     equal steps instead of their default (the time error against the step count, with a
     reference of 8 times the steps); --preconditioner-extension: the multigrid preconditioner's
     extension, the band's multilinear one (the default) or the cubic E itself (what a domain
-    without a multilinear extension uses), each semi-implicit flow with each in the same process.
+    without a multilinear extension uses): each semi-implicit flow with each, in the same process,
+    the repeated runs alternating between them.
     Accuracy: relative L2 at the vertices of (result - reference) over the change (reference -
     input). Range: the output's minimum and maximum against the input's, and the vertex that
     moved most below the input's minimum.
@@ -114,7 +115,7 @@ def cortex(spacing=0.75, time_=4.0, implicit_reference=False, preconditioners=(D
     from nilearn import datasets
 
     from cortexflow.mesh import mesh_level_set
-    from cortexflow.mesh.transfer import band_to_vertices, vertex_to_band
+    from cortexflow.mesh.transfer import vertex_to_band
 
     fs = datasets.load_fsaverage("fsaverage5")
     pial = fs["pial"].parts[hemisphere]
@@ -128,59 +129,41 @@ def cortex(spacing=0.75, time_=4.0, implicit_reference=False, preconditioners=(D
     _warm_up()
     rows = []
     cases = [(CORTEX_FLOWS[name][0], CORTEX_FLOWS[name][1]()) for name in CORTEX_FLOWS if name in flows]
-    runs = []
+    groups = []
     for label, flow in cases:
         semi = flow.for_domain(bm).default_scheme == "semi-implicit"  # the stencil is chosen per domain
-        runs += ([(label, flow, pc, ext) for pc in preconditioners for ext in extensions] if semi
-                 else [(label, flow, None, None)])
-    for label, flow, preconditioner, extension in runs:
+        groups += ([(label, flow, pc, list(extensions)) for pc in preconditioners] if semi
+                   else [(label, flow, None, [None])])
+    for label, flow, preconditioner, variants in groups:
         semi = preconditioner is not None
-        if extension == "cubic":  # the Domain's default: its extension E itself
-            bm.extend_multilinear = bm.extend
-        else:
-            bm.__dict__.pop("extend_multilinear", None)
         pre = {"preconditioner": preconditioner} if semi else {}
         run_kw = dict(pre, dt=time_ / steps) if semi and steps else pre
-        seconds, res = _timed(cf.regularize, bm, u0, flow, time_, record_energy=True, **run_kw)
-        # again, with the stable-step estimate remembered for the domain (a recording's later frames)
+        first = {}
+        for extension in variants:
+            _use_extension(bm, extension)
+            first[extension] = _timed(cf.regularize, bm, u0, flow, time_, record_energy=True, **run_kw)
+        # again, with the stable-step estimate remembered for the domain (a recording's later frames); the
+        # variants alternately, so that the machine's drift falls on each alike
         profiler = cProfile.Profile() if profile else None
-        repeats_seconds = []
+        repeated = {extension: [] for extension in variants}
         for i in range(repeats):
-            if profiler is not None and i == 0:
-                profiler.enable()
-            repeats_seconds.append(_timed(cf.regularize, bm, u0, flow, time_, record_energy=True, **run_kw)[0])
-            if profiler is not None and i == 0:
-                profiler.disable()
-        out = band_to_vertices(ls, res.u, bounded=res.limited)[:, 0]
-        if not reference:
-            ref_kw, ref_label = None, None
-        elif implicit_reference and res.scheme == "semi-implicit":
-            ref_kw = dict(min_steps=8 * res.steps, solver_tol=1e-8, **pre)
-            ref_label = f"semi-implicit x{8 * res.steps}"
-        else:
-            ref_kw = dict(scheme="rkl2", max_stages=4, min_steps=8 * res.steps)
-            ref_label = "rkl2 4 stages"
-        ref_seconds, ref, error = None, None, None
-        if ref_kw is not None:
-            ref_seconds, ref = _timed(cf.regularize, bm, u0, flow, time_, record_energy=False, **ref_kw)
-            ref_out = band_to_vertices(ls, ref.u, bounded=ref.limited)[:, 0]
-            error = float(np.linalg.norm(out - ref_out) / np.linalg.norm(ref_out - thickness))
-        worst = int(np.argmin(out))
-        rows.append({
-            "case": "cortex", "hemisphere": hemisphere, "flow": label, "spacing": spacing, "time": time_,
-            "band_points": len(bm),
-            "scheme": res.scheme, "preconditioner": preconditioner if semi else None,
-            "preconditioner_extension": extension, "steps": res.steps,
-            "stages": res.stages, "krylov_iterations": _krylov(res), "solves": _solves(res), "seconds": seconds,
-            "repeat_seconds": float(np.median(repeats_seconds)), "repeats_seconds": repeats_seconds,
-            "euler_steps": res.diagnostics.get("euler_steps", np.zeros(0)).tolist(),
-            "error_vs_reference": error, "reference": ref_label,
-            "reference_steps": None if ref is None else ref.steps, "reference_seconds": ref_seconds,
-            "energy_monotone": bool(np.all(np.diff(res.energies) <= 0)),
-            "input_range": [float(thickness.min()), float(thickness.max())],
-            "output_range": [float(out.min()), float(out.max())], "largest_clip": res.largest_clip,
-            "worst_vertex": [float(thickness[worst]), float(out[worst])], "load": _load()})
-        print(_row(rows[-1]), flush=True)
+            for extension in variants:
+                _use_extension(bm, extension)
+                profiling = profiler is not None and i == 0 and extension == variants[0]
+                if profiling:
+                    profiler.enable()
+                repeated[extension].append(_timed(cf.regularize, bm, u0, flow, time_, record_energy=True,
+                                                  **run_kw)[0])
+                if profiling:
+                    profiler.disable()
+        for extension in variants:
+            _use_extension(bm, extension)
+            seconds, res = first[extension]
+            repeats_seconds = repeated[extension]
+            rows.append(_cortex_row(ls, bm, u0, thickness, flow, label, time_, res, seconds, repeats_seconds,
+                                    preconditioner, extension, reference, implicit_reference, pre, hemisphere,
+                                    spacing))
+            print(_row(rows[-1]), flush=True)
         if profiler is not None:
             pstats.Stats(profiler).sort_stats("tottime").print_stats(15)
     if "beltrami" in flows:
@@ -188,6 +171,52 @@ def cortex(spacing=0.75, time_=4.0, implicit_reference=False, preconditioners=(D
             r["ratio_to_beltrami"] = r["seconds"] / rows[0]["seconds"]
             r["repeat_ratio_to_beltrami"] = r["repeat_seconds"] / rows[0]["repeat_seconds"]
     return rows
+
+
+def _use_extension(bm, extension):
+    """The multigrid preconditioner's extension: the band's multilinear one, or ("cubic") E itself, as the
+    Domain's default gives a domain without one."""
+    if extension == "cubic":
+        bm.extend_multilinear = bm.extend
+    else:
+        bm.__dict__.pop("extend_multilinear", None)
+
+
+def _cortex_row(ls, bm, u0, thickness, flow, label, time_, res, seconds, repeats_seconds, preconditioner, extension,
+                reference, implicit_reference, pre, hemisphere, spacing):
+    """A cortex run's row: its reference run (if any) and the error against it, range and energy."""
+    from cortexflow.mesh.transfer import band_to_vertices
+
+    semi = preconditioner is not None
+    out = band_to_vertices(ls, res.u, bounded=res.limited)[:, 0]
+    if not reference:
+        ref_kw, ref_label = None, None
+    elif implicit_reference and res.scheme == "semi-implicit":
+        ref_kw = dict(min_steps=8 * res.steps, solver_tol=1e-8, **pre)
+        ref_label = f"semi-implicit x{8 * res.steps}"
+    else:
+        ref_kw = dict(scheme="rkl2", max_stages=4, min_steps=8 * res.steps)
+        ref_label = "rkl2 4 stages"
+    ref_seconds, ref, error = None, None, None
+    if ref_kw is not None:
+        ref_seconds, ref = _timed(cf.regularize, bm, u0, flow, time_, record_energy=False, **ref_kw)
+        ref_out = band_to_vertices(ls, ref.u, bounded=ref.limited)[:, 0]
+        error = float(np.linalg.norm(out - ref_out) / np.linalg.norm(ref_out - thickness))
+    worst = int(np.argmin(out))
+    return {
+        "case": "cortex", "hemisphere": hemisphere, "flow": label, "spacing": spacing, "time": time_,
+        "band_points": len(bm),
+        "scheme": res.scheme, "preconditioner": preconditioner if semi else None,
+        "preconditioner_extension": extension, "steps": res.steps,
+        "stages": res.stages, "krylov_iterations": _krylov(res), "solves": _solves(res), "seconds": seconds,
+        "repeat_seconds": float(np.median(repeats_seconds)), "repeats_seconds": repeats_seconds,
+        "euler_steps": res.diagnostics.get("euler_steps", np.zeros(0)).tolist(),
+        "error_vs_reference": error, "reference": ref_label,
+        "reference_steps": None if ref is None else ref.steps, "reference_seconds": ref_seconds,
+        "energy_monotone": bool(np.all(np.diff(res.energies) <= 0)),
+        "input_range": [float(thickness.min()), float(thickness.max())],
+        "output_range": [float(out.min()), float(out.max())], "largest_clip": res.largest_clip,
+        "worst_vertex": [float(thickness[worst]), float(out[worst])], "load": _load()}
 
 
 def sphere(h=0.05, t=0.02, sigma=0.2, eps=1e-2):
