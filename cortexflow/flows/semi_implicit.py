@@ -41,8 +41,8 @@ inverse:
 
 where E_1 is the band's multilinear extension (second order, a fraction of the cubic's reads; a
 preconditioner need not be E itself, and on these iterates it takes no more iterations than E
-did: docs/benchmarks.md), V is one V-cycle of aggregation multigrid on ``M`` (with every face of the band, also those
-of the axes that the operator's rows drop at contacts): the aggregates are the band's 2^n blocks
+did: docs/benchmarks.md), V is one V-cycle of aggregation multigrid on ``M`` (with every face of
+the band, also those of the axes that the operator's rows drop at contacts): the aggregates are the band's 2^n blocks
 of nodes, level by level (a geometric hierarchy, built once per band), the coarse matrices the
 Galerkin products, one Gauss-Seidel sweep forward before and one backward after, SuperLU on the
 coarsest level. Multigrid of ``M`` alone (E replaced by the identity) gained little: the Krylov
@@ -257,7 +257,8 @@ class LaggedDiffusivity:
 
     def _precondition(self, z, active, out):
         """out = the preconditioner applied to z: z itself (Jacobi: B already holds Dt^-1), or
-        ``z + E_1 (V Dt z - z)`` (E_1 the domain's multilinear extension); only the active channels' columns (0 elsewhere: their updates are off)."""
+        ``z + E_1 (V Dt z - z)`` (E_1 the domain's multilinear extension); only the active channels'
+        columns (0 elsewhere: their updates are off)."""
         if self.preconditioner == "jacobi":
             out[...] = z
         else:

@@ -139,7 +139,7 @@ def extend(values, line_start, frac, rows, weights, out):
 @nb.njit(parallel=True, cache=True, fastmath={"contract"})
 def extend_multilinear(values, line_start, frac, lines, rows, weights, out):
     """``out[q]`` = the multilinear interpolant over the central cell of q's stencil (its 2^n nodes), or
-    its least-squares row where rows[q] >= 0: a first-order extension, for preconditioners.
+    its least-squares row where rows[q] >= 0: exact on multilinear data, second order, for preconditioners.
 
     lines : the central lines (:func:`cortexflow.kernels.bounded.central_lines`); the rest as
     :func:`extend`.
