@@ -132,7 +132,8 @@ def test_multigrid_iterations_grow_less_than_jacobis_with_one_over_epsilon_where
                                 max_iterations=1000, solver_tol=1e-3)
             its[pre, eps] = res.diagnostics["iterations"].sum()
     growth = {pre: its[pre, 1e-4] / its[pre, 1e-2] for pre in ("jacobi", "multigrid")}
-    # measured: Jacobi 160 and 430 iterations, multigrid 31 and 56 (growth 2.7 and 1.8)
+    # measured: Jacobi 160 and 441 iterations, multigrid 32 and 65 (growth 2.8 and 2.0); 31 and 56 with the cubic
+    # extension in the preconditioner (before the multilinear one; Jacobi 160 and 430 then)
     assert its["multigrid", 1e-2] < 0.4 * its["jacobi", 1e-2], its
     assert its["multigrid", 1e-4] < 0.3 * its["jacobi", 1e-4], its
     assert growth["multigrid"] < growth["jacobi"], its

@@ -162,7 +162,7 @@ class InterpolationPlan:
 
     def apply_multilinear(self, values: np.ndarray, out: np.ndarray, fallback: "TagFallback | None" = None):
         """(N, m) band values interpolated multilinearly over each target's central cell (a fallback
-        row where given): second order and a sixteenth of the cubic's reads in 3-D, for preconditioners."""
+        row where given): second order and an eighth of the cubic's reads in 3-D, for preconditioners."""
         values = np.ascontiguousarray(values, dtype=float)
         lines = central_lines(self.frac.shape[1])
         if fallback is not None and len(fallback.targets):
