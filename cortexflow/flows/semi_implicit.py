@@ -39,9 +39,9 @@ inverse:
 
     P^-1 z = z + E_1 (V Dt z - z),
 
-where E_1 is the band's multilinear extension (second order, a fraction of the cubic's reads; a
-preconditioner need not be E itself, and on these iterates it takes no more iterations than E
-did: docs/benchmarks.md), V is one V-cycle of aggregation multigrid on ``M`` (with every face of
+where E_1 is the band's multilinear extension (second order, an eighth of the cubic's reads; a
+preconditioner need not be E itself: on fsaverage5 it takes E's iterations to within one, at
+epsilon 1e-4 on a flat third of the unit sphere a sixth more; docs/benchmarks.md), V is one V-cycle of aggregation multigrid on ``M`` (with every face of
 the band, also those of the axes that the operator's rows drop at contacts): the aggregates are the band's 2^n blocks
 of nodes, level by level (a geometric hierarchy, built once per band), the coarse matrices the
 Galerkin products, one Gauss-Seidel sweep forward before and one backward after, SuperLU on the
