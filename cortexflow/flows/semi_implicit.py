@@ -41,9 +41,10 @@ inverse:
 
 where E_1 is the band's multilinear extension (second order, an eighth of the cubic's reads; a
 preconditioner need not be E itself: on fsaverage5 it takes E's iterations to within one, at
-epsilon 1e-4 on a flat third of the unit sphere a sixth more; docs/benchmarks.md), V is one V-cycle of aggregation multigrid on ``M`` (with every face of
-the band, also those of the axes that the operator's rows drop at contacts): the aggregates are the band's 2^n blocks
-of nodes, level by level (a geometric hierarchy, built once per band), the coarse matrices the
+epsilon 1e-4 on a flat third of the unit sphere a sixth more; docs/benchmarks.md), V is one
+V-cycle of aggregation multigrid on ``M`` (with every face of the band, also those of the axes
+that the operator's rows drop at contacts): the aggregates are the band's 2^n blocks of nodes,
+level by level (a geometric hierarchy, built once per band), the coarse matrices the
 Galerkin products, one Gauss-Seidel sweep forward before and one backward after, SuperLU on the
 coarsest level. Multigrid of ``M`` alone (E replaced by the identity) gained little: the Krylov
 vectors vary along the normals, where ``M`` is nearly the identity and the system is ``Dt``. The
