@@ -152,10 +152,7 @@ class InterpolationPlan:
         if out is None:
             out = np.empty((len(self.line_start), values.shape[1]))
         kernel = extend_3d if self.frac.shape[1] == 3 else extend
-        if fallback is not None and len(fallback.targets):
-            kernel(values, self.line_start, self.frac, fallback.rows, fallback.weights, out)
-        else:
-            kernel(values, self.line_start, self.frac, _NO_ROWS, _NO_WEIGHTS, out)
+        kernel(values, self.line_start, self.frac, *_kernel_rows(fallback), out)
         if bounded:
             self._bound(values, fallback, out)
         return out[:, 0] if squeeze else out
@@ -164,11 +161,8 @@ class InterpolationPlan:
         """(N, m) band values interpolated multilinearly over each target's central cell (a fallback
         row where given): second order and an eighth of the cubic's reads in 3-D, for preconditioners."""
         values = np.ascontiguousarray(values, dtype=float)
-        lines = central_lines(self.frac.shape[1])
-        if fallback is not None and len(fallback.targets):
-            extend_multilinear(values, self.line_start, self.frac, lines, fallback.rows, fallback.weights, out)
-        else:
-            extend_multilinear(values, self.line_start, self.frac, lines, _NO_ROWS, _NO_WEIGHTS, out)
+        extend_multilinear(values, self.line_start, self.frac, central_lines(self.frac.shape[1]),
+                           *_kernel_rows(fallback), out)
         return out
 
     def _bound(self, values, fallback, out):
@@ -184,6 +178,13 @@ class InterpolationPlan:
 
 _NO_ROWS = np.zeros(0, dtype=np.int32)
 _NO_WEIGHTS = np.zeros((0, 0))
+
+
+def _kernel_rows(fallback: "TagFallback | None"):
+    """The extension kernels' (rows, weights): the fallback's, or none when it has no targets."""
+    if fallback is not None and len(fallback.targets):
+        return fallback.rows, fallback.weights
+    return _NO_ROWS, _NO_WEIGHTS
 
 
 @dataclass

@@ -157,7 +157,8 @@ def extend_multilinear(values, line_start, frac, lines, rows, weights, out):
             fz = frac[q, n - 1]
             if n == 3:  # the 4 central lines (digits 11, 12, 21, 22) in registers
                 fx, fy = frac[q, 0], frac[q, 1]
-                s11, s12, s21, s22 = line_start[q, 5], line_start[q, 6], line_start[q, 9], line_start[q, 10]
+                s11, s12 = line_start[q, lines[0]], line_start[q, lines[1]]
+                s21, s22 = line_start[q, lines[2]], line_start[q, lines[3]]
                 for j in range(C):
                     out[q, j] = ((1.0 - fx) * ((1.0 - fy) * ((1.0 - fz) * values[s11 + 1, j] + fz * values[s11 + 2, j])
                                                + fy * ((1.0 - fz) * values[s12 + 1, j] + fz * values[s12 + 2, j]))
