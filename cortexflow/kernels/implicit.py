@@ -118,7 +118,39 @@ def frozen_operator(w, u, nbr, links, inv_h2, k, out):
                 out[i, j] = s - diag * u[i, j]
 
 
-@nb.njit(cache=True)
+@nb.njit(inline="always", cache=True)
+def _matrix_row(nbr, inv_h2, k, j, tau, i, cols, vals):
+    """Row i of :func:`frozen_matrix` into cols, vals, sorted by column; returns its entries."""
+    count = 0
+    diag = 0.0
+    for d in range(inv_h2.size):
+        k_hi = k[i, d, j]
+        k_lo = _low_face(k, nbr, i, d, j)
+        if k_hi != 0.0:
+            cols[count] = nbr[i, 2 * d + 1]
+            vals[count] = -tau * k_hi * inv_h2[d]
+            count += 1
+        if k_lo != 0.0:
+            cols[count] = nbr[i, 2 * d]
+            vals[count] = -tau * k_lo * inv_h2[d]
+            count += 1
+        diag += (k_hi + k_lo) * inv_h2[d]
+    cols[count] = i
+    vals[count] = 1.0 + tau * diag
+    count += 1
+    for a in range(1, count):  # insertion sort of the row by column
+        c, v = cols[a], vals[a]
+        b = a - 1
+        while b >= 0 and cols[b] > c:
+            cols[b + 1] = cols[b]
+            vals[b + 1] = vals[b]
+            b -= 1
+        cols[b + 1] = c
+        vals[b + 1] = v
+    return count
+
+
+@nb.njit(parallel=True, cache=True)
 def frozen_matrix(nbr, inv_h2, k, j, tau, indptr, indices, data):
     """CSR rows of ``I + tau (D - K)`` for channel j: the frozen operator with the extension
     replaced by the identity (a symmetric M-matrix: a face's coefficient serves both its nodes). It
@@ -126,47 +158,31 @@ def frozen_matrix(nbr, inv_h2, k, j, tau, indptr, indices, data):
     node of a face only would break the symmetry): a preconditioner, not the operator.
 
     indptr (N + 1,), indices and data (N (2n + 1),) are filled; returns the number of entries.
-    Columns are sorted within a row. Sequential: the entries' order fixes the multigrid setup.
+    Columns are sorted within a row. The rows' sizes first, then each row in its place: the
+    entries and their order (which fixes the multigrid setup's sums) do not depend on the threads.
     """
     n_pts = nbr.shape[0]
-    n = inv_h2.size
-    cols = np.empty(2 * n + 1, dtype=indices.dtype)
-    vals = np.empty(2 * n + 1)
-    nnz = 0
+    width = 2 * inv_h2.size + 1
+    n_chunks, size = chunk_bounds(n_pts)
+    for c in nb.prange(n_chunks):
+        for i in range(c * size, min(n_pts, (c + 1) * size)):
+            count = 1
+            for d in range(inv_h2.size):
+                count += (k[i, d, j] != 0.0) + (_low_face(k, nbr, i, d, j) != 0.0)
+            indptr[i + 1] = count
     indptr[0] = 0
     for i in range(n_pts):
-        count = 0
-        diag = 0.0
-        for d in range(n):
-            k_hi = k[i, d, j]
-            k_lo = _low_face(k, nbr, i, d, j)
-            if k_hi != 0.0:
-                cols[count] = nbr[i, 2 * d + 1]
-                vals[count] = -tau * k_hi * inv_h2[d]
-                count += 1
-            if k_lo != 0.0:
-                cols[count] = nbr[i, 2 * d]
-                vals[count] = -tau * k_lo * inv_h2[d]
-                count += 1
-            diag += (k_hi + k_lo) * inv_h2[d]
-        cols[count] = i
-        vals[count] = 1.0 + tau * diag
-        count += 1
-        for a in range(1, count):  # insertion sort of the row by column
-            c, v = cols[a], vals[a]
-            b = a - 1
-            while b >= 0 and cols[b] > c:
-                cols[b + 1] = cols[b]
-                vals[b + 1] = vals[b]
-                b -= 1
-            cols[b + 1] = c
-            vals[b + 1] = v
-        for a in range(count):
-            indices[nnz] = cols[a]
-            data[nnz] = vals[a]
-            nnz += 1
-        indptr[i + 1] = nnz
-    return nnz
+        indptr[i + 1] += indptr[i]
+    for c in nb.prange(n_chunks):
+        cols = np.empty(width, dtype=indices.dtype)
+        vals = np.empty(width)
+        for i in range(c * size, min(n_pts, (c + 1) * size)):
+            count = _matrix_row(nbr, inv_h2, k, j, tau, i, cols, vals)
+            start = indptr[i]
+            for a in range(count):
+                indices[start + a] = cols[a]
+                data[start + a] = vals[a]
+    return indptr[n_pts]
 
 
 @nb.njit(parallel=True, cache=True)
