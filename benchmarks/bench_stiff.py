@@ -17,7 +17,7 @@ cortex
     step, at least 8 times the run's steps), or, with --implicit-reference, semi-implicit steps
     eight times shorter with a 1e-8 solver tolerance (for epsilon 1e-3 at fine spacings, where
     the explicit run takes hours), or none with --no-reference (timings and iterations alone: at the
-    default spacing both references take hours). --preconditioner: BiCGStab's, for the semi-implicit
+    default spacing both references take hours). --preconditioner: the solves', for the semi-implicit
     runs and their references (default multigrid; several: every semi-implicit flow runs with each).
     --flows: a subset of the four (the ratios to Beltrami need Beltrami's run); --repeats: repeated
     runs after the first (their median is "repeated"; all are in the JSON), for comparing two
@@ -79,8 +79,14 @@ def _load():
 
 
 def _krylov(res):
-    """BiCGStab iterations of a semi-implicit run (0 for the other schemes)."""
+    """Krylov iterations of a semi-implicit run (GMRES's with multigrid, BiCGStab's with Jacobi; 0 for the
+    other schemes)."""
     return int(np.sum(res.diagnostics.get("iterations", 0)))
+
+
+def _products(res):
+    """Operator products of a semi-implicit run's solves (0 for the other schemes)."""
+    return int(np.sum(res.diagnostics.get("products", 0)))
 
 
 def _solves(res):
@@ -208,7 +214,8 @@ def _cortex_row(ls, bm, u0, thickness, flow, label, time_, res, seconds, repeats
         "band_points": len(bm),
         "scheme": res.scheme, "preconditioner": preconditioner if semi else None,
         "preconditioner_extension": extension, "steps": res.steps,
-        "stages": res.stages, "krylov_iterations": _krylov(res), "solves": _solves(res), "seconds": seconds,
+        "stages": res.stages, "krylov_iterations": _krylov(res), "products": _products(res),
+        "solves": _solves(res), "seconds": seconds,
         "repeat_seconds": float(np.median(repeats_seconds)), "repeats_seconds": repeats_seconds,
         "euler_steps": res.diagnostics.get("euler_steps", np.zeros(0)).tolist(),
         "error_vs_reference": error, "reference": ref_label,
@@ -241,8 +248,8 @@ def sphere(h=0.05, t=0.02, sigma=0.2, eps=1e-2):
         seconds, res = _timed(cf.regularize, bm, u0, flow, t, record_energy=False, **kw)
         got = bm.sample(res.u, points, bounded=res.limited)[:, 0]
         rows.append({"case": "sphere", "method": label, "h": h, "band_points": len(bm), "steps": res.steps,
-                     "stages": res.stages, "krylov_iterations": _krylov(res), "solves": _solves(res),
-                     "seconds": seconds,
+                     "stages": res.stages, "krylov_iterations": _krylov(res), "products": _products(res),
+                     "solves": _solves(res), "seconds": seconds,
                      "ns_per_node": 1e9 * seconds / len(bm),
                      "error_vs_reference": float(np.linalg.norm(got - ref) / change), "load": _load()})
         print(_row(rows[-1]), flush=True)
@@ -371,7 +378,8 @@ def _row(r):
         return (f"{r['flow']:<16} {r['scheme']:<13} {r['preconditioner'] or '':<9} "
                 f"{'cubic E ' if r['preconditioner_extension'] == 'cubic' else '':<8}{r['steps']:>3} steps x "
                 f"{r['stages']:>2} "
-                f"(krylov {r['krylov_iterations']:>4} in {r['solves']:>2} solves)  {r['seconds']:7.1f} s "
+                f"(krylov {r['krylov_iterations']:>4}, {r['products']:>4} products, in {r['solves']:>2} solves)  "
+                f"{r['seconds']:7.1f} s "
                 f"(repeated {' '.join(f'{x:.1f}' for x in r['repeats_seconds'])} s)  "
                 + ("" if r["reference"] is None else f"error {r['error_vs_reference']:.3f} vs {r['reference']} "
                    f"({r['reference_steps']} steps, {r['reference_seconds']:.0f} s)  ")
@@ -392,8 +400,8 @@ def main(argv=None):
     parser.add_argument("--spacing", type=float, default=0.75, help="grid spacing in mm (range case: 1.5)")
     parser.add_argument("--time", type=float, default=None, help="flow time (default 4, linear case 100)")
     parser.add_argument("--preconditioner", choices=PRECONDITIONERS, nargs="+", default=[DEFAULT_PRECONDITIONER],
-                        help="cortex case: BiCGStab's preconditioner(s) in the semi-implicit runs (each flow "
-                             "runs with each, in the same process)")
+                        help="cortex case: the preconditioner(s), and with each its Krylov method, in the "
+                             "semi-implicit runs (each flow runs with each, in the same process)")
     parser.add_argument("--implicit-reference", action="store_true",
                         help="reference of the semi-implicit flows: 8x shorter semi-implicit steps (see the docstring)")
     parser.add_argument("--no-reference", action="store_true",

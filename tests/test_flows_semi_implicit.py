@@ -118,6 +118,35 @@ def test_a_step_solves_the_frozen_system_to_the_solver_tolerance(preconditioner)
     assert np.max(np.abs(x[:, 0] - exact)) <= 1e-4 * np.max(np.abs(exact))
 
 
+def test_gmres_restarted_solves_each_channel_to_the_tolerance(monkeypatch):
+    """Restarted every 2 iterations, with two channels that converge at different iterations (a noisy
+    cap and a smooth field), GMRES still reaches the tolerance of each, against a dense direct solve
+    of each channel's frozen system."""
+    from cortexflow.flows import semi_implicit
+    from cortexflow.flows.semi_implicit import LaggedDiffusivity
+
+    bm = cf.BandedManifold.from_implicit(SPHERE, 0.25, [-1.5] * 3, [1.5] * 3)
+    smooth = bm.extend(bm.extend_function(lambda x: x[:, 0] * x[:, 1]))
+    u = np.column_stack([_noisy_cap(bm), smooth])
+    dt, n = 0.01, len(bm)
+    solver = LaggedDiffusivity(ClosestPointOperator(bm, cf.TotalVariation(1e-3), 2), 1e-6, 300, "multigrid")
+    x_full, its_full = solver.step(u, None, dt, None, 1)
+    monkeypatch.setattr(semi_implicit, "RESTART", 2)
+    x, its = solver.step(u, None, dt, None, 1)
+    assert its > 2 * semi_implicit.RESTART and its <= 2 * its_full, (its, its_full)
+    e, column = np.zeros((n, 2)), np.empty((n, 2))
+    systems = np.empty((2, n, n))
+    for j in range(n):
+        e[:] = 0.0
+        e[j] = 1.0
+        systems[:, :, j] = solver._apply(e, dt, column).T
+    for channel in range(2):
+        exact = np.linalg.solve(systems[channel], u[:, channel])
+        change = np.linalg.norm(exact - u[:, channel])
+        assert np.linalg.norm(x[:, channel] - exact) <= 2e-5 * change, channel  # measured 4e-7 to 8e-7
+        assert np.linalg.norm(x_full[:, channel] - exact) <= 2e-5 * change, channel
+
+
 def test_multigrid_iterations_grow_less_than_jacobis_with_one_over_epsilon_where_flat_data_meet_edges(sphere_band):
     """A cap on a field that is exactly flat on a third of the sphere (the medial wall's case): the
     face coefficients there are 1/epsilon. Multigrid (which sees the extension) takes a fraction of
@@ -288,9 +317,12 @@ def test_semi_implicit_keeps_tv_sharper_than_heat(sphere_band):
 def test_errors_name_the_flow_the_step_and_the_residual(sphere_band):
     bm = sphere_band
     u0 = _noisy_cap(bm)
-    with pytest.raises(SolverError, match=r"semi-implicit step 1 of the tv flow did not converge: relative residual "
-                                          r"[0-9.e-]+ \(to that of no step; channel 0\) after 1 BiCGStab iterations"):
-        cf.regularize(bm, u0, cf.TotalVariation(1e-2), 0.02, solver_tol=1e-12, max_iterations=1)
+    for preconditioner, krylov in (("multigrid", "GMRES"), ("jacobi", "BiCGStab")):
+        with pytest.raises(SolverError, match=r"semi-implicit step 1 of the tv flow did not converge: relative "
+                                              rf"residual [0-9.e-]+ \(to that of no step; channel 0\) after 1 {krylov} "
+                                              r"iterations"):
+            cf.regularize(bm, u0, cf.TotalVariation(1e-2), 0.02, solver_tol=1e-12, max_iterations=1,
+                          preconditioner=preconditioner)
     with pytest.raises(ValueError, match="epsilon must be at least 1.5e-154"):
         cf.TotalVariation(1e-300)
     underflowing = cf.TotalVariation(1e-2)

@@ -279,11 +279,12 @@ class SemiImplicit(Integrator):
     tol : float in (0, 1)
         Relative residual of every step's linear solve.
     max_iterations : int >= 1
-        BiCGStab iterations allowed per solve before :class:`~.semi_implicit.SolverError`.
+        Krylov iterations allowed per solve before :class:`~.semi_implicit.SolverError` (GMRES's, one
+        operator product each, with multigrid; BiCGStab's, two each, with Jacobi).
     max_stages : int >= 2
         Sets the default step (above).
     preconditioner : {"jacobi", "multigrid"}
-        BiCGStab's preconditioner (:mod:`.semi_implicit`).
+        The solves' preconditioner, and with it their Krylov method (:mod:`.semi_implicit`).
     """
 
     name = "semi-implicit"
@@ -349,7 +350,8 @@ class SemiImplicit(Integrator):
         out[...] = x
 
     def diagnostics(self):
-        return {"iterations": np.asarray(self.iterations, dtype=int),
+        iterations = np.asarray(self.iterations, dtype=int)
+        return {"iterations": iterations, "products": iterations * self._solver.products_per_iteration,
                 "euler_steps": np.asarray(self.euler_steps, dtype=int)}
 
 

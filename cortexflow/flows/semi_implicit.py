@@ -14,8 +14,8 @@ then BDF2 steps with the coefficients of the extrapolated state ``2 u^n - u^{n-1
 
     (I - 2/3 dt A(k*)) u^{n+1} = (4 u^n - u^{n-1}) / 3,
 
-solved matrix-free by BiCGStab (the operator is not symmetric: the extension E is not),
-channel by channel, from the extrapolation ``2 u^n - u^{n-1}``, until the residual is ``tol``
+solved matrix-free by a Krylov method (the operator is not symmetric: the extension E is not;
+below), channel by channel, from the extrapolation ``2 u^n - u^{n-1}``, until the residual is ``tol``
 times that of taking no step (``x = u^n``): the error bound is on the step's change, so it does
 not depend on the data's offset (relative to ``|b|`` it did: data far from zero then stopped
 at the extrapolation without one iteration). With ``Dt = I + tau D`` and ``M = I + tau (D - K)``
@@ -26,7 +26,7 @@ the system is exactly
 so on data constant along the normals (``E x = x``) it is ``M``, the graph Laplacian of the face
 coefficients on the band (a symmetric M-matrix whose contrast, ``epsilon^(p-2)`` on flat data
 against O(1) at edges, a diagonal does not absorb), and on what E removes it is the diagonal ``Dt``.
-BiCGStab iterates on the extended unknown ``y = E x``: the system is ``Dt x = b + tau K y``, so
+The Krylov method iterates on the extended unknown ``y = E x``: the system is ``Dt x = b + tau K y``, so
 
     B y = y - E Dt^-1 tau K y = E Dt^-1 b,    x = Dt^-1 (b + tau K y),
 
@@ -50,6 +50,14 @@ coarsest level. Multigrid of ``M`` alone (E replaced by the identity) gained lit
 vectors vary along the normals, where ``M`` is nearly the identity and the system is ``Dt``. The
 same preconditioner on the system in x, ``P^-1 z = Dt^-1 z + E (V z - Dt^-1 z)``, took a fifth to
 three quarters more iterations (docs/benchmarks.md, docs/math.md).
+The Krylov method goes with the preconditioner. With multigrid a solve takes a few iterations, and
+right-preconditioned GMRES (Saad and Schultz), restarted every :data:`RESTART` iterations, needs
+about 0.7 times BiCGStab's operator products for them (one product and one preconditioner per
+iteration, against two of each): its residual is the smallest over the Krylov space, and the
+residual's direction, kept by one Givens rotation per iteration, gives the test on the system in x
+without an extension. With Jacobi a solve takes hundreds of iterations, which a short restarted
+basis stalls on (on the sphere test's flat third at epsilon 1e-4, GMRES(10) took 2.4 times
+BiCGStab's products), so Jacobi keeps BiCGStab's short recurrence.
 Both schemes are unconditionally stable. Implicit Euler decreases the energy when solved exactly for
 p <= 2 (``(s + eps^2)^(p/2)`` is concave in ``s = |Du|^2``: the frozen quadratic energy
 majorises the true one) and, with a bounded extension, keeps the range (its weights are a
@@ -76,6 +84,7 @@ import weakref
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.linalg import solve_triangular
 
 from ..kernels import implicit, multigrid
 from .contacts import contact_closure, contact_links
@@ -86,6 +95,8 @@ __all__ = ["LaggedDiffusivity", "SolverError", "DEFAULT_TOLERANCE", "DEFAULT_MAX
 DEFAULT_TOLERANCE = 1e-2
 DEFAULT_MAX_ITERATIONS = 300
 DEFAULT_PRECONDITIONER = "multigrid"
+#: GMRES's restart: the most Arnoldi vectors kept per channel (each a band vector: memory)
+RESTART = 10
 #: BiCGStab's preconditioners (``regularize(preconditioner=...)``)
 PRECONDITIONERS = ("jacobi", "multigrid")
 #: the multigrid hierarchy stops coarsening at this many nodes (solved there by SuperLU)
@@ -114,9 +125,10 @@ class LaggedDiffusivity:
     tol : float
         Residual per channel that ends a solve, relative to the residual of taking no step.
     max_iterations : int
-        BiCGStab iterations (two operator applications each) before :class:`SolverError`.
+        Krylov iterations before :class:`SolverError`: GMRES's (one operator product each) with
+        multigrid, BiCGStab's (two each) with Jacobi (:attr:`products_per_iteration`).
     preconditioner : {"jacobi", "multigrid"}
-        BiCGStab's preconditioner (above).
+        The preconditioner (above), and with it the Krylov method.
     """
 
     def __init__(self, op, tol: float = DEFAULT_TOLERANCE, max_iterations: int = DEFAULT_MAX_ITERATIONS,
@@ -129,6 +141,11 @@ class LaggedDiffusivity:
                              f"got {preconditioner!r}")
         self.op, self.tol, self.max_iterations = op, float(tol), int(max_iterations)
         self.preconditioner = preconditioner
+        # multigrid's few iterations fit a short GMRES basis, where it needs fewer products than
+        # BiCGStab; Jacobi's hundreds need BiCGStab's short recurrence (restarted GMRES stagnates)
+        self._krylov = self._gmres if preconditioner == "multigrid" else self._bicgstab
+        self.krylov = "GMRES" if preconditioner == "multigrid" else "BiCGStab"
+        self.products_per_iteration = 1 if preconditioner == "multigrid" else 2
         domain = op.domain
         self.nbr = domain.neighbors
         self.links = contact_links(domain)
@@ -210,14 +227,14 @@ class LaggedDiffusivity:
         self._setup(tau, active, step)
         self._system = (b, tau)
         x = guess.copy()
-        iterations, residual = self._bicgstab(b, x, y, current, tau, active, self.tol)
+        iterations, residual = self._krylov(b, x, y, current, tau, active, self.tol)
         if np.any(residual > self.tol) or not np.all(np.isfinite(residual)):
             worst = int(np.nanargmax(np.where(np.isfinite(residual), residual, np.inf)))
             raise SolverError(
                 f"regularize: the semi-implicit step {step} of the {self.op.flow.name} flow did not converge: "
                 f"relative residual {residual[worst]:.3g} (to that of no step; channel {worst}) after {iterations} "
-                f"BiCGStab iterations, tolerance {self.tol:.3g}; use a smaller dt, a larger tolerance or more "
-                f"iterations")
+                f"{self.krylov} iterations, tolerance {self.tol:.3g}; use a "
+                f"smaller dt, a larger tolerance or more iterations")
         return x, iterations
 
     def refine(self, x, current, channels, factor: float):
@@ -226,7 +243,7 @@ class LaggedDiffusivity:
         b, tau = self._system
         start = x.copy()
         y = self.op.domain.extend(x)
-        iterations, residual = self._bicgstab(b, x, y, current, tau, np.asarray(channels, bool), self.tol * factor)
+        iterations, residual = self._krylov(b, x, y, current, tau, np.asarray(channels, bool), self.tol * factor)
         missed = ~(residual <= self.tol * factor)
         x[:, missed] = start[:, missed]
         return iterations
@@ -326,6 +343,97 @@ class LaggedDiffusivity:
         solved = self._solution(b, y, tau, t)
         x[:, channels] = solved[:, channels]
         return iterations, residual
+
+    def _gmres(self, b, x, y, current, tau, channels, tol):
+        """Right-preconditioned GMRES restarted every :data:`RESTART` iterations, every channel its own
+        Arnoldi basis; x holds the guess and the result (of the ``channels`` solved; the others are left),
+        y the guess's extension (modified), until the relative residual is ``tol`` or the iterations run
+        out. Returns the iterations and each channel's relative residual (0 if not solved).
+
+        It solves for y = E x: with ``Dt x = b + tau K E x``, ``B y = y - E Dt^-1 tau K y = E Dt^-1 b``
+        (one extension per product, as ``I - tau A``), then ``x = Dt^-1 (b + tau K y)``. The residual of
+        x in ``(I - tau A) x = b`` is then ``tau K`` times B's residual, so the stopping test is on the
+        system in x, as if it were solved directly. An iteration is one product and one preconditioner
+        application (BiCGStab's took two of each, and about 1.4 times GMRES's products in all)."""
+        t = self._apply(current, tau, np.empty_like(b))  # t (a work vector below) first holds
+        np.subtract(b, t, out=t)  # the residual of taking no step
+        # floored at rounding of b: on a constant channel (E reproduces constants to rounding) it is
+        # rounding itself, and a tolerance relative to it could not be met
+        scale = np.maximum(np.sqrt(_dots(t, t)), 1e-12 * np.sqrt(_dots(b, b)))
+        scale[scale == 0] = 1.0
+        iterations = 0
+        while True:  # a restart: B's residual at y, E Dt^-1 b - B y = E x(y) - y, one extension
+            r = self.op.domain.extend(self._solution(b, y, tau, t), np.empty_like(b))
+            r -= y
+            residual = self._residual(r, tau, channels, scale, t)
+            active = residual > tol  # converged channels keep their x
+            if not np.any(active) or iterations >= self.max_iterations:
+                break
+            cycle, reached, correction = self._arnoldi(r, tau, channels, active, scale, tol, t,
+                                                       min(RESTART, self.max_iterations - iterations))
+            iterations += cycle
+            residual = np.where(active, reached, residual)
+            y += self._precondition(correction, active, correction)
+            if np.all(residual <= tol):
+                break
+        solved = self._solution(b, y, tau, t)
+        x[:, channels] = solved[:, channels]
+        return iterations, residual
+
+    def _arnoldi(self, r, tau, channels, active, scale, tol, work, size):
+        """One GMRES cycle of at most ``size`` iterations from B's residual r (overwritten: the first basis
+        vector) for the ``active`` channels. Returns the iterations, each channel's relative residual and
+        the combination of the basis vectors whose preconditioned image is y's correction.
+
+        The Hessenberg columns are turned triangular by Givens rotations as they come (Saad and Schultz),
+        so ``|g[j+1]|`` is B's residual norm after j + 1 iterations, and B's residual is ``g[j+1]`` times
+        the unit vector ``direction`` (``V Q^T e_{j+1}``, updated by one rotation per iteration): the test
+        on the system in x, ``tau K`` of it, costs one coupling per iteration and no extension."""
+        m = r.shape[1]
+        beta = np.sqrt(_dots(r, r))
+        r /= np.where(beta > 0, beta, 1.0)
+        basis = [r]
+        triangular = np.zeros((size + 1, size, m))  # the Hessenberg matrix, rotated column by column
+        cosines, sines = np.ones((size, m)), np.zeros((size, m))
+        g = np.zeros((size + 1, m))
+        g[0] = beta
+        direction = r.copy()
+        z = np.empty_like(r)
+        live = active.copy()
+        used = np.zeros(m, int)  # the basis vectors of each channel's solution
+        residual = np.zeros(m)
+        for j in range(size):
+            w = self._matvec(self._precondition(basis[j], live, z), tau, np.empty_like(r))
+            h = triangular[:, j]
+            for i in range(j + 1):  # modified Gram-Schmidt
+                h[i] = _dots(w, basis[i])
+                w -= h[i] * basis[i]
+            h[j + 1] = np.sqrt(_dots(w, w))
+            w /= np.where(h[j + 1] > 0, h[j + 1], 1.0)  # 0 where a channel is done (its z is 0)
+            basis.append(w)
+            for i in range(j):
+                h[i], h[i + 1] = cosines[i] * h[i] + sines[i] * h[i + 1], cosines[i] * h[i + 1] - sines[i] * h[i]
+            norm = np.hypot(h[j], h[j + 1])
+            safe = np.where(norm > 0, norm, 1.0)
+            cosines[j], sines[j] = np.where(norm > 0, h[j] / safe, 1.0), h[j + 1] / safe
+            h[j], h[j + 1] = norm, 0.0
+            g[j + 1], g[j] = -sines[j] * g[j], cosines[j] * g[j]
+            direction *= -sines[j]
+            direction += cosines[j] * w
+            reached = self._residual(direction, tau, channels, scale, work) * np.abs(g[j + 1])
+            used[live] = j + 1
+            residual[live] = reached[live]
+            live &= reached > tol
+            if not np.any(live):
+                break
+        coefficients = np.zeros((int(used.max()), m))
+        for channel in np.flatnonzero(used):
+            n = used[channel]
+            coefficients[:n, channel] = solve_triangular(triangular[:n, :n, channel], g[:n, channel])
+        correction = coefficients[0] * basis[0]
+        for i in range(1, len(coefficients)):
+            correction += coefficients[i] * basis[i]
+        return j + 1, residual, correction
 
     def _solution(self, b, y, tau, out):
         """out = x(y) = Dt^-1 (b + tau K y): the unknown x of an extended unknown y."""

@@ -78,7 +78,8 @@ class FlowResult:
         The largest amount the limiter's clip removed from a value after a step.
     diagnostics : dict
         The integrator's (:meth:`~cortexflow.flows.integrators.Integrator.diagnostics`):
-        semi-implicit: ``iterations`` (BiCGStab iterations of every solve) and
+        semi-implicit: ``iterations`` (the Krylov iterations of every solve: GMRES's with
+        multigrid, BiCGStab's with Jacobi), ``products`` (their operator products) and
         ``euler_steps`` (the steps taken by implicit Euler); else empty.
     """
 
@@ -206,13 +207,14 @@ def regularize(domain: Domain, u0, flow: Flow, time: float, *, scheme=None, dt: 
     solver_tol, max_iterations : float, int
         Semi-implicit scheme: residual of every step's linear solve relative to that of
         taking no step (a bound on the error of the step's change), and the
-        BiCGStab iterations allowed before :class:`~cortexflow.flows.semi_implicit.SolverError`.
+        Krylov iterations allowed before :class:`~cortexflow.flows.semi_implicit.SolverError`.
     preconditioner : {"jacobi", "multigrid"}
-        Semi-implicit scheme: BiCGStab's preconditioner. "multigrid" (the default: a V-cycle of
-        aggregation multigrid on the data constant along the normals, the diagonal on the rest)
-        keeps the iterations from growing with 1/epsilon where flat data meet edges and as the grid
-        is refined (on a cortex at 0.75 mm, TV in 0.55-0.7 times Jacobi's seconds); "jacobi" costs
-        less per iteration and memory where its iterations stay few (coarse grids, p near 2).
+        Semi-implicit scheme: the solves' preconditioner, and with it their Krylov method.
+        "multigrid" (the default: a V-cycle of aggregation multigrid on the data constant along the
+        normals, the diagonal on the rest, under restarted GMRES) keeps the iterations from growing
+        with 1/epsilon where flat data meet edges and as the grid is refined (on a cortex at 0.75 mm,
+        TV in 0.55-0.7 times Jacobi's seconds); "jacobi" (under BiCGStab) costs less per iteration and
+        memory where its iterations stay few (coarse grids, p near 2).
     chebyshev_tol : float
         Chebyshev scheme: bound on the neglected coefficients (the error on the spectrum).
 
