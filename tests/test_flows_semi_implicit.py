@@ -118,6 +118,21 @@ def test_a_step_solves_the_frozen_system_to_the_solver_tolerance(preconditioner)
     assert np.max(np.abs(x[:, 0] - exact)) <= 1e-4 * np.max(np.abs(exact))
 
 
+def test_the_solves_inner_products_give_a_channel_the_same_bits_alone_or_among_others():
+    from cortexflow.kernels import vectors
+
+    rng = np.random.default_rng(3)
+    a, b = rng.standard_normal((100_003, 5)), rng.standard_normal((100_003, 5))
+    together = vectors.dots(a, b, np.empty(5))
+    for j in range(5):
+        alone = vectors.dots(np.ascontiguousarray(a[:, j:j + 1]), np.ascontiguousarray(b[:, j:j + 1]), np.empty(1))
+        assert alone[0] == together[j]
+        assert abs(together[j] - np.sum(a[:, j] * b[:, j])) <= 1e-12 * np.sum(np.abs(a[:, j] * b[:, j]))
+    w = a.copy()
+    vectors.subtract_scaled(w, together, b)
+    assert np.array_equal(w, a - together * b)
+
+
 def test_gmres_restarted_solves_each_channel_to_the_tolerance(monkeypatch):
     """Restarted every 2 iterations, with two channels that converge at different iterations (a noisy
     cap and a smooth field), GMRES still reaches the tolerance of each, against a dense direct solve
@@ -150,7 +165,7 @@ def test_gmres_restarted_solves_each_channel_to_the_tolerance(monkeypatch):
 def test_multigrid_iterations_grow_less_than_jacobis_with_one_over_epsilon_where_flat_data_meet_edges(sphere_band):
     """A cap on a field that is exactly flat on a third of the sphere (the medial wall's case): the
     face coefficients there are 1/epsilon. Multigrid (which sees the extension) takes a fraction of
-    Jacobi's iterations, and its iterations grow less with 1/epsilon."""
+    Jacobi's operator products, and its products grow less with 1/epsilon."""
     bm = sphere_band
     u0 = bm.extend(bm.extend_function(lambda x: (x[:, 2] > 0.3).astype(float) + np.where(
         x[:, 2] < -0.2, 0.0, 0.2 * np.sin(7 * x[:, 0]) * np.cos(5 * x[:, 1]))))
@@ -159,10 +174,10 @@ def test_multigrid_iterations_grow_less_than_jacobis_with_one_over_epsilon_where
         for eps in (1e-2, 1e-4):
             res = cf.regularize(bm, u0, cf.TotalVariation(eps), 0.02, record_energy=False, preconditioner=pre,
                                 max_iterations=1000, solver_tol=1e-3)
-            its[pre, eps] = res.diagnostics["iterations"].sum()
+            its[pre, eps] = res.diagnostics["products"].sum()
     growth = {pre: its[pre, 1e-4] / its[pre, 1e-2] for pre in ("jacobi", "multigrid")}
-    # measured: Jacobi 160 and 441 iterations, multigrid 32 and 65 (growth 2.8 and 2.0); 31 and 56 with the cubic
-    # extension in the preconditioner (before the multilinear one; Jacobi 160 and 430 then)
+    # measured: Jacobi (BiCGStab) 320 and 882 products, multigrid (GMRES) 48 and 96 (growth 2.8 and 2.0); under
+    # BiCGStab multigrid took 64 and 130 (62 and 112 with the cubic extension in the preconditioner)
     assert its["multigrid", 1e-2] < 0.4 * its["jacobi", 1e-2], its
     assert its["multigrid", 1e-4] < 0.3 * its["jacobi", 1e-4], its
     assert growth["multigrid"] < growth["jacobi"], its

@@ -86,7 +86,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.linalg import solve_triangular
 
-from ..kernels import implicit, multigrid
+from ..kernels import implicit, multigrid, vectors
 from .contacts import contact_closure, contact_links
 
 __all__ = ["LaggedDiffusivity", "SolverError", "DEFAULT_TOLERANCE", "DEFAULT_MAX_ITERATIONS", "DEFAULT_PRECONDITIONER",
@@ -97,6 +97,8 @@ DEFAULT_MAX_ITERATIONS = 300
 DEFAULT_PRECONDITIONER = "multigrid"
 #: GMRES's restart: the most Arnoldi vectors kept per channel (each a band vector: memory)
 RESTART = 10
+#: GMRES skips the test on the system in x while its estimate is this many tolerances away
+FAR = 4.0
 #: BiCGStab's preconditioners (``regularize(preconditioner=...)``)
 PRECONDITIONERS = ("jacobi", "multigrid")
 #: the multigrid hierarchy stops coarsening at this many nodes (solved there by SuperLU)
@@ -109,10 +111,10 @@ class SolverError(FloatingPointError):
 
 
 def _dots(a, b):
-    """Per-channel inner products without BLAS (see ClosestPointOperator.spectral_radius), each a
-    1-D pairwise sum: deterministic, and the same bits whether a channel is solved alone or with
-    others (a sum over axis 0 of an (N, m) array adds the rows in order instead)."""
-    return np.array([np.sum(a[:, j] * b[:, j]) for j in range(a.shape[1])])
+    """Per-channel inner products without BLAS (see ClosestPointOperator.spectral_radius), summed in
+    a fixed order (:func:`.kernels.vectors.dots`): the same bits whatever the threads and whether a
+    channel is solved alone or with others."""
+    return vectors.dots(a, b, np.empty(a.shape[1]))
 
 
 class LaggedDiffusivity:
@@ -159,6 +161,10 @@ class LaggedDiffusivity:
         self.av = np.empty(shape)
         self.zero = np.zeros(shape)  # the frozen operator's diagonal term left out (its coupling alone)
         self._cycles = [None] * shape[1]  # a multigrid V-cycle per channel
+        # the preconditioner's cycled columns and one channel's right-hand side and cycle, reused: fresh
+        # arrays of this size cost their page faults at every application
+        self._cycled = ((np.empty(shape), np.empty(shape[0]), np.empty(shape[0])) if preconditioner == "multigrid"
+                        else None)
 
     def _apply(self, x, tau, out):
         """out = (I - tau A(k)) x, with the plain extension (the bounded one's clip is frozen in b)."""
@@ -280,9 +286,11 @@ class LaggedDiffusivity:
         if self.preconditioner == "jacobi":
             out[...] = z
         else:
-            cycled = np.zeros_like(z)
+            cycled, rhs, result = self._cycled
+            cycled[:, ~active] = 0.0
             for j in np.flatnonzero(active):
-                cycled[:, j] = self._cycles[j](self.diag[:, j] * z[:, j]) - z[:, j]
+                np.multiply(self.diag[:, j], z[:, j], out=rhs)
+                np.subtract(self._cycles[j](rhs, result), z[:, j], out=cycled[:, j])
             np.add(z, self.op.domain.extend_multilinear(cycled, self.ext), out=out)
         out[:, ~active] = 0.0
         return out
@@ -304,14 +312,9 @@ class LaggedDiffusivity:
         x in ``(I - tau A) x = b`` is then ``tau K`` times B's residual, so the stopping test is on the
         system in x, as if it were solved directly."""
         m = b.shape[1]
-        t = self._apply(current, tau, np.empty_like(b))  # t (a work vector below) first holds
-        np.subtract(b, t, out=t)  # the residual of taking no step
-        # floored at rounding of b: on a constant channel (E reproduces constants to rounding) it is
-        # rounding itself, and a tolerance relative to it could not be met
-        scale = np.maximum(np.sqrt(_dots(t, t)), 1e-12 * np.sqrt(_dots(b, b)))
-        scale[scale == 0] = 1.0
-        r = self.op.domain.extend(self._solution(b, y, tau, t), np.empty_like(b))  # E Dt^-1 b - B y = E x(y) - y:
-        r -= y  # one extension
+        t = np.empty_like(b)  # a work vector
+        scale = self._no_step_scale(b, current, tau, t)
+        r = self._extended_residual(b, y, tau, t)
         r_hat = r.copy()
         rho, alpha, omega = np.ones(m), np.ones(m), np.ones(m)
         v = np.zeros_like(b)
@@ -355,16 +358,11 @@ class LaggedDiffusivity:
         x in ``(I - tau A) x = b`` is then ``tau K`` times B's residual, so the stopping test is on the
         system in x, as if it were solved directly. An iteration is one product and one preconditioner
         application (BiCGStab's took two of each, and about 1.4 times GMRES's products in all)."""
-        t = self._apply(current, tau, np.empty_like(b))  # t (a work vector below) first holds
-        np.subtract(b, t, out=t)  # the residual of taking no step
-        # floored at rounding of b: on a constant channel (E reproduces constants to rounding) it is
-        # rounding itself, and a tolerance relative to it could not be met
-        scale = np.maximum(np.sqrt(_dots(t, t)), 1e-12 * np.sqrt(_dots(b, b)))
-        scale[scale == 0] = 1.0
+        t = np.empty_like(b)  # a work vector
+        scale = self._no_step_scale(b, current, tau, t)
         iterations = 0
-        while True:  # a restart: B's residual at y, E Dt^-1 b - B y = E x(y) - y, one extension
-            r = self.op.domain.extend(self._solution(b, y, tau, t), np.empty_like(b))
-            r -= y
+        while True:  # a (re)start from B's residual at y
+            r = self._extended_residual(b, y, tau, t)
             residual = self._residual(r, tau, channels, scale, t)
             active = residual > tol  # converged channels keep their x
             if not np.any(active) or iterations >= self.max_iterations:
@@ -401,13 +399,14 @@ class LaggedDiffusivity:
         z = np.empty_like(r)
         live = active.copy()
         used = np.zeros(m, int)  # the basis vectors of each channel's solution
+        factor = np.full(m, np.nan)  # ||tau K direction|| / scale at the last test (none yet: test)
         residual = np.zeros(m)
         for j in range(size):
             w = self._matvec(self._precondition(basis[j], live, z), tau, np.empty_like(r))
             h = triangular[:, j]
             for i in range(j + 1):  # modified Gram-Schmidt
-                h[i] = _dots(w, basis[i])
-                w -= h[i] * basis[i]
+                vectors.dots(w, basis[i], h[i])
+                vectors.subtract_scaled(w, h[i], basis[i])
             h[j + 1] = np.sqrt(_dots(w, w))
             w /= np.where(h[j + 1] > 0, h[j + 1], 1.0)  # 0 where a channel is done (its z is 0)
             basis.append(w)
@@ -419,11 +418,17 @@ class LaggedDiffusivity:
             h[j], h[j + 1] = norm, 0.0
             g[j + 1], g[j] = -sines[j] * g[j], cosines[j] * g[j]
             direction *= -sines[j]
-            direction += cosines[j] * w
-            reached = self._residual(direction, tau, channels, scale, work) * np.abs(g[j + 1])
-            used[live] = j + 1
-            residual[live] = reached[live]
-            live &= reached > tol
+            vectors.subtract_scaled(direction, -cosines[j], w)
+            # the test costs a coupling: skipped while the last tested ratio ||tau K direction|| / |direction|
+            # predicts a residual of several tolerances (never at the cycle's last iteration)
+            iterated = live.copy()
+            reached = factor * np.abs(g[j + 1])
+            if j == size - 1 or np.any(live & ~(reached > FAR * tol)):
+                factor = np.where(live, self._residual(direction, tau, channels, scale, work), factor)
+                reached = factor * np.abs(g[j + 1])
+                live &= reached > tol
+            used[iterated] = j + 1
+            residual[iterated] = reached[iterated]
             if not np.any(live):
                 break
         coefficients = np.zeros((int(used.max()), m))
@@ -432,8 +437,23 @@ class LaggedDiffusivity:
             coefficients[:n, channel] = solve_triangular(triangular[:n, :n, channel], g[:n, channel])
         correction = coefficients[0] * basis[0]
         for i in range(1, len(coefficients)):
-            correction += coefficients[i] * basis[i]
+            vectors.subtract_scaled(correction, -coefficients[i], basis[i])
         return j + 1, residual, correction
+
+    def _no_step_scale(self, b, current, tau, work):
+        """Each channel's residual of taking no step (x = ``current``), the solves' scale (work is written)."""
+        np.subtract(b, self._apply(current, tau, work), out=work)
+        # floored at rounding of b: on a constant channel (E reproduces constants to rounding) it is
+        # rounding itself, and a tolerance relative to it could not be met
+        scale = np.maximum(np.sqrt(_dots(work, work)), 1e-12 * np.sqrt(_dots(b, b)))
+        scale[scale == 0] = 1.0
+        return scale
+
+    def _extended_residual(self, b, y, tau, work):
+        """B's residual at y, ``E Dt^-1 b - B y = E x(y) - y``: one extension (work is written)."""
+        r = self.op.domain.extend(self._solution(b, y, tau, work), np.empty_like(b))
+        r -= y
+        return r
 
     def _solution(self, b, y, tau, out):
         """out = x(y) = Dt^-1 (b + tau K y): the unknown x of an extended unknown y."""
@@ -506,19 +526,24 @@ class VCycle:
         self.blocks = hierarchy.blocks
         self.matrices = hierarchy.coarse_matrices(A)
         self.coarsest = splu(self.matrices[-1].tocsc())
+        # the coarse levels' iterates and right-hand sides, reused: fresh ones cost their page faults
+        self._coarse = [(np.empty(count), np.empty(count)) for _, count in self.blocks]
 
-    def __call__(self, b):
-        return self._cycle(0, np.ascontiguousarray(b, dtype=float))
+    def __call__(self, b, out=None):
+        """The cycle applied to b (N,), into ``out`` if given (contiguous, overwritten)."""
+        x = np.empty(len(b)) if out is None else out
+        return self._cycle(0, np.ascontiguousarray(b, dtype=float), x)
 
-    def _cycle(self, level, b):
+    def _cycle(self, level, b, x):
         if level == len(self.blocks):
-            return self.coarsest.solve(b)
+            x[:] = self.coarsest.solve(b)
+            return x
         A = self.matrices[level]
-        x = np.zeros_like(b)
+        x[:] = 0.0
         multigrid.gauss_seidel(A.indptr, A.indices, A.data, x, b, True)
-        block, count = self.blocks[level]
-        coarse = np.empty(count)
+        block, _ = self.blocks[level]
+        coarse_x, coarse = self._coarse[level]
         multigrid.restrict_residual(A.indptr, A.indices, A.data, x, b, block, coarse)
-        x += self._cycle(level + 1, coarse)[block]
+        multigrid.prolong_add(x, self._cycle(level + 1, coarse, coarse_x), block)
         multigrid.gauss_seidel(A.indptr, A.indices, A.data, x, b, False)
         return x
