@@ -183,30 +183,72 @@ def test_multigrid_iterations_grow_less_than_jacobis_with_one_over_epsilon_where
     assert growth["multigrid"] < growth["jacobi"], its
 
 
-def test_the_sweeps_are_gauss_seidel_and_the_restriction_sums_the_residual_by_block():
-    """From zero, a forward sweep solves the lower triangle (D + L) x = b and a backward one the upper;
-    the restriction adds b - A x over each block."""
+def _grid_laplacian(seed=4, side=14, keep=0.8):
+    """A 7-point M-matrix on a random subset of a side^3 grid (a band's pattern): its nodes' grid index
+    and the CSR matrix, sorted, int32 indices."""
+    rng = np.random.default_rng(seed)
+    index = np.argwhere(np.ones((side,) * 3, bool))
+    index = index[rng.random(len(index)) < keep]
+    position = {tuple(p): i for i, p in enumerate(index)}
+    rows, cols, vals = [], [], []
+    for i, p in enumerate(index):
+        for axis in range(3):
+            q = p.copy()
+            q[axis] += 1
+            j = position.get(tuple(q))
+            if j is not None:
+                k = rng.uniform(0.01, 100.0)  # TV's contrast
+                rows += [i, j]
+                cols += [j, i]
+                vals += [-k, -k]
+    A = sp.csr_matrix((vals, (rows, cols)), shape=(len(index),) * 2)
+    A = (A + sp.diags(1.0 - np.asarray(A.sum(axis=1)).ravel())).tocsr()
+    A.sort_indices()
+    A.indptr, A.indices = A.indptr.astype(np.int32), A.indices.astype(np.int32)
+    return index, A
+
+
+def test_the_sweeps_are_gauss_seidel_and_the_block_sums_are_bincounts():
+    """From zero, a forward red-black sweep solves the lower triangle (D + L) x = b of the matrix in its
+    colours' order and a backward one the upper, with the same bits on one thread and two; the
+    restriction adds b - A x over each block and the Galerkin sums add A's entries to their coarse
+    entries, both with np.bincount's bits."""
+    import numba
     from scipy.linalg import solve_triangular
 
+    from cortexflow.flows.semi_implicit import Hierarchy
     from cortexflow.kernels import multigrid
 
-    rng = np.random.default_rng(3)
-    n = 300
-    A = sp.random(n, n, density=0.02, random_state=4)
-    A = (A + A.T + 8.0 * sp.eye(n)).tocsr()
-    A.sort_indices()
-    indptr, indices = A.indptr.astype(np.int32), A.indices.astype(np.int32)
-    b = rng.standard_normal(n)
-    dense = A.toarray()
-    for forward, part in ((True, np.tril(dense)), (False, np.triu(dense))):
-        x = np.zeros(n)
-        multigrid.gauss_seidel(indptr, indices, A.data, x, b, forward)
-        assert np.allclose(x, solve_triangular(part, b, lower=forward), rtol=0, atol=1e-12)
-    x = rng.standard_normal(n)
-    block = (np.arange(n) // 7).astype(np.int32)
-    out = np.empty(block.max() + 1)
-    multigrid.restrict_residual(indptr, indices, A.data, x, b, block, out)
-    assert np.allclose(out, np.bincount(block, weights=b - A @ x), rtol=0, atol=1e-12)
+    index, A = _grid_laplacian()
+    hierarchy = Hierarchy(index)
+    rows, split = hierarchy.colours[0]
+    assert len(hierarchy.blocks) >= 1 and 0 < split < len(rows)
+    b = np.random.default_rng(5).standard_normal(len(index))
+    permuted = A[rows][:, rows].toarray()
+    threads = numba.get_num_threads()
+    for forward, part in ((True, np.tril(permuted)), (False, np.triu(permuted))):
+        sweeps = []
+        for count in sorted({1, threads}):
+            numba.set_num_threads(count)
+            x = np.zeros(len(index))
+            multigrid.gauss_seidel(A.indptr, A.indices, A.data, x, b, rows, split, forward)
+            sweeps.append(x)
+        numba.set_num_threads(threads)
+        assert all(np.array_equal(sweeps[0], x) for x in sweeps)
+        assert np.allclose(sweeps[0][rows], solve_triangular(part, b[rows], lower=forward), rtol=0, atol=1e-12)
+    x = np.random.default_rng(6).standard_normal(len(index))
+    block, count = hierarchy.blocks[0]
+    out = np.empty(count)
+    multigrid.restrict_residual(A.indptr, A.indices, A.data, x, b, *hierarchy.members[0], out)
+    r = b.copy()  # each row's residual, its entries subtracted in order as the kernel does
+    for i in range(len(index)):
+        for e in range(A.indptr[i], A.indptr[i + 1]):
+            r[i] -= A.data[e] * x[A.indices[e]]
+    assert np.allclose(r, b - A @ x, rtol=0, atol=1e-12)
+    assert np.array_equal(out, np.bincount(block, weights=r))
+    coarse = hierarchy.coarse_matrices(A)[1]
+    entry = hierarchy._patterns[2][0][0]
+    assert np.array_equal(coarse.data, np.bincount(entry, weights=A.data, minlength=len(coarse.data)))
 
 
 def test_the_multigrid_cycle_is_symmetric_and_contracts_the_error(sphere_band):

@@ -55,9 +55,10 @@ right-preconditioned GMRES (Saad and Schultz), restarted every :data:`RESTART` i
 about 0.7 times BiCGStab's operator products for them (one product and one preconditioner per
 iteration, against two of each): its residual is the smallest over the Krylov space, and the
 residual's direction, kept by one Givens rotation per iteration, gives the test on the system in x
-without an extension. With Jacobi a solve takes hundreds of iterations, which a short restarted
-basis stalls on (on the sphere test's flat third at epsilon 1e-4, GMRES(10) took 2.4 times
-BiCGStab's products), so Jacobi keeps BiCGStab's short recurrence.
+without an extension (skipped while the estimate is :data:`FAR` tolerances away). With Jacobi a
+solve takes hundreds of iterations, on which a short restarted basis stalls (tried on the flat
+third of the unit sphere: more products than BiCGStab's), so Jacobi keeps BiCGStab's short
+recurrence.
 Both schemes are unconditionally stable. Implicit Euler decreases the energy when solved exactly for
 p <= 2 (``(s + eps^2)^(p/2)`` is concave in ``s = |Du|^2``: the frozen quadratic energy
 majorises the true one) and, with a bounded extension, keeps the range (its weights are a
@@ -478,21 +479,39 @@ class Hierarchy:
     prolongations P add every entry of A to its blocks' entry; which entry that is depends on A's
     sparsity alone, which is the band's faces at every step, so it is found once (the first A, or
     again for an A of another sparsity) and each product is then one ordered sum per level.
+    ``members``: per level, each block's nodes in increasing order and where each block's start (the
+    sums over a block, in row order, run block by block in parallel). ``colours``: per level, the
+    nodes of even and then of odd index parity and the count of the even ones (the red-black sweeps;
+    the band's 7-point stencils, and their Galerkin products, couple the two parities only).
     """
 
     def __init__(self, index):
         self.blocks = []
+        self.members = []  # per level, each block's nodes in order (the order of the sums over a block)
+        self.colours = []  # per level, the nodes of even then of odd index parity, and the count of the first
+        self._parities = []
         while len(index) > COARSEST:
+            parity = (np.sum(index, axis=1) % 2).astype(np.int8)
+            self._parities.append(parity)
+            self.colours.append((np.concatenate([np.flatnonzero(parity == 0), np.flatnonzero(parity == 1)])
+                                 .astype(np.int32), int(np.sum(parity == 0))))
             index, block = np.unique(index // 2, axis=0, return_inverse=True)
-            self.blocks.append((block.reshape(-1).astype(np.int32), len(index)))
+            block = block.reshape(-1).astype(np.int32)
+            self.blocks.append((block, len(index)))
+            starts = np.concatenate([[0], np.cumsum(np.bincount(block, minlength=len(index)))])
+            self.members.append((np.argsort(block, kind="stable").astype(np.int32), starts))
         self._patterns = None  # (indptr, indices) of an A and, per level, each of its entries' coarse entry,
         # the coarse indptr and indices: one tuple, replaced whole (frames may run in threads)
 
-    @staticmethod
-    def _find_patterns(A, blocks):
+    def _find_patterns(self, A):
         levels = []
         indptr, indices = A.indptr, A.indices
-        for block, count in blocks:
+        for (block, count), parity in zip(self.blocks, self._parities):
+            rows = np.repeat(np.arange(len(indptr) - 1), np.diff(indptr))
+            off = indices != rows
+            if np.any(parity[rows[off]] == parity[indices[off]]):  # the sweeps' colours would race
+                raise ValueError("multigrid: the matrix couples two nodes of the same index parity; the red-black "
+                                 "Gauss-Seidel sweeps need the band's 7-point stencils")
             key = np.repeat(block.astype(np.int64), np.diff(indptr)) * count + block[indices]
             keys, entry = np.unique(key, return_inverse=True)
             indptr = np.concatenate([[0], np.cumsum(np.bincount(keys // count, minlength=count))]).astype(np.int32)
@@ -504,10 +523,11 @@ class Hierarchy:
         """[A, P1^T A P1, ...]: the Galerkin products level by level (each entry's sum in A's order)."""
         patterns = self._patterns
         if patterns is None or not (np.array_equal(A.indptr, patterns[0]) and np.array_equal(A.indices, patterns[1])):
-            patterns = self._patterns = self._find_patterns(A, self.blocks)
+            patterns = self._patterns = self._find_patterns(A)
         matrices = [A]
-        for (_, count), (entry, indptr, indices) in zip(self.blocks, patterns[2]):
-            data = np.bincount(entry, weights=matrices[-1].data, minlength=len(indices))
+        for (_, count), (members, starts), (entry, indptr, indices) in zip(self.blocks, self.members, patterns[2]):
+            data = np.empty(len(indices))
+            multigrid.galerkin_sum(matrices[-1].indptr, matrices[-1].data, entry, members, starts, data)
             matrices.append(sp.csr_matrix((data, indices, indptr), shape=(count, count)))
         return matrices
 
@@ -516,18 +536,20 @@ class VCycle:
     """One V-cycle of aggregation multigrid for a symmetric M-matrix ``A`` (CSR), from zero.
 
     ``hierarchy``: the band's aggregates and Galerkin patterns (:class:`Hierarchy`). One
-    Gauss-Seidel sweep forward before and one backward after the coarse correction (the cycle is a
-    symmetric operator); SuperLU on the coarsest level. Every part is sequential: deterministic bits.
+    red-black Gauss-Seidel sweep forward (the even nodes, then the odd) before and one backward after
+    the coarse correction (the cycle is a symmetric operator); SuperLU on the coarsest level. The
+    sweeps, restrictions and prolongations are parallel with bits that do not depend on the threads
+    (:mod:`cortexflow.kernels.multigrid`).
     """
 
     def __init__(self, A, hierarchy):
         from scipy.sparse.linalg import splu
 
-        self.blocks = hierarchy.blocks
+        self.hierarchy = hierarchy
         self.matrices = hierarchy.coarse_matrices(A)
         self.coarsest = splu(self.matrices[-1].tocsc())
         # the coarse levels' iterates and right-hand sides, reused: fresh ones cost their page faults
-        self._coarse = [(np.empty(count), np.empty(count)) for _, count in self.blocks]
+        self._coarse = [(np.empty(count), np.empty(count)) for _, count in hierarchy.blocks]
 
     def __call__(self, b, out=None):
         """The cycle applied to b (N,), into ``out`` if given (contiguous, overwritten)."""
@@ -535,15 +557,16 @@ class VCycle:
         return self._cycle(0, np.ascontiguousarray(b, dtype=float), x)
 
     def _cycle(self, level, b, x):
-        if level == len(self.blocks):
+        hierarchy = self.hierarchy
+        if level == len(hierarchy.blocks):
             x[:] = self.coarsest.solve(b)
             return x
         A = self.matrices[level]
+        rows, split = hierarchy.colours[level]
         x[:] = 0.0
-        multigrid.gauss_seidel(A.indptr, A.indices, A.data, x, b, True)
-        block, _ = self.blocks[level]
+        multigrid.gauss_seidel(A.indptr, A.indices, A.data, x, b, rows, split, True)
         coarse_x, coarse = self._coarse[level]
-        multigrid.restrict_residual(A.indptr, A.indices, A.data, x, b, block, coarse)
-        multigrid.prolong_add(x, self._cycle(level + 1, coarse, coarse_x), block)
-        multigrid.gauss_seidel(A.indptr, A.indices, A.data, x, b, False)
+        multigrid.restrict_residual(A.indptr, A.indices, A.data, x, b, *hierarchy.members[level], coarse)
+        multigrid.prolong_add(x, self._cycle(level + 1, coarse, coarse_x), hierarchy.blocks[level][0])
+        multigrid.gauss_seidel(A.indptr, A.indices, A.data, x, b, rows, split, False)
         return x

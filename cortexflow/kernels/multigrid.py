@@ -1,9 +1,10 @@
-"""The multigrid V-cycle's sweeps on a CSR matrix: Gauss-Seidel, the restricted residual and the
-prolonged correction.
+"""The multigrid V-cycle on CSR matrices: Gauss-Seidel, the restricted residual, the prolonged
+correction, and the Galerkin sums of the coarse matrices.
 
-Sequential: each Gauss-Seidel update reads the ones before it, and the restriction adds each
-row's residual to its block in row order, so the bits do not depend on the thread count (the
-prolongation, one addition per node, is parallel: the same bits). The
+Every kernel is parallel with bits that do not depend on the thread count: the Gauss-Seidel
+sweeps colour the rows red and black (a 7-point stencil couples the two colours only, so a colour's
+updates are independent), the restriction and the Galerkin sums take each block's rows in order,
+and the prolongation is one addition per node. The
 indices are read as unsigned: numba then skips the wrap-around test of negative indices, which
 made these loops 1.5 times slower than the same loops in C++.
 """
@@ -15,35 +16,53 @@ from ._parallel import chunk_bounds
 _ONE = np.uint64(1)
 
 
-@nb.njit(cache=True)
-def gauss_seidel(indptr, indices, data, x, b, forward):
-    """One sweep of ``x_i = (b_i - sum_{j != i} a_ij x_j) / a_ii`` over the rows, in order (forward)
-    or in reverse; a row without a diagonal entry keeps its x_i."""
-    n = b.shape[0]
-    for step in range(n):
-        i = np.uint64(step if forward else n - 1 - step)
-        rest = 0.0
-        diag = 0.0
-        for e in range(np.uint64(indptr[i]), np.uint64(indptr[i + _ONE])):
-            col = np.uint64(indices[e])
-            if col == i:
-                diag = data[e]
-            else:
-                rest += data[e] * x[col]
-        if diag != 0.0:
-            x[i] = (b[i] - rest) / diag
+@nb.njit(inline="always", cache=True)
+def _update(indptr, indices, data, x, b, i):
+    """x_i = (b_i - sum_{j != i} a_ij x_j) / a_ii; a row without a diagonal entry keeps its x_i."""
+    rest = 0.0
+    diag = 0.0
+    for e in range(np.uint64(indptr[i]), np.uint64(indptr[i + _ONE])):
+        col = np.uint64(indices[e])
+        if col == i:
+            diag = data[e]
+        else:
+            rest += data[e] * x[col]
+    if diag != 0.0:
+        x[i] = (b[i] - rest) / diag
 
 
-@nb.njit(cache=True)
-def restrict_residual(indptr, indices, data, x, b, block, out):
-    """out[c] = sum over the rows i of block c of (b - A x)_i (out, of the blocks' count, is written)."""
-    out[:] = 0.0
-    for step in range(b.shape[0]):
-        i = np.uint64(step)
-        r = b[i]
-        for e in range(np.uint64(indptr[i]), np.uint64(indptr[i + _ONE])):
-            r -= data[e] * x[np.uint64(indices[e])]
-        out[np.uint64(block[i])] += r
+@nb.njit(parallel=True, cache=True)
+def gauss_seidel(indptr, indices, data, x, b, rows, split, forward):
+    """One Gauss-Seidel sweep over the rows in the order of ``rows`` (forward) or its reverse.
+
+    ``rows[:split]`` and ``rows[split:]`` are two colours: no entry may couple two rows of one colour
+    (the band's 7-point stencils, coloured by the parity of each node's grid index, level by level).
+    The updates of a colour then read the other colour alone, so they run in parallel and give the
+    bits of the sequential sweep in that order, whatever the threads."""
+    for half in range(2):
+        lo, hi = (0, split) if (half == 0) == forward else (split, rows.shape[0])
+        n_chunks, size = chunk_bounds(hi - lo)
+        for c in nb.prange(n_chunks):
+            for t in range(lo + c * size, min(hi, lo + (c + 1) * size)):
+                _update(indptr, indices, data, x, b, np.uint64(rows[t]))
+
+
+@nb.njit(parallel=True, cache=True)
+def restrict_residual(indptr, indices, data, x, b, members, starts, out):
+    """out[c] = the sum of (b - A x)_i over the rows i of block c (``members[starts[c]:starts[c + 1]]``,
+    in increasing order: the bits of the sum in row order), the blocks in parallel."""
+    n_blocks = starts.shape[0] - 1
+    n_chunks, size = chunk_bounds(n_blocks)
+    for c in nb.prange(n_chunks):
+        for block in range(c * size, min(n_blocks, (c + 1) * size)):
+            total = 0.0
+            for a in range(starts[block], starts[block + 1]):
+                i = np.uint64(members[a])
+                r = b[i]
+                for e in range(np.uint64(indptr[i]), np.uint64(indptr[i + _ONE])):
+                    r -= data[e] * x[np.uint64(indices[e])]
+                total += r
+            out[block] = total
 
 
 @nb.njit(parallel=True, cache=True)
@@ -54,3 +73,20 @@ def prolong_add(x, coarse, block):
     for c in nb.prange(n_chunks):
         for i in range(c * size, min(n, (c + 1) * size)):
             x[i] += coarse[block[i]]
+
+
+@nb.njit(parallel=True, cache=True)
+def galerkin_sum(indptr, data, entry, members, starts, out):
+    """out[c] = the sum of data[e] over the entries e of A with entry[e] == c, in increasing e: the
+    coarse matrix's entries of a piecewise-constant prolongation (as ``np.bincount(entry, data)``,
+    the same bits). A coarse row's entries come from the rows of its block alone (``members[starts[b]:
+    starts[b + 1]]``, in increasing order), so the coarse rows are summed in parallel."""
+    n_blocks = starts.shape[0] - 1
+    n_chunks, size = chunk_bounds(n_blocks)
+    out[:] = 0.0
+    for c in nb.prange(n_chunks):
+        for b in range(c * size, min(n_blocks, (c + 1) * size)):
+            for a in range(starts[b], starts[b + 1]):
+                i = np.uint64(members[a])
+                for e in range(np.uint64(indptr[i]), np.uint64(indptr[i + _ONE])):
+                    out[np.uint64(entry[e])] += data[e]

@@ -30,8 +30,8 @@ BAND_BYTES_PER_NODE = 160
 #: a flow's peak bytes per node and channel under the explicit schemes (benchmarks/bench_memory.py
 #: measures 88-106 for heat and Beltrami: the fused kernels keep no (N, n, m) arrays)
 FLOW_BYTES_PER_NODE_CHANNEL = 110
-#: the same under the semi-implicit scheme (the face coefficients, the BiCGStab vectors and each channel's
-#: multigrid hierarchy; bench_memory.py with TV: 479 for one channel, 342 for eight: the one-channel figure)
+#: the same under the semi-implicit scheme (the face coefficients, the Krylov vectors and each channel's
+#: multigrid hierarchy; bench_memory.py with TV: 470 for one channel, 366 for eight: the one-channel figure)
 SEMI_IMPLICIT_BYTES_PER_NODE_CHANNEL = 500
 
 
