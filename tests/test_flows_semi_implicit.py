@@ -176,8 +176,9 @@ def test_multigrid_iterations_grow_less_than_jacobis_with_one_over_epsilon_where
                                 max_iterations=1000, solver_tol=1e-3)
             its[pre, eps] = res.diagnostics["products"].sum()
     growth = {pre: its[pre, 1e-4] / its[pre, 1e-2] for pre in ("jacobi", "multigrid")}
-    # measured: Jacobi (BiCGStab) 320 and 882 products, multigrid (GMRES) 48 and 96 (growth 2.8 and 2.0); under
-    # BiCGStab multigrid took 64 and 130 (62 and 112 with the cubic extension in the preconditioner)
+    # measured: Jacobi (BiCGStab) 320 and 882 products, multigrid (GMRES, red-black sweeps) 50 and 100 (growth 2.8
+    # and 2.0); 48 and 96 with lexicographic sweeps; under BiCGStab 64 and 130 (62 and 112 with the cubic
+    # extension in the preconditioner)
     assert its["multigrid", 1e-2] < 0.4 * its["jacobi", 1e-2], its
     assert its["multigrid", 1e-4] < 0.3 * its["jacobi", 1e-4], its
     assert growth["multigrid"] < growth["jacobi"], its

@@ -45,14 +45,14 @@ epsilon 1e-4 on a flat third of the unit sphere a sixth more; docs/benchmarks.md
 V-cycle of aggregation multigrid on ``M`` (with every face of the band, also those of the axes
 that the operator's rows drop at contacts): the aggregates are the band's 2^n blocks of nodes,
 level by level (a geometric hierarchy, built once per band), the coarse matrices the
-Galerkin products, one Gauss-Seidel sweep forward before and one backward after, SuperLU on the
+Galerkin products, one red-black Gauss-Seidel sweep forward before and one backward after, SuperLU on the
 coarsest level. Multigrid of ``M`` alone (E replaced by the identity) gained little: the Krylov
 vectors vary along the normals, where ``M`` is nearly the identity and the system is ``Dt``. The
 same preconditioner on the system in x, ``P^-1 z = Dt^-1 z + E (V z - Dt^-1 z)``, took a fifth to
 three quarters more iterations (docs/benchmarks.md, docs/math.md).
 The Krylov method goes with the preconditioner. With multigrid a solve takes a few iterations, and
 right-preconditioned GMRES (Saad and Schultz), restarted every :data:`RESTART` iterations, needs
-about 0.7 times BiCGStab's operator products for them (one product and one preconditioner per
+about 0.75 times BiCGStab's operator products for them (one product and one preconditioner per
 iteration, against two of each): its residual is the smallest over the Krylov space, and the
 residual's direction, kept by one Givens rotation per iteration, gives the test on the system in x
 without an extension (skipped while the estimate is :data:`FAR` tolerances away). With Jacobi a
@@ -358,7 +358,7 @@ class LaggedDiffusivity:
         (one extension per product, as ``I - tau A``), then ``x = Dt^-1 (b + tau K y)``. The residual of
         x in ``(I - tau A) x = b`` is then ``tau K`` times B's residual, so the stopping test is on the
         system in x, as if it were solved directly. An iteration is one product and one preconditioner
-        application (BiCGStab's took two of each, and about 1.4 times GMRES's products in all)."""
+        application (BiCGStab's take two of each, and about 1.3 times GMRES's products in all)."""
         t = np.empty_like(b)  # a work vector
         scale = self._no_step_scale(b, current, tau, t)
         iterations = 0

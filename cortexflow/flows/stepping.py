@@ -213,8 +213,8 @@ def regularize(domain: Domain, u0, flow: Flow, time: float, *, scheme=None, dt: 
         "multigrid" (the default: a V-cycle of aggregation multigrid on the data constant along the
         normals, the diagonal on the rest, under restarted GMRES) keeps the iterations from growing
         with 1/epsilon where flat data meet edges and as the grid is refined (on a cortex at 0.75 mm,
-        TV in 0.55-0.7 times Jacobi's seconds); "jacobi" (under BiCGStab) costs less per iteration and
-        memory where its iterations stay few (coarse grids, p near 2).
+        TV in 0.55-0.7 times Jacobi's seconds with BiCGStab for both); "jacobi" (under BiCGStab) costs
+        less per iteration and memory where its iterations stay few (coarse grids, p near 2).
     chebyshev_tol : float
         Chebyshev scheme: bound on the neglected coefficients (the error on the spectrum).
 

@@ -31,7 +31,7 @@ BAND_BYTES_PER_NODE = 160
 #: measures 88-106 for heat and Beltrami: the fused kernels keep no (N, n, m) arrays)
 FLOW_BYTES_PER_NODE_CHANNEL = 110
 #: the same under the semi-implicit scheme (the face coefficients, the Krylov vectors and each channel's
-#: multigrid hierarchy; bench_memory.py with TV: 470 for one channel, 366 for eight: the one-channel figure)
+#: multigrid hierarchy; bench_memory.py with TV: 429 for one channel, 374 for eight: the one-channel figure)
 SEMI_IMPLICIT_BYTES_PER_NODE_CHANNEL = 500
 
 
