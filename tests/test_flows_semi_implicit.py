@@ -252,6 +252,23 @@ def test_the_sweeps_are_gauss_seidel_and_the_block_sums_are_bincounts():
     assert np.array_equal(coarse.data, np.bincount(entry, weights=A.data, minlength=len(coarse.data)))
 
 
+def test_the_hierarchy_refuses_a_matrix_that_couples_nodes_of_one_parity():
+    """The red-black sweeps update a colour in parallel: an entry between two nodes of one colour
+    would race, so the hierarchy refuses such a matrix instead of sweeping it."""
+    from cortexflow.flows.semi_implicit import Hierarchy
+
+    index, A = _grid_laplacian()
+    hierarchy = Hierarchy(index)
+    hierarchy.coarse_matrices(A)  # the 7-point pattern is accepted
+    rows, split = hierarchy.colours[0]
+    i, j = rows[0], rows[1]  # two even nodes
+    coupled = (A + sp.csr_matrix(([-0.1, -0.1], ([i, j], [j, i])), shape=A.shape)).tocsr()
+    coupled.sort_indices()
+    coupled.indptr, coupled.indices = coupled.indptr.astype(np.int32), coupled.indices.astype(np.int32)
+    with pytest.raises(ValueError, match="couples two nodes of the same index parity"):
+        Hierarchy(index).coarse_matrices(coupled)
+
+
 def test_the_multigrid_cycle_is_symmetric_and_contracts_the_error(sphere_band):
     """One V-cycle V of the frozen system's symmetric part M (the band's 2^3 blocks, level by level):
     a symmetric operator, and as a stationary iteration ``e <- (I - V M) e`` a contraction."""

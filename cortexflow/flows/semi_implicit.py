@@ -100,7 +100,7 @@ DEFAULT_PRECONDITIONER = "multigrid"
 RESTART = 10
 #: GMRES skips the test on the system in x while its estimate is this many tolerances away
 FAR = 4.0
-#: BiCGStab's preconditioners (``regularize(preconditioner=...)``)
+#: the solves' preconditioners (``regularize(preconditioner=...)``), each with its Krylov method
 PRECONDITIONERS = ("jacobi", "multigrid")
 #: the multigrid hierarchy stops coarsening at this many nodes (solved there by SuperLU)
 COARSEST = 1000
@@ -146,9 +146,9 @@ class LaggedDiffusivity:
         self.preconditioner = preconditioner
         # multigrid's few iterations fit a short GMRES basis, where it needs fewer products than
         # BiCGStab; Jacobi's hundreds need BiCGStab's short recurrence (restarted GMRES stagnates)
-        self._krylov = self._gmres if preconditioner == "multigrid" else self._bicgstab
-        self.krylov = "GMRES" if preconditioner == "multigrid" else "BiCGStab"
-        self.products_per_iteration = 1 if preconditioner == "multigrid" else 2
+        multigrid_solve = preconditioner == "multigrid"
+        self._krylov = self._gmres if multigrid_solve else self._bicgstab
+        self.krylov, self.products_per_iteration = ("GMRES", 1) if multigrid_solve else ("BiCGStab", 2)
         domain = op.domain
         self.nbr = domain.neighbors
         self.links = contact_links(domain)
@@ -164,8 +164,7 @@ class LaggedDiffusivity:
         self._cycles = [None] * shape[1]  # a multigrid V-cycle per channel
         # the preconditioner's cycled columns and one channel's right-hand side and cycle, reused: fresh
         # arrays of this size cost their page faults at every application
-        self._cycled = ((np.empty(shape), np.empty(shape[0]), np.empty(shape[0])) if preconditioner == "multigrid"
-                        else None)
+        self._cycled = (np.empty(shape), np.empty(shape[0]), np.empty(shape[0])) if multigrid_solve else None
 
     def _apply(self, x, tau, out):
         """out = (I - tau A(k)) x, with the plain extension (the bounded one's clip is frozen in b)."""
@@ -489,12 +488,10 @@ class Hierarchy:
         self.blocks = []
         self.members = []  # per level, each block's nodes in order (the order of the sums over a block)
         self.colours = []  # per level, the nodes of even then of odd index parity, and the count of the first
-        self._parities = []
         while len(index) > COARSEST:
-            parity = (np.sum(index, axis=1) % 2).astype(np.int8)
-            self._parities.append(parity)
-            self.colours.append((np.concatenate([np.flatnonzero(parity == 0), np.flatnonzero(parity == 1)])
-                                 .astype(np.int32), int(np.sum(parity == 0))))
+            odd = np.sum(index, axis=1) % 2 == 1
+            self.colours.append((np.concatenate([np.flatnonzero(~odd), np.flatnonzero(odd)]).astype(np.int32),
+                                 int(np.sum(~odd))))
             index, block = np.unique(index // 2, axis=0, return_inverse=True)
             block = block.reshape(-1).astype(np.int32)
             self.blocks.append((block, len(index)))
@@ -506,13 +503,15 @@ class Hierarchy:
     def _find_patterns(self, A):
         levels = []
         indptr, indices = A.indptr, A.indices
-        for (block, count), parity in zip(self.blocks, self._parities):
+        for (block, count), (order, evens) in zip(self.blocks, self.colours):
             rows = np.repeat(np.arange(len(indptr) - 1), np.diff(indptr))
+            odd = np.zeros(len(indptr) - 1, bool)
+            odd[order[evens:]] = True
             off = indices != rows
-            if np.any(parity[rows[off]] == parity[indices[off]]):  # the sweeps' colours would race
+            if np.any(odd[rows[off]] == odd[indices[off]]):  # the sweeps' colours would race
                 raise ValueError("multigrid: the matrix couples two nodes of the same index parity; the red-black "
                                  "Gauss-Seidel sweeps need the band's 7-point stencils")
-            key = np.repeat(block.astype(np.int64), np.diff(indptr)) * count + block[indices]
+            key = block[rows].astype(np.int64) * count + block[indices]
             keys, entry = np.unique(key, return_inverse=True)
             indptr = np.concatenate([[0], np.cumsum(np.bincount(keys // count, minlength=count))]).astype(np.int32)
             indices = (keys % count).astype(np.int32)
