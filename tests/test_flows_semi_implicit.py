@@ -111,7 +111,7 @@ def test_a_step_solves_the_frozen_system_to_the_solver_tolerance(preconditioner)
     for j in range(n):  # the frozen coefficients of that step are still held
         e[:] = 0.0
         e[j] = 1.0
-        system[:, j] = solver._apply(e, dt, column)[:, 0]
+        system[:, j] = solver._apply(e, bm.extend(e), dt, column)[:, 0]
     exact = np.linalg.solve(system, u[:, 0])
     assert its > 1
     assert np.linalg.norm(system @ x[:, 0] - u[:, 0]) <= 1e-6 * np.linalg.norm(u)
@@ -154,7 +154,7 @@ def test_gmres_restarted_solves_each_channel_to_the_tolerance(monkeypatch):
     for j in range(n):
         e[:] = 0.0
         e[j] = 1.0
-        systems[:, :, j] = solver._apply(e, dt, column).T
+        systems[:, :, j] = solver._apply(e, bm.extend(e), dt, column).T
     for channel in range(2):
         exact = np.linalg.solve(systems[channel], u[:, channel])
         change = np.linalg.norm(exact - u[:, channel])

@@ -184,6 +184,10 @@ class BandedManifold(Domain):
         """
         return self._plan.apply(u, out, self._extension_fallback(), bounded)
 
+    def bound(self, u: np.ndarray, extended: np.ndarray) -> np.ndarray:
+        """The bounded extension from the plain one: its clip alone (the same bits as ``extend(u, bounded=True)``)."""
+        return self._plan.bound(u, extended, self._extension_fallback())
+
     def extend_multilinear(self, u: np.ndarray, out: np.ndarray) -> np.ndarray:
         """A second-order extension of (N, m) band values, multilinear over the cell of each closest point
         (least-squares rows where the cubic takes them), for preconditioners

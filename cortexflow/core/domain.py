@@ -87,6 +87,11 @@ class Domain(abc.ABC):
         A domain that cannot bound its extension leaves the keyword out, and limited runs
         on it are refused (:attr:`bounded_extension`)."""
 
+    def bound(self, u: np.ndarray, extended: np.ndarray) -> np.ndarray:
+        """The bounded extension of u from its plain one (``extended = E u``, modified and returned): what
+        ``extend(u, bounded=True)`` gives, for a caller that needs both. By default extended anew."""
+        return self.extend(u, extended, bounded=True)
+
     def extend_multilinear(self, u: np.ndarray, out: np.ndarray) -> np.ndarray:
         """A cheaper extension of lower order (N, m) -> (N, m), for preconditioners; E itself by default."""
         return self.extend(u, out)

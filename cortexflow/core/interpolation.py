@@ -157,6 +157,15 @@ class InterpolationPlan:
             self._bound(values, fallback, out)
         return out[:, 0] if squeeze else out
 
+    def bound(self, values: np.ndarray, interpolated: np.ndarray, fallback: "TagFallback | None" = None):
+        """``apply(values, bounded=True)`` from ``interpolated = apply(values)`` (clipped in place, returned)."""
+        values = np.ascontiguousarray(values, dtype=float)
+        if values.ndim == 1:
+            self._bound(values[:, None], fallback, interpolated.reshape(-1, 1))
+        else:
+            self._bound(values, fallback, interpolated)
+        return interpolated
+
     def apply_multilinear(self, values: np.ndarray, out: np.ndarray, fallback: "TagFallback | None" = None):
         """(N, m) band values interpolated multilinearly over each target's central cell (a fallback
         row where given): second order and an eighth of the cubic's reads in 3-D, for preconditioners."""

@@ -313,7 +313,7 @@ class SemiImplicit(Integrator):
         return Schedule(time / steps if steps else dt, steps, 1)
 
     def prepare(self, u):
-        self._previous, self._count = None, 0
+        self._previous, self._previous_extended, self._count = None, None, 0
         self._wait = np.zeros(u.shape[1], int)  # implicit Euler steps a channel takes before trying BDF2 again
         self._backoff = np.ones(u.shape[1], int)  # the wait after its next overshoot
         self.iterations, self.euler_steps = [], []
@@ -323,7 +323,9 @@ class SemiImplicit(Integrator):
         number = self._count
         euler = np.ones(u.shape[1], bool) if self._previous is None else self._wait > 0
         self._wait = np.maximum(self._wait - 1, 0)
-        x, its = self._solver.step(u, self._previous, dt, euler, number)
+        # E u^n, once: this step's solves and the next step's extrapolation combine it (E is linear)
+        extended = (op.domain.extend(u), self._previous_extended)
+        x, its = self._solver.step(u, self._previous, dt, euler, number, extended=extended)
         # a channel whose BDF2 step overshot the range takes the implicit Euler step, which keeps it,
         # and waits 1, 2, 4, ... steps on implicit Euler before trying BDF2 again: an edge that keeps
         # making BDF2 overshoot (TV keeps its edges) then costs a few retaken steps, not every step
@@ -339,14 +341,14 @@ class SemiImplicit(Integrator):
         self._backoff[tried & ~over] = 1
         if np.any(over):
             self.iterations.append(its)
-            retake, its = self._solver.step(u, self._previous, dt, over, number, channels=over)
+            retake, its = self._solver.step(u, self._previous, dt, over, number, channels=over, extended=extended)
             x[:, over] = retake[:, over]
             self._wait[over] = self._backoff[over]
             self._backoff[over] *= 2
         if np.any(euler | over):
             self.euler_steps.append(number)
         self.iterations.append(its)
-        self._previous = u.copy()
+        self._previous, self._previous_extended = u.copy(), extended[0]
         out[...] = x
 
     def diagnostics(self):

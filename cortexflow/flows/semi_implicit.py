@@ -166,10 +166,10 @@ class LaggedDiffusivity:
         # arrays of this size cost their page faults at every application
         self._cycled = (np.empty(shape), np.empty(shape[0]), np.empty(shape[0])) if multigrid_solve else None
 
-    def _apply(self, x, tau, out):
-        """out = (I - tau A(k)) x, with the plain extension (the bounded one's clip is frozen in b)."""
-        self.op.domain.extend(x, self.ext)
-        self._frozen(self.ext, x)
+    def _apply(self, x, extended, tau, out):
+        """out = (I - tau A(k)) x from ``extended = E x``, the plain extension (the bounded one's clip is
+        frozen in b)."""
+        self._frozen(extended, x)
         np.subtract(x, tau * self.av, out=out)
         return out
 
@@ -207,33 +207,38 @@ class LaggedDiffusivity:
                         f"hierarchy of channel {j} cannot be factored ({error}); face coefficients up to "
                         f"{np.max(self.k[..., j]):.3g}: use a larger epsilon or preconditioner='jacobi'") from error
 
-    def solve(self, lagged, b, tau, guess, current, step: int, channels=None):
+    def solve(self, lagged, b, tau, guess, current, step: int, channels=None, extended=None):
         """x with ``(I - tau A(k(lagged))) x = b`` (b is modified), from ``guess``; returns (x, iterations).
 
         The residual is measured relative to that of ``current`` (u^n, no step): the tolerance bounds
         the error of the step's change, whatever the data's offset.
 
         ``tau`` is a number or one per channel (channels of one solve may take different orders);
-        ``channels`` (a mask) limits the solve to those channels, the others keep ``guess``."""
+        ``channels`` (a mask) limits the solve to those channels, the others keep ``guess``;
+        ``extended``: the plain extensions (E lagged, E guess, E current), if the caller has them (not
+        modified; by default extended here)."""
         op = self.op
+        domain = op.domain
         tau = np.broadcast_to(np.asarray(tau, dtype=float), (b.shape[1],))
-        w = op.extend(lagged, op.work.extended)
-        self.k[...] = op.flow.face_coefficients(op.domain, w, op.work)
+        plain, guess_extended, current_extended = extended if extended is not None else (
+            domain.extend(lagged), domain.extend(guess), domain.extend(current))
+        w = op.work.extended
+        w[...] = plain
+        if op.bounded:
+            domain.bound(lagged, w)
+        self.k[...] = op.flow.face_coefficients(domain, w, op.work)
         if self.closure is not None:
             self.k_closure = self.closure.face_coefficients(w, float(op.flow.p), float(op.flow.epsilon))
-        plain = w  # E(lagged)
         if op.bounded:
             # the clip of the bounded extension at the lagged state, frozen for the step: E_b(u*) - E(u*)
-            plain = op.domain.extend(lagged, self.ext)
             clip = w - plain
             b += self._coupling(clip, tau, clip)
-        # the first extended unknown E(guess): E(lagged) when they agree (a BDF2 or a first step), one extension less
-        y = plain.copy() if np.array_equal(guess, lagged) else op.domain.extend(guess)
+        y = guess_extended.copy()  # the first extended unknown
         active = np.ones(b.shape[1], bool) if channels is None else np.asarray(channels, bool)
         self._setup(tau, active, step)
-        self._system = (b, tau)
+        self._system = (b, tau, current_extended)
         x = guess.copy()
-        iterations, residual = self._krylov(b, x, y, current, tau, active, self.tol)
+        iterations, residual = self._krylov(b, x, y, current, current_extended, tau, active, self.tol)
         if np.any(residual > self.tol) or not np.all(np.isfinite(residual)):
             worst = int(np.nanargmax(np.where(np.isfinite(residual), residual, np.inf)))
             raise SolverError(
@@ -246,25 +251,36 @@ class LaggedDiffusivity:
     def refine(self, x, current, channels, factor: float):
         """Solve the last solve's system again for ``channels``, from ``x`` (modified), to ``factor`` times
         the tolerance; a channel that does not get there keeps its ``x``. Returns the iterations."""
-        b, tau = self._system
+        b, tau, current_extended = self._system
         start = x.copy()
         y = self.op.domain.extend(x)
-        iterations, residual = self._krylov(b, x, y, current, tau, np.asarray(channels, bool), self.tol * factor)
+        iterations, residual = self._krylov(b, x, y, current, current_extended, tau, np.asarray(channels, bool),
+                                            self.tol * factor)
         missed = ~(residual <= self.tol * factor)
         x[:, missed] = start[:, missed]
         return iterations
 
-    def step(self, u, previous, dt: float, euler, step: int, channels=None):
+    def step(self, u, previous, dt: float, euler, step: int, channels=None, extended=None):
         """One step from ``u = u^n``: implicit Euler for the channels in the mask ``euler``, BDF2 with
         ``previous = u^{n-1}`` for the others (``previous=None``: implicit Euler throughout). The solve
-        starts from the extrapolation ``2 u^n - u^{n-1}`` (from u on a first step); returns (x, iterations)."""
+        starts from the extrapolation ``2 u^n - u^{n-1}`` (from u on a first step); returns (x, iterations).
+
+        ``extended``: the plain extensions (E u^n, E u^{n-1} or None), if the caller keeps them from step
+        to step (not modified): E is linear, so the extrapolation's and the lagged state's extensions are
+        their combinations, and the step takes no extension of its own besides its solve's."""
+        Eu, Eprevious = (self.op.domain.extend(u), None if previous is None else self.op.domain.extend(previous)) \
+            if extended is None else extended
         if previous is None:
-            return self.solve(u, u.copy(), dt, u, u, step, channels)
+            return self.solve(u, u.copy(), dt, u, u, step, channels, (Eu, Eu, Eu))
         extrapolated = 2.0 * u - previous
+        Eextrapolated = 2.0 * Eu - Eprevious
         euler = np.asarray(euler, bool)
-        lagged = np.where(euler, u, extrapolated)  # Euler's coefficients at u^n: its energy bound needs them there
+        # Euler's coefficients at u^n: its energy bound needs them there
+        lagged, Elagged = (np.where(euler, u, extrapolated), np.where(euler, Eu, Eextrapolated)) if np.any(euler) \
+            else (extrapolated, Eextrapolated)
         b = np.where(euler, u, (4.0 * u - previous) / 3.0)
-        return self.solve(lagged, b, np.where(euler, dt, 2.0 * dt / 3.0), extrapolated, u, step, channels)
+        return self.solve(lagged, b, np.where(euler, dt, 2.0 * dt / 3.0), extrapolated, u, step, channels,
+                          (Elagged, Eextrapolated, Eu))
 
     def _coupling(self, y, tau, out):
         """out = tau K y: the frozen operator's neighbour part (its rows with a zero diagonal term)."""
@@ -301,7 +317,7 @@ class LaggedDiffusivity:
         self._coupling(r, tau, work)
         return np.where(channels, np.sqrt(_dots(work, work)) / scale, 0.0)
 
-    def _bicgstab(self, b, x, y, current, tau, channels, tol):
+    def _bicgstab(self, b, x, y, current, current_extended, tau, channels, tol):
         """Right-preconditioned BiCGStab, every channel its own scalars; x holds the guess and the result
         (of the ``channels`` solved; the others are left), y the guess's extension (modified), until the
         relative residual is ``tol`` or the iterations run out. Returns the iterations and each channel's
@@ -313,7 +329,7 @@ class LaggedDiffusivity:
         system in x, as if it were solved directly."""
         m = b.shape[1]
         t = np.empty_like(b)  # a work vector
-        scale = self._no_step_scale(b, current, tau, t)
+        scale = self._no_step_scale(b, current, current_extended, tau, t)
         r = self._extended_residual(b, y, tau, t)
         r_hat = r.copy()
         rho, alpha, omega = np.ones(m), np.ones(m), np.ones(m)
@@ -347,7 +363,7 @@ class LaggedDiffusivity:
         x[:, channels] = solved[:, channels]
         return iterations, residual
 
-    def _gmres(self, b, x, y, current, tau, channels, tol):
+    def _gmres(self, b, x, y, current, current_extended, tau, channels, tol):
         """Right-preconditioned GMRES restarted every :data:`RESTART` iterations, every channel its own
         Arnoldi basis; x holds the guess and the result (of the ``channels`` solved; the others are left),
         y the guess's extension (modified), until the relative residual is ``tol`` or the iterations run
@@ -359,7 +375,7 @@ class LaggedDiffusivity:
         system in x, as if it were solved directly. An iteration is one product and one preconditioner
         application (BiCGStab's take two of each, and about 1.3 times GMRES's products in all)."""
         t = np.empty_like(b)  # a work vector
-        scale = self._no_step_scale(b, current, tau, t)
+        scale = self._no_step_scale(b, current, current_extended, tau, t)
         iterations = 0
         while True:  # a (re)start from B's residual at y
             r = self._extended_residual(b, y, tau, t)
@@ -440,9 +456,10 @@ class LaggedDiffusivity:
             vectors.subtract_scaled(correction, -coefficients[i], basis[i])
         return j + 1, residual, correction
 
-    def _no_step_scale(self, b, current, tau, work):
-        """Each channel's residual of taking no step (x = ``current``), the solves' scale (work is written)."""
-        np.subtract(b, self._apply(current, tau, work), out=work)
+    def _no_step_scale(self, b, current, current_extended, tau, work):
+        """Each channel's residual of taking no step (x = ``current``, its extension given), the solves'
+        scale (work is written)."""
+        np.subtract(b, self._apply(current, current_extended, tau, work), out=work)
         # floored at rounding of b: on a constant channel (E reproduces constants to rounding) it is
         # rounding itself, and a tolerance relative to it could not be met
         scale = np.maximum(np.sqrt(_dots(work, work)), 1e-12 * np.sqrt(_dots(b, b)))
