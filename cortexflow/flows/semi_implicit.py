@@ -383,7 +383,7 @@ class LaggedDiffusivity:
             active = residual > tol  # converged channels keep their x
             if not np.any(active) or iterations >= self.max_iterations:
                 break
-            cycle, reached, correction = self._arnoldi(r, tau, channels, active, scale, tol, t,
+            cycle, reached, correction = self._arnoldi(r, residual, tau, channels, active, scale, tol, t,
                                                        min(RESTART, self.max_iterations - iterations))
             iterations += cycle
             residual = np.where(active, reached, residual)
@@ -394,9 +394,9 @@ class LaggedDiffusivity:
         x[:, channels] = solved[:, channels]
         return iterations, residual
 
-    def _arnoldi(self, r, tau, channels, active, scale, tol, work, size):
+    def _arnoldi(self, r, start, tau, channels, active, scale, tol, work, size):
         """One GMRES cycle of at most ``size`` iterations from B's residual r (overwritten: the first basis
-        vector) for the ``active`` channels. Returns the iterations, each channel's relative residual and
+        vector), whose relative residual in x is ``start``, for the ``active`` channels. Returns the iterations, each channel's relative residual and
         the combination of the basis vectors whose preconditioned image is y's correction.
 
         The Hessenberg columns are turned triangular by Givens rotations as they come (Saad and Schultz),
@@ -415,7 +415,8 @@ class LaggedDiffusivity:
         z = np.empty_like(r)
         live = active.copy()
         used = np.zeros(m, int)  # the basis vectors of each channel's solution
-        factor = np.full(m, np.nan)  # ||tau K direction|| / scale at the last test (none yet: test)
+        # ||tau K direction|| / scale at the last test; the direction starts as r / beta, tested at the restart
+        factor = start / np.where(beta > 0, beta, 1.0)
         residual = np.zeros(m)
         for j in range(size):
             w = self._matvec(self._precondition(basis[j], live, z), tau, np.empty_like(r))
