@@ -357,6 +357,8 @@ def test_tangent_plane_forms_at_contacts_agree_with_the_grid_forms_on_a_sphere()
         w = bm.extend(u)
         grid = tv.penalized_velocity(bm, u, w, ClosestPointOperator(bm, tv, 2).work, 0.0, np.empty_like(u))
         tangent = closure.frozen_rows(w, u, closure.face_coefficients(w, 1.0, 0.3), grid.copy())
+        # the rows sample c +- r t_k with a plan of their own: the bits of all the points' plan
+        assert np.array_equal(tangent, closure.compact_velocity(w, u, 1.0, 0.3, grid.copy()))
         gaps.setdefault("tv compact", []).append((np.abs(tangent - grid)[nodes].max() / np.abs(grid[nodes]).max(), 0.0))
         heat = np.empty_like(u)
         fused.heat_velocity(u, w, bm.neighbors, contact_links(bm), 1.0 / np.asarray(bm.spacing) ** 2, 0.0, heat)

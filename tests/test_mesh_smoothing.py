@@ -301,10 +301,16 @@ def test_frames_batched_between_two_banks_equal_frames_one_at_a_time():
     from cortexflow.flows.contacts import contact_closure
 
     dom, along, _ = _turned_folded_sphere(0.02)
-    assert len(contact_closure(dom, diagonals=True).nodes) > 1000
+    closure = contact_closure(dom, diagonals=True)
+    assert len(closure.nodes) > 1000
     s = dom.closest @ along
     rng = np.random.default_rng(1)
     u0 = dom.extend(np.stack([np.sin(3 * s), (s > 0.2).astype(float)], 1) + 0.05 * rng.standard_normal((len(dom), 2)))
+    # the frozen rows sample c +- r t_k with a plan of their own (least-squares rows included): the bits of
+    # the plan of all the points, which the explicit compact velocity samples
+    w = dom.extend(u0)
+    frozen = closure.frozen_rows(w, u0, closure.face_coefficients(w, 1.0, 0.1), np.zeros_like(u0))
+    assert np.array_equal(frozen, closure.compact_velocity(w, u0, 1.0, 0.1, np.zeros_like(u0)))
     for batch, single in ((Beltrami(2.0, group=1), Beltrami(2.0)), (TotalVariation(0.1), TotalVariation(0.1))):
         together = regularize(dom, u0, batch, 0.002, record_energy=False)
         for j in range(2):

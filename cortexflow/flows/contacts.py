@@ -97,6 +97,7 @@ class ContactClosure:
         self.dim = n - k
         self.radius, self.directions = float(np.min(domain.spacing)), 2 * self.dim
         self.pairs = [(a, b) for a in range(self.dim) for b in range(a + 1, self.dim)] if diagonals else []
+        self.plan = self.fallback = None  # (no nodes: none)
         for _ in range(2):  # the second pass drops the nodes the first could not serve
             if not len(nodes):
                 break
@@ -107,6 +108,12 @@ class ContactClosure:
                 break
             nodes = nodes[served]
         self.nodes = nodes
+        # the rows (frozen_rows, apply) read the points c +- r t_k alone: with diagonals, a plan of their own
+        self._axis_plan, self._axis_fallback = self.plan, self.fallback
+        if self.pairs and len(nodes):
+            points, owners = self._points(domain, nodes)
+            axis = np.arange(len(owners)) % self._per_node < self.directions
+            self._axis_plan, self._axis_fallback, _ = domain.sheet_sampler(points[axis], owners[axis])
 
     def _resolved(self, domain, nodes):
         """(C,) whether the normal space turns by at most MAX_TURN between c and each point c +- r t_k.
@@ -146,11 +153,16 @@ class ContactClosure:
         """(C, P, m) the values of w at the nodes' points."""
         return self.plan.apply(w, None, self.fallback).reshape(len(self.nodes), self._per_node, w.shape[1])
 
+    def _axis_samples(self, w):
+        """(C, 2d, m) the values of w at the points c +- r t_k (the first of :meth:`_samples`)."""
+        return self._axis_plan.apply(w, None, self._axis_fallback).reshape(len(self.nodes), self.directions,
+                                                                           w.shape[1])
+
     def apply(self, u, w, penalty, out):
         """out[nodes] = the tangent-plane Laplacian of w minus penalty (u - w) there."""
         if not len(self.nodes):
             return out
-        g = self._samples(w)[:, :self.directions]
+        g = self._axis_samples(w)
         wc = w[self.nodes]
         out[self.nodes] = (g.sum(axis=1) - self.directions * wc) / self.radius ** 2 - penalty * (u[self.nodes] - wc)
         return out
@@ -210,7 +222,7 @@ class ContactClosure:
         operator's rows (:func:`cortexflow.kernels.implicit.frozen_operator`) in tangent-plane form."""
         if not len(self.nodes):
             return out
-        return self._rows(self._samples(w), u, k, out)
+        return self._rows(self._axis_samples(w), u, k, out)
 
     def compact_velocity(self, w, u, p: float, eps: float, out):
         """:meth:`frozen_rows` with the coefficients of w itself (the explicit compact flow), w sampled once."""
