@@ -209,6 +209,25 @@ def _grid_laplacian(seed=4, side=14, keep=0.8):
     return index, A
 
 
+def test_the_surface_face_kernel_gives_the_general_kernels_bits():
+    """The face coefficients of surfaces in R^3 (the cortex) come from a kernel of their own, in scalars:
+    the general kernel's operations in its order, so the same bits, closed faces included."""
+    from cortexflow.flows.contacts import band_links
+    from cortexflow.kernels import implicit
+
+    bm = cf.BandedManifold.from_implicit(SPHERE, 0.1, [-1.5] * 3, [1.5] * 3)
+    w = bm.extend(np.random.default_rng(4).standard_normal((len(bm), 3)))
+    h = np.asarray(bm.spacing, dtype=float)
+    grad = np.empty((len(bm), 3, 3))
+    implicit._node_gradients(w, bm.neighbors, band_links(bm), 0.5 / h, grad)
+    for p, eps in ((1.0, 1e-2), (1.5, 1e-3)):
+        surface, general = np.empty((len(bm), 3, 3)), np.empty((len(bm), 3, 3))
+        implicit._surface_faces(w, bm.neighbors, band_links(bm), bm.normals, 1.0 / h, p, eps, surface, grad)
+        implicit._general_faces(w, bm.neighbors, band_links(bm), bm.normals, 1.0 / h, p, eps, general, grad)
+        assert np.array_equal(surface, general)
+        assert np.any(surface == 0.0) and np.all(surface >= 0.0) and np.any(surface > 1.0)
+
+
 def test_the_sweeps_are_gauss_seidel_and_the_block_sums_are_bincounts():
     """From zero, a forward red-black sweep solves the lower triangle (D + L) x = b of the matrix in its
     colours' order and a backward one the upper, with the same bits on one thread and two; the

@@ -31,7 +31,6 @@ from .pointwise import orthonormalize, project
 from .sheets import FACE
 
 
-@nb.njit(parallel=True, cache=True)
 def face_coefficients(w, nbr, links, G, inv_h, inv_2h, p, eps, k, grad):
     """k[i, d, j] = |P X|_eps^(p-2) on the face between node i and its +e_d neighbour, 0 where
     the face is closed (a node lacks neighbours, or the nodes are on different sheets).
@@ -39,16 +38,36 @@ def face_coefficients(w, nbr, links, G, inv_h, inv_2h, p, eps, k, grad):
     w (N, m) extended data, links (N,) the band's link bits (:mod:`.sheets`), G (N, n, q)
     level-set gradients, grad (N, n, m) scratch (written: the nodes' central gradients, taken
     as the fused kernels take them, one-sided towards a node's own sheet, once per node rather
-    than once per face end).
+    than once per face end). Surfaces in R^3 (the cortex) take a kernel with the projection in
+    scalars, in the general kernel's order of operations (the same bits, in less time: no small arrays).
     """
+    _node_gradients(w, nbr, links, inv_2h, grad)
+    faces = _surface_faces if inv_h.size == G.shape[1] == 3 and G.shape[2] == 1 else _general_faces
+    faces(w, nbr, links, G, inv_h, float(p), float(eps), k, grad)
+
+
+@nb.njit(parallel=True, cache=True)
+def _node_gradients(w, nbr, links, inv_2h, grad):
+    n_chunks, size = chunk_bounds(w.shape[0])
+    for c in nb.prange(n_chunks):
+        for i in range(c * size, min(w.shape[0], (c + 1) * size)):
+            _gradient(w, nbr, links, inv_2h, i, grad[i])
+
+
+@nb.njit(inline="always", cache=True)
+def _coefficient(norm2, p):
+    # TV's power by the square root: a general power is several times its cost
+    return 1.0 / np.sqrt(norm2) if p == 1.0 else norm2 ** (0.5 * p - 1.0)
+
+
+@nb.njit(parallel=True, cache=True)
+def _general_faces(w, nbr, links, G, inv_h, p, eps, k, grad):
+    """The face coefficients of any dimension and codimension, from the nodes' gradients ``grad``."""
     n_pts, m = w.shape
     n_axes = inv_h.size
     n = G.shape[1]
     q = G.shape[2]
     n_chunks, size = chunk_bounds(n_pts)
-    for c in nb.prange(n_chunks):
-        for i in range(c * size, min(n_pts, (c + 1) * size)):
-            _gradient(w, nbr, links, inv_2h, i, grad[i])
     for c in nb.prange(n_chunks):
         Gf = np.empty((n, q))
         Q = np.empty((n, q))
@@ -75,8 +94,41 @@ def face_coefficients(w, nbr, links, G, inv_h, inv_2h, p, eps, k, grad):
                     norm2 = eps * eps
                     for a in range(n):
                         norm2 += J[a, j] * J[a, j]
-                    # TV's power by the square root: a general power is several times its cost
-                    k[i, d, j] = 1.0 / np.sqrt(norm2) if p == 1.0 else norm2 ** (0.5 * p - 1.0)
+                    k[i, d, j] = _coefficient(norm2, p)
+
+
+@nb.njit(inline="always", cache=True)
+def _face_gradient(w, grad, inv_h, i, jn, d, a, j):
+    """Component a of the face gradient: the difference across the face along its axis d, else the mean."""
+    return (w[jn, j] - w[i, j]) * inv_h[a] if a == d else 0.5 * (grad[i, a, j] + grad[jn, a, j])
+
+
+@nb.njit(parallel=True, cache=True)
+def _surface_faces(w, nbr, links, G, inv_h, p, eps, k, grad):
+    """:func:`_general_faces` for surfaces in R^3 (n = 3, one level set): the same operations in the same order."""
+    n_pts, m = w.shape
+    n_chunks, size = chunk_bounds(n_pts)
+    for c in nb.prange(n_chunks):
+        for i in range(c * size, min(n_pts, (c + 1) * size)):
+            for d in range(3):
+                jn = nbr[i, 2 * d + 1]
+                if (np.int64(links[i]) & (1 << (FACE + 2 * d + 1))) == 0:
+                    for j in range(m):
+                        k[i, d, j] = 0.0
+                    continue
+                # the face's unit normal (orthonormalize's steps)
+                g0, g1, g2 = 0.5 * (G[i, 0, 0] + G[jn, 0, 0]), 0.5 * (G[i, 1, 0] + G[jn, 1, 0]), \
+                    0.5 * (G[i, 2, 0] + G[jn, 2, 0])
+                norm2 = ((0.0 + g0 * g0) + g1 * g1) + g2 * g2
+                inv = 1.0 / np.sqrt(norm2) if norm2 > 0.0 else 0.0
+                g0, g1, g2 = g0 * inv, g1 * inv, g2 * inv
+                for j in range(m):
+                    x0, x1, x2 = (_face_gradient(w, grad, inv_h, i, jn, d, 0, j),
+                                  _face_gradient(w, grad, inv_h, i, jn, d, 1, j),
+                                  _face_gradient(w, grad, inv_h, i, jn, d, 2, j))
+                    dot = ((0.0 + g0 * x0) + g1 * x1) + g2 * x2  # project's steps
+                    j0, j1, j2 = x0 - dot * g0, x1 - dot * g1, x2 - dot * g2
+                    k[i, d, j] = _coefficient(((eps * eps + j0 * j0) + j1 * j1) + j2 * j2, p)
 
 
 @nb.njit(inline="always", cache=True)
