@@ -224,6 +224,13 @@ class ContactClosure:
             return out
         return self._rows(self._axis_samples(w), u, k, out)
 
+    def coupling(self, w, k, tau, out):
+        """out[nodes] = tau sum_faces k w(c +- r t_k) / r^2: :meth:`frozen_rows`' neighbour part alone,
+        scaled per channel (the rows of :func:`cortexflow.kernels.implicit.frozen_coupling`)."""
+        if len(self.nodes):
+            out[self.nodes] = tau * (np.sum(k * self._axis_samples(w), axis=1) / self.radius ** 2)
+        return out
+
     def compact_velocity(self, w, u, p: float, eps: float, out):
         """:meth:`frozen_rows` with the coefficients of w itself (the explicit compact flow), w sampled once."""
         if not len(self.nodes):

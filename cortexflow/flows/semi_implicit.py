@@ -160,7 +160,6 @@ class LaggedDiffusivity:
         self.diag = np.empty(shape)
         self.ext = np.empty(shape)
         self.av = np.empty(shape)
-        self.zero = np.zeros(shape)  # the frozen operator's diagonal term left out (its coupling alone)
         self._cycles = [None] * shape[1]  # a multigrid V-cycle per channel
         # the preconditioner's cycled columns and one channel's right-hand side and cycle, reused: fresh
         # arrays of this size cost their page faults at every application
@@ -219,7 +218,7 @@ class LaggedDiffusivity:
         modified; by default extended here)."""
         op = self.op
         domain = op.domain
-        tau = np.broadcast_to(np.asarray(tau, dtype=float), (b.shape[1],))
+        tau = np.ascontiguousarray(np.broadcast_to(np.asarray(tau, dtype=float), (b.shape[1],)))
         plain, guess_extended, current_extended = extended if extended is not None else (
             domain.extend(lagged), domain.extend(guess), domain.extend(current))
         w = op.work.extended
@@ -232,7 +231,7 @@ class LaggedDiffusivity:
         if op.bounded:
             # the clip of the bounded extension at the lagged state, frozen for the step: E_b(u*) - E(u*)
             clip = w - plain
-            b += self._coupling(clip, tau, clip)
+            b += self._coupling(clip, tau, np.empty_like(clip))
         y = guess_extended.copy()  # the first extended unknown
         active = np.ones(b.shape[1], bool) if channels is None else np.asarray(channels, bool)
         self._setup(tau, active, step)
@@ -283,9 +282,10 @@ class LaggedDiffusivity:
                           (Elagged, Eextrapolated, Eu))
 
     def _coupling(self, y, tau, out):
-        """out = tau K y: the frozen operator's neighbour part (its rows with a zero diagonal term)."""
-        self._frozen(y, self.zero)
-        np.multiply(tau, self.av, out=out)
+        """out = tau K y: the frozen operator's neighbour part (out must not be y)."""
+        implicit.frozen_coupling(y, self.nbr, self.links, self.inv_h2, self.k, tau, out)
+        if self.closure is not None:
+            self.closure.coupling(y, self.k_closure, tau, out)
         return out
 
     def _matvec(self, y, tau, out):
@@ -396,8 +396,9 @@ class LaggedDiffusivity:
 
     def _arnoldi(self, r, start, tau, channels, active, scale, tol, work, size):
         """One GMRES cycle of at most ``size`` iterations from B's residual r (overwritten: the first basis
-        vector), whose relative residual in x is ``start``, for the ``active`` channels. Returns the iterations, each channel's relative residual and
-        the combination of the basis vectors whose preconditioned image is y's correction.
+        vector), whose relative residual in x is ``start``, for the ``active`` channels. Returns the
+        iterations, each channel's relative residual and the combination of the basis vectors whose
+        preconditioned image is y's correction.
 
         The Hessenberg columns are turned triangular by Givens rotations as they come (Saad and Schultz),
         so ``|g[j+1]|`` is B's residual norm after j + 1 iterations, and B's residual is ``g[j+1]`` times
