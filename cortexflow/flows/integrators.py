@@ -303,6 +303,7 @@ class SemiImplicit(Integrator):
             raise ValueError("regularize: scheme='semi-implicit' cannot project its implicit steps onto a value "
                              "constraint's tangent space; use scheme='rkl2' (the default under a constraint)")
         self._solver = LaggedDiffusivity(op, self.tol, self.max_iterations, self.preconditioner)
+        op.remember_extensions = True  # each step extends u^n, whose energy the run has just taken
         self._stiffness = op.flow.stiffness()
 
     def schedule(self, time, dt, dt_euler, min_steps):
@@ -324,7 +325,7 @@ class SemiImplicit(Integrator):
         euler = np.ones(u.shape[1], bool) if self._previous is None else self._wait > 0
         self._wait = np.maximum(self._wait - 1, 0)
         # E u^n, once: this step's solves and the next step's extrapolation combine it (E is linear)
-        extended = (op.domain.extend(u), self._previous_extended)
+        extended = (op.plain_extension(u), self._previous_extended)
         x, its = self._solver.step(u, self._previous, dt, euler, number, extended=extended)
         # a channel whose BDF2 step overshot the range takes the implicit Euler step, which keeps it,
         # and waits 1, 2, 4, ... steps on implicit Euler before trying BDF2 again: an edge that keeps

@@ -77,6 +77,10 @@ class ClosestPointOperator:
                              "constraint breaks that equivariance: run the channels frame by frame to constrain them")
         self.domain, self.flow, self.constraint, self.limiter = domain, flow, constraint, limiter
         self.bounded = limiter is not None
+        #: keep the plain extension of the last energy's data for :meth:`plain_extension` (an integrator that
+        #: extends the data each step sets it: the run takes the energy of a step's result just before)
+        self.remember_extensions = False
+        self._remembered = None  # (u, E u) of the last energy, when remembered
         self.work = Workspace(domain, m)
         self.penalty = float(np.sum(2.0 / np.asarray(domain.spacing, dtype=float) ** 2))
 
@@ -93,8 +97,24 @@ class ClosestPointOperator:
             self.constraint.project_velocity(self.domain, u, out)
         return out
 
+    def plain_extension(self, u):
+        """E u, not bounded: the last energy's if it was of the same data (:attr:`remember_extensions`);
+        not to be modified."""
+        remembered = self._remembered
+        if remembered is not None and np.array_equal(remembered[0], u):
+            return remembered[1]
+        return self.domain.extend(u)
+
     def energy(self, u) -> float:
-        w = self.extend(u, self.work.extended)
+        w = self.work.extended
+        if self.remember_extensions:
+            plain = self.domain.extend(u)
+            self._remembered = (u.copy(), plain)
+            w[...] = plain
+            if self.bounded:
+                self.domain.bound(u, w)
+        else:
+            self.extend(u, w)
         return self.domain.integrate(self.flow.energy_density(self.domain, w, self.work))
 
     def spectral_radius(self, iterations: int = POWER_ITERATIONS, seed: int = 0) -> float:
