@@ -147,46 +147,43 @@ def _faces(links, nbr, k, i, d, j):
     return k_hi, k_lo
 
 
-@nb.njit(inline="always", cache=True)
-def _row_sums(links, nbr, k, w, inv_h2, i, j):
-    """(sum_faces k_f w_j / h^2, D_i) of node i's row, channel j: the faces its ``links`` open."""
-    s = 0.0
-    diag = 0.0
-    for d in range(inv_h2.size):
-        k_hi, k_lo = _faces(links, nbr, k, i, d, j)
-        if k_hi != 0.0:
-            s += k_hi * w[nbr[i, 2 * d + 1], j] * inv_h2[d]
-        if k_lo != 0.0:
-            s += k_lo * w[nbr[i, 2 * d], j] * inv_h2[d]
-        diag += (k_hi + k_lo) * inv_h2[d]
-    return s, diag
-
-
-@nb.njit(parallel=True, cache=True)
 def frozen_operator(w, u, nbr, links, inv_h2, k, out):
     """out = sum_faces k_f w_j / h^2 - D u with D = sum_faces k_f / h^2 (w = E u): the compact
     p-harmonic velocity with coefficients k frozen, stabilised by its own diagonal. Each row takes
     the faces its node's ``links`` open (the compact stencils' links: :func:`.sheets.drop_contact_axes`)."""
-    n_pts, m = w.shape
-    n_chunks, size = chunk_bounds(n_pts)
-    for c in nb.prange(n_chunks):
-        for i in range(c * size, min(n_pts, (c + 1) * size)):
-            for j in range(m):
-                s, diag = _row_sums(links, nbr, k, w, inv_h2, i, j)
-                out[i, j] = s - diag * u[i, j]
+    _frozen(w, u, nbr, links, inv_h2, k, _NO_SCALE, out)
+
+
+def frozen_coupling(w, nbr, links, inv_h2, k, tau, out):
+    """out = tau_j sum_faces k_f w_j / h^2: :func:`frozen_operator`'s neighbour part alone, scaled per
+    channel (tau (m,); out must not be w)."""
+    _frozen(w, _NO_DATA, nbr, links, inv_h2, k, tau, out)
+
+
+_NO_SCALE = np.zeros(0)
+_NO_DATA = np.zeros((0, 0))
 
 
 @nb.njit(parallel=True, cache=True)
-def frozen_coupling(w, nbr, links, inv_h2, k, tau, out):
-    """out = tau_j sum_faces k_f w_j / h^2: :func:`frozen_operator`'s neighbour part alone, scaled per
-    channel (out must not be w)."""
+def _frozen(w, u, nbr, links, inv_h2, k, tau, out):
+    """:func:`frozen_operator`, or :func:`frozen_coupling` where u is empty (0 rows)."""
     n_pts, m = w.shape
+    n = inv_h2.size
+    coupling = u.shape[0] == 0
     n_chunks, size = chunk_bounds(n_pts)
     for c in nb.prange(n_chunks):
         for i in range(c * size, min(n_pts, (c + 1) * size)):
             for j in range(m):
-                s, _ = _row_sums(links, nbr, k, w, inv_h2, i, j)
-                out[i, j] = tau[j] * s
+                s = 0.0
+                diag = 0.0
+                for d in range(n):
+                    k_hi, k_lo = _faces(links, nbr, k, i, d, j)
+                    if k_hi != 0.0:
+                        s += k_hi * w[nbr[i, 2 * d + 1], j] * inv_h2[d]
+                    if k_lo != 0.0:
+                        s += k_lo * w[nbr[i, 2 * d], j] * inv_h2[d]
+                    diag += (k_hi + k_lo) * inv_h2[d]
+                out[i, j] = tau[j] * s if coupling else s - diag * u[i, j]
 
 
 @nb.njit(inline="always", cache=True)
