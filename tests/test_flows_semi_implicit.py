@@ -226,6 +226,34 @@ def test_the_surface_face_kernel_gives_the_general_kernels_bits():
         implicit._general_faces(w, bm.neighbors, band_links(bm), bm.normals, 1.0 / h, p, eps, general, grad)
         assert np.array_equal(surface, general)
         assert np.any(surface == 0.0) and np.all(surface >= 0.0) and np.any(surface > 1.0)
+        dispatched = np.empty_like(general)  # what the flows call: the surface kernel here
+        implicit.face_coefficients(w, bm.neighbors, band_links(bm), bm.normals, 1.0 / h, 0.5 / h, p, eps, dispatched,
+                                   np.empty_like(grad))
+        assert np.array_equal(dispatched, general)
+
+
+def test_the_coupling_is_the_frozen_operators_neighbour_part_scaled():
+    """tau K y, with its own kernel (and the contacts' rows), has the bits of tau times the frozen
+    operator of a zero vector, per channel."""
+    from cortexflow.flows.contacts import ContactClosure, contact_links
+    from cortexflow.kernels import implicit
+
+    bm = cf.BandedManifold.from_implicit(SPHERE, 0.1, [-1.5] * 3, [1.5] * 3)
+    rng = np.random.default_rng(5)
+    y, k = rng.standard_normal((len(bm), 2)), rng.random((len(bm), 3, 2))
+    k[::7] = 0.0  # closed faces
+    inv_h2 = 1.0 / np.asarray(bm.spacing, dtype=float) ** 2
+    tau, links, zero = np.array([0.3, 2.5]), contact_links(bm), np.zeros((len(bm), 2))
+    operator, coupling = np.empty((len(bm), 2)), np.empty((len(bm), 2))
+    implicit.frozen_operator(y, zero, bm.neighbors, links, inv_h2, k, operator)
+    implicit.frozen_coupling(y, bm.neighbors, links, inv_h2, k, tau, coupling)
+    assert np.array_equal(coupling, tau * operator) and np.any(coupling != 0.0)
+    x = bm.closest
+    closure = ContactClosure(bm, np.flatnonzero(np.linalg.norm(bm.points - x, axis=1) < 0.05), diagonals=True)
+    kc = rng.random((len(closure.nodes), 4, 2))
+    rows = closure.frozen_rows(y, zero, kc, operator.copy())
+    scaled = closure.coupling(y, kc, tau, coupling.copy())
+    assert len(closure.nodes) > 10 and np.array_equal(scaled, tau * rows)
 
 
 def test_the_sweeps_are_gauss_seidel_and_the_block_sums_are_bincounts():

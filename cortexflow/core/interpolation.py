@@ -161,7 +161,7 @@ class InterpolationPlan:
         """``apply(values, bounded=True)`` from ``interpolated = apply(values)`` (clipped in place, returned)."""
         values = np.ascontiguousarray(values, dtype=float)
         if values.ndim == 1:
-            self._bound(values[:, None], fallback, interpolated.reshape(-1, 1))
+            self._bound(values[:, None], fallback, interpolated[:, None])
         else:
             self._bound(values, fallback, interpolated)
         return interpolated

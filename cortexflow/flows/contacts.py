@@ -97,16 +97,15 @@ class ContactClosure:
         self.dim = n - k
         self.radius, self.directions = float(np.min(domain.spacing)), 2 * self.dim
         self.pairs = [(a, b) for a in range(self.dim) for b in range(a + 1, self.dim)] if diagonals else []
-        self.plan = self.fallback = None  # (no nodes: none)
-        for _ in range(2):  # the second pass drops the nodes the first could not serve
-            if not len(nodes):
-                break
+        while len(nodes):  # each pass drops the nodes it could not serve, until it serves all it has
             points, owners = self._points(domain, nodes)
             self.plan, self.fallback, usable = domain.sheet_sampler(points, owners)
             served = usable.reshape(len(nodes), -1).all(axis=1) & self._resolved(domain, nodes)
             if served.all():
                 break
             nodes = nodes[served]
+        else:  # none left
+            self.plan = self.fallback = None
         self.nodes = nodes
         # the rows (frozen_rows, apply) read the points c +- r t_k alone: with diagonals, a plan of their own
         self._axis_plan, self._axis_fallback = self.plan, self.fallback
@@ -196,6 +195,8 @@ class ContactClosure:
         """(C, 2d, m) the compact p-harmonic coefficients ``|X|_eps^(p-2)`` of the faces between c and
         c +- r t_k, X their tangent gradients (:meth:`_gradients`; the grid's faces:
         :func:`cortexflow.kernels.implicit.face_coefficients`)."""
+        if not len(self.nodes):
+            return np.zeros((0, 2 * self.dim, w.shape[1]))
         return self._coefficients(self._samples(w), w[self.nodes], p, eps)
 
     def _coefficients(self, g, wc, p, eps):

@@ -98,8 +98,8 @@ class ClosestPointOperator:
         return out
 
     def plain_extension(self, u):
-        """E u, not bounded: the last energy's if it was of the same data (:attr:`remember_extensions`);
-        not to be modified."""
+        """E u, not bounded: the last energy's if it was of the same data (:attr:`remember_extensions`;
+        then read-only)."""
         remembered = self._remembered
         if remembered is not None and np.array_equal(remembered[0], u):
             return remembered[1]
@@ -108,8 +108,12 @@ class ClosestPointOperator:
     def energy(self, u) -> float:
         w = self.work.extended
         if self.remember_extensions:
-            plain = self.domain.extend(u)
-            self._remembered = (u.copy(), plain)
+            plain = self.domain.extend(u)  # a fresh array: the integrator may still hold the last one
+            plain.setflags(write=False)
+            remembered = self._remembered
+            data = remembered[0] if remembered is not None and remembered[0].shape == u.shape else np.empty_like(u)
+            np.copyto(data, u)
+            self._remembered = (data, plain)
             w[...] = plain
             if self.bounded:
                 self.domain.bound(u, w)
