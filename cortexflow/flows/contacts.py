@@ -229,7 +229,7 @@ class ContactClosure:
         """out[nodes] = tau sum_faces k w(c +- r t_k) / r^2: :meth:`frozen_rows`' neighbour part alone,
         scaled per channel (the rows of :func:`cortexflow.kernels.implicit.frozen_coupling`)."""
         if len(self.nodes):
-            out[self.nodes] = tau * (np.sum(k * self._axis_samples(w), axis=1) / self.radius ** 2)
+            out[self.nodes] = tau * self._neighbour_sums(self._axis_samples(w), k)
         return out
 
     def compact_velocity(self, w, u, p: float, eps: float, out):
@@ -240,9 +240,12 @@ class ContactClosure:
         return self._rows(g, u, self._coefficients(g, w[self.nodes], p, eps), out)
 
     def _rows(self, g, u, k, out):
-        g = g[:, :self.directions]
-        out[self.nodes] = np.sum(k * g, axis=1) / self.radius ** 2 - self.diagonal(k) * u[self.nodes]
+        out[self.nodes] = self._neighbour_sums(g[:, :self.directions], k) - self.diagonal(k) * u[self.nodes]
         return out
+
+    def _neighbour_sums(self, g, k):
+        """(C, m) sum_faces k g / r^2 of the samples g (C, 2d, m) at c +- r t_k."""
+        return np.sum(k * g, axis=1) / self.radius ** 2
 
     def diagonal(self, k):
         """(C, m) D = sum_faces k / r^2 of the tangent-plane rows."""

@@ -159,7 +159,6 @@ class LaggedDiffusivity:
         self.k = np.zeros((len(domain), len(domain.spacing), shape[1]))  # a coefficient per face and channel
         self.diag = np.empty(shape)
         self.ext = np.empty(shape)
-        self.av = np.empty(shape)
         self._cycles = [None] * shape[1]  # a multigrid V-cycle per channel
         # the preconditioner's cycled columns and one channel's right-hand side and cycle, reused: fresh
         # arrays of this size cost their page faults at every application
@@ -167,17 +166,12 @@ class LaggedDiffusivity:
 
     def _apply(self, x, extended, tau, out):
         """out = (I - tau A(k)) x from ``extended = E x``, the plain extension (the bounded one's clip is
-        frozen in b)."""
-        self._frozen(extended, x)
-        np.subtract(x, tau * self.av, out=out)
-        return out
-
-    def _frozen(self, w, x):
-        """self.av = A(k) x from w = E x: the frozen operator, its tangent-plane rows between two banks."""
-        implicit.frozen_operator(w, x, self.nbr, self.links, self.inv_h2, self.k, self.av)
+        frozen in b); A(k) is the frozen operator, with its tangent-plane rows between two banks."""
+        implicit.frozen_operator(extended, x, self.nbr, self.links, self.inv_h2, self.k, out)
         if self.closure is not None:
-            self.closure.frozen_rows(w, x, self.k_closure, self.av)
-        return self.av
+            self.closure.frozen_rows(extended, x, self.k_closure, out)
+        np.subtract(x, tau * out, out=out)
+        return out
 
     def _symmetric_part(self, tau, j):
         """``I + tau (D - K)`` of channel j in CSR: the system with the extension replaced by the identity."""
@@ -206,7 +200,7 @@ class LaggedDiffusivity:
                         f"hierarchy of channel {j} cannot be factored ({error}); face coefficients up to "
                         f"{np.max(self.k[..., j]):.3g}: use a larger epsilon or preconditioner='jacobi'") from error
 
-    def solve(self, lagged, b, tau, guess, current, step: int, channels=None, extended=None):
+    def solve(self, lagged, b, tau, guess, current, extended, step: int, channels=None):
         """x with ``(I - tau A(k(lagged))) x = b`` (b is modified), from ``guess``; returns (x, iterations).
 
         The residual is measured relative to that of ``current`` (u^n, no step): the tolerance bounds
@@ -214,13 +208,11 @@ class LaggedDiffusivity:
 
         ``tau`` is a number or one per channel (channels of one solve may take different orders);
         ``channels`` (a mask) limits the solve to those channels, the others keep ``guess``;
-        ``extended``: the plain extensions (E lagged, E guess, E current), if the caller has them (not
-        modified; by default extended here)."""
+        ``extended``: the plain extensions (E lagged, E guess, E current), not modified."""
         op = self.op
         domain = op.domain
         tau = np.ascontiguousarray(np.broadcast_to(np.asarray(tau, dtype=float), (b.shape[1],)))
-        plain, guess_extended, current_extended = extended if extended is not None else (
-            domain.extend(lagged), domain.extend(guess), domain.extend(current))
+        plain, guess_extended, current_extended = extended
         w = op.work.extended
         w[...] = plain
         if op.bounded:
@@ -270,7 +262,7 @@ class LaggedDiffusivity:
         Eu, Eprevious = (self.op.domain.extend(u), None if previous is None else self.op.domain.extend(previous)) \
             if extended is None else extended
         if previous is None:
-            return self.solve(u, u.copy(), dt, u, u, step, channels, (Eu, Eu, Eu))
+            return self.solve(u, u.copy(), dt, u, u, (Eu, Eu, Eu), step, channels)
         extrapolated = 2.0 * u - previous
         Eextrapolated = 2.0 * Eu - Eprevious
         euler = np.asarray(euler, bool)
@@ -278,8 +270,8 @@ class LaggedDiffusivity:
         lagged, Elagged = (np.where(euler, u, extrapolated), np.where(euler, Eu, Eextrapolated)) if np.any(euler) \
             else (extrapolated, Eextrapolated)
         b = np.where(euler, u, (4.0 * u - previous) / 3.0)
-        return self.solve(lagged, b, np.where(euler, dt, 2.0 * dt / 3.0), extrapolated, u, step, channels,
-                          (Elagged, Eextrapolated, Eu))
+        return self.solve(lagged, b, np.where(euler, dt, 2.0 * dt / 3.0), extrapolated, u,
+                          (Elagged, Eextrapolated, Eu), step, channels)
 
     def _coupling(self, y, tau, out):
         """out = tau K y: the frozen operator's neighbour part (out must not be y)."""
