@@ -4,6 +4,7 @@
         [--implicit-reference | --no-reference] [--flows beltrami tv-1e-2 tv-1e-3 p-1.5] [--repeats 1] [--profile]
         [--hemisphere left] [--steps N] [--preconditioner-extension multilinear cubic]
     python benchmarks/bench_stiff.py --case sphere
+    python benchmarks/bench_stiff.py --case tolerance [--tolerances 1e-1 1e-2 1e-3 1e-4 1e-5] [--spacing 1.5]
     python benchmarks/bench_stiff.py --case linear [--spacing 0.75] [--time 100] [--channels 4] [--max-stages 20 30]
     python benchmarks/bench_stiff.py --case range [--spacing 1.5] [--time 4]
 
@@ -37,6 +38,17 @@ sphere
     semi-implicit and explicit RKL2 against a fine explicit reference; scikit-image's
     ``denoise_tv_chambolle`` on a flat 2-D grid of the same node count (weight 0.1, its
     default stopping rule) as a cost-per-node anchor.
+
+tolerance
+    TV (epsilon 1e-2) with step-size control (``regularize(tolerance=...)``: semi-implicit steps
+    chosen by their distance from the extrapolation of the last three states) at each tolerance,
+    next to the default fixed steps, on the sphere case's noisy cap (t = 0.02; at 4,000 points) and
+    on the cortex case's thickness (left pial, --spacing, default 1.5 mm; t = 4 mm^2; at the
+    vertices), each against a fine explicit run of the same flow (RKL2, 4 stages per step): accepted
+    steps, rejected attempts, solves and operator products, seconds, the largest error relative to
+    the reference's largest value (the norm of the estimates) and the relative L2 error over the
+    change; the sum of the accepted steps' estimates; whether the energy decreased at every step and
+    the output stayed in the input's range.
 
 linear
     Heat for a long time (default t = 100 mm^2, a recording's) of a few channels (plane waves
@@ -118,20 +130,8 @@ CORTEX_FLOWS = {"beltrami": ("beltrami beta=1", lambda: cf.Beltrami(1.0)),
 def cortex(spacing=0.75, time_=4.0, implicit_reference=False, preconditioners=(DEFAULT_PRECONDITIONER,),
            reference=True, flows=tuple(CORTEX_FLOWS), repeats=1, profile=False, hemisphere="left", steps=None,
            extensions=("multilinear",)):
-    from nilearn import datasets
-
-    from cortexflow.mesh import mesh_level_set
-    from cortexflow.mesh.transfer import vertex_to_band
-
-    fs = datasets.load_fsaverage("fsaverage5")
-    pial = fs["pial"].parts[hemisphere]
-    v, f = np.asarray(pial.coordinates, float), np.asarray(pial.faces, np.int64)
-    thickness = np.asarray(datasets.load_fsaverage_data("fsaverage5", data_type="thickness").data.parts[hemisphere],
-                           float)
-    ls = mesh_level_set(v, f, spacing, name=f"fsaverage5 {hemisphere} pial",
-                        allow_self_intersections=hemisphere == "right")
+    ls, thickness, u0 = _thickness(hemisphere, spacing)
     bm = ls.manifold
-    u0 = vertex_to_band(ls, thickness)
     _warm_up()
     rows = []
     cases = [(CORTEX_FLOWS[name][0], CORTEX_FLOWS[name][1]()) for name in CORTEX_FLOWS if name in flows]
@@ -226,17 +226,23 @@ def _cortex_row(ls, bm, u0, thickness, flow, label, time_, res, seconds, repeats
         "worst_vertex": [float(thickness[worst]), float(out[worst])], "load": _load()}
 
 
-def sphere(h=0.05, t=0.02, sigma=0.2, eps=1e-2):
-    from skimage.restoration import denoise_tv_chambolle
-
+def _noisy_cap(h, sigma):
+    """The unit sphere's band at spacing h, a cap indicator with white noise of sigma on it, 4,000 points on
+    the sphere, and the random generator (after the noise); the kernels warmed up."""
     from data_synth.surfaces import sphere_points
 
     bm = cf.BandedManifold.from_implicit(cf.ImplicitManifold.sphere(), h, [-1] * 3, [1] * 3)
     rng = np.random.default_rng(0)
     cap = bm.extend_function(lambda x: (x[:, 2] > 0.3).astype(float))
     u0 = bm.extend(cap + sigma * rng.standard_normal(len(bm)))
-    points = sphere_points(4000)
     _warm_up()
+    return bm, u0, sphere_points(4000), rng
+
+
+def sphere(h=0.05, t=0.02, sigma=0.2, eps=1e-2):
+    from skimage.restoration import denoise_tv_chambolle
+
+    bm, u0, points, rng = _noisy_cap(h, sigma)
     ref = bm.sample(cf.regularize(bm, u0, cf.TotalVariation(eps), t, scheme="rkl2", max_stages=4,
                                   record_energy=False).u, points)[:, 0]
     change = np.linalg.norm(ref - bm.sample(u0, points).reshape(-1))
@@ -265,19 +271,98 @@ def sphere(h=0.05, t=0.02, sigma=0.2, eps=1e-2):
     return rows
 
 
-def value_range(spacing=1.5, time_=4.0):
+def tolerance_choice(tolerances=(1e-1, 1e-2, 1e-3, 1e-4, 1e-5), spacing=1.5, eps=1e-2):
+    """TV with step-size control on the sphere's noisy cap (t = 0.02) and on fsaverage5's thickness (left
+    pial at ``spacing``, t = 4 mm^2), each against a fine explicit run of the same flow."""
+    from cortexflow.mesh.transfer import band_to_vertices
+
+    bm, u0, points, _ = _noisy_cap(0.05, 0.2)
+    rows = _tolerance_rows("sphere h=0.05 noisy cap", bm, u0, lambda u, bounded: bm.sample(u, points, bounded=bounded)
+                           [:, 0], bm.sample(u0, points).reshape(-1), 0.02, eps, tolerances)
+    ls, thickness, u0 = _thickness("left", spacing)
+    return rows + _tolerance_rows(f"fsaverage5 lh.pial {spacing} mm thickness", ls.manifold, u0,
+                                  lambda u, bounded: band_to_vertices(ls, u, bounded=bounded)[:, 0], thickness, 4.0,
+                                  eps, tolerances)
+
+
+def _tolerance_rows(label, bm, u0, sample, start, t, eps, tolerances):
+    """TV on (bm, u0) for t with the default fixed steps and with each tolerance; ``sample(u, bounded)``:
+    the values compared (at points or vertices), ``start``: the input's there."""
+    reference_seconds, ref = _timed(cf.regularize, bm, u0, cf.TotalVariation(eps), t, scheme="rkl2", max_stages=4,
+                                    record_energy=False)
+    reference = sample(ref.u, True)
+    rows = []
+    for tolerance in (None, *tolerances):
+        seconds, res = _timed(cf.regularize, bm, u0, cf.TotalVariation(eps), t, tolerance=tolerance)
+        got = sample(res.u, res.limited)
+        rows.append({"case": "tolerance", "domain": label, "band_points": len(bm), "t": t, "epsilon": eps,
+                     "tolerance": tolerance, "steps": res.steps, "rejected": len(res.rejected),
+                     "solves": _solves(res), "products": _products(res), "seconds": seconds,
+                     "max_error": float(np.max(np.abs(got - reference)) / np.max(np.abs(reference))),
+                     "error_vs_reference": float(np.linalg.norm(got - reference) / np.linalg.norm(reference - start)),
+                     "estimates_sum": float(np.sum(res.errors)),
+                     "energy_monotone": bool(np.all(np.diff(res.energies) <= 0)),
+                     "in_range": bool(got.min() >= start.min() - 1e-12 and got.max() <= start.max() + 1e-12),
+                     "reference": f"rkl2 4 stages, {ref.steps} steps", "reference_seconds": reference_seconds,
+                     "load": _load()})
+        print(_row(rows[-1]), flush=True)
+    rows.append(_per_unit_time(label, bm, u0, t, eps, max(tolerances)))
+    print(_row(rows[-1]), flush=True)
+    return rows
+
+
+def _per_unit_time(label, bm, u0, t, eps, tolerance):
+    """The semi-implicit control with RKL2's bound per unit time instead of per step (docs/math.md): the
+    loosest tolerance, and where the run stops if the bound cannot be met."""
+    from cortexflow.flows import stepping
+    from cortexflow.flows.integrators import PredictorControl, StepControl
+
+    class PerUnitTime(PredictorControl):
+        exponent, _allowed = StepControl.exponent, StepControl._allowed
+
+    chosen = stepping._control
+
+    def per_unit_time(integrator, *args):
+        control = chosen(integrator, *args)
+        control.__class__ = PerUnitTime
+        return control
+
+    stepping._control = per_unit_time
+    try:
+        seconds, res = _timed(cf.regularize, bm, u0, cf.TotalVariation(eps), t, tolerance=tolerance,
+                              record_energy=False)
+        stopped = None
+    except cf.flows.ToleranceError as error:
+        seconds, res, stopped = None, None, str(error)
+    finally:
+        stepping._control = chosen
+    return {"case": "tolerance per unit time", "domain": label, "t": t, "epsilon": eps, "tolerance": tolerance,
+            "steps": None if res is None else res.steps, "seconds": seconds, "stopped": stopped, "load": _load()}
+
+
+def _thickness(hemisphere, spacing):
+    """fsaverage5's pial surface of a hemisphere (nilearn, offline) at ``spacing`` mm, its FreeSurfer
+    thickness at the vertices and on the band: (level set, thickness, band values)."""
     from nilearn import datasets
 
     from cortexflow.mesh import mesh_level_set
-    from cortexflow.mesh.transfer import band_to_vertices, vertex_to_band
+    from cortexflow.mesh.transfer import vertex_to_band
 
     fs = datasets.load_fsaverage("fsaverage5")
-    pial = fs["pial"].parts["left"]
+    pial = fs["pial"].parts[hemisphere]
     v, f = np.asarray(pial.coordinates, float), np.asarray(pial.faces, np.int64)
-    thickness = np.asarray(datasets.load_fsaverage_data("fsaverage5", data_type="thickness").data.parts["left"],
+    thickness = np.asarray(datasets.load_fsaverage_data("fsaverage5", data_type="thickness").data.parts[hemisphere],
                            float)
-    ls = mesh_level_set(v, f, spacing, name="fsaverage5 lh.pial")
-    u0 = vertex_to_band(ls, thickness)
+    # the right one has 4 intersecting faces
+    ls = mesh_level_set(v, f, spacing, name=f"fsaverage5 {hemisphere} pial",
+                        allow_self_intersections=hemisphere == "right")
+    return ls, thickness, vertex_to_band(ls, thickness)
+
+
+def value_range(spacing=1.5, time_=4.0):
+    from cortexflow.mesh.transfer import band_to_vertices
+
+    ls, thickness, u0 = _thickness("left", spacing)
     rows = []
     flows = (("heat", cf.Heat()), ("isotropic", cf.Isotropic()), ("p=1.5", cf.PHarmonic(1.5, 1e-2)),
              ("tv compact", cf.TotalVariation(1e-2)), ("tv projected", cf.TotalVariation(1e-2, stencil="projected")),
@@ -369,6 +454,17 @@ def _row(r):
                 f"[{r['output_range'][0]:7.3f}, {r['output_range'][1]:6.3f}] of [{r['input_range'][0]:.3f}, "
                 f"{r['input_range'][1]:.3f}]  largest clip {r['largest_clip']:.3g}  worst vertex "
                 f"{r['worst_vertex'][0]:.2f} -> {r['worst_vertex'][1]:.2f}  {r['seconds']:6.1f} s  load {r['load']}")
+    if r["case"] == "tolerance per unit time":
+        return (f"{r['domain']}: tv eps={r['epsilon']:g} tolerance={r['tolerance']:.0e} per unit time: "
+                + (r["stopped"] or f"{r['steps']} steps, {r['seconds']:.2f} s") + f"  load {r['load']}")
+    if r["case"] == "tolerance":
+        tolerance = "fixed" if r["tolerance"] is None else f"{r['tolerance']:.0e}"
+        return (f"{r['domain']}: tv eps={r['epsilon']:g} tolerance={tolerance:<6} {r['steps']:>4} steps "
+                f"({r['rejected']:>3} rejected), "
+                f"{r['solves']:>4} solves, {r['products']:>4} products  {r['seconds']:6.2f} s  largest error "
+                f"{r['max_error']:.2e}, of the change {r['error_vs_reference']:.4f} vs {r['reference']}  "
+                f"estimates {r['estimates_sum']:.2e}  energy down {r['energy_monotone']}  in range {r['in_range']}  "
+                f"load {r['load']}")
     if r["case"] == "linear":
         widened = f" (interval widened {r['widenings']}x)" if r["widenings"] else ""
         return (f"heat {r['method']:<16} {r['steps']:>3} steps x {r['stages']:>3}: {r['evaluations']:>4} evaluations"
@@ -393,11 +489,14 @@ def _row(r):
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--case", choices=["cortex", "sphere", "linear", "range"], default="sphere")
+    parser.add_argument("--case", choices=["cortex", "sphere", "tolerance", "linear", "range"], default="sphere")
+    parser.add_argument("--tolerances", type=float, nargs="+", default=[1e-1, 1e-2, 1e-3, 1e-4, 1e-5],
+                        help="tolerance case: the tolerances")
     parser.add_argument("--channels", type=int, default=4, help="linear case: channels of heat")
     parser.add_argument("--max-stages", type=int, nargs="+", default=[20, 30],
                         help="linear case: RKL2 runs with these stage caps, next to the default 12")
-    parser.add_argument("--spacing", type=float, default=0.75, help="grid spacing in mm (range case: 1.5)")
+    parser.add_argument("--spacing", type=float, default=None,
+                        help="grid spacing in mm (default 0.75; range and tolerance cases 1.5)")
     parser.add_argument("--time", type=float, default=None, help="flow time (default 4, linear case 100)")
     parser.add_argument("--preconditioner", choices=PRECONDITIONERS, nargs="+", default=[DEFAULT_PRECONDITIONER],
                         help="cortex case: the preconditioner(s), and with each its Krylov method, in the "
@@ -417,10 +516,14 @@ def main(argv=None):
                         default=["multilinear"],
                         help="cortex case: the multigrid preconditioner's extension(s) (each flow runs with each)")
     args = parser.parse_args(argv)
+    if args.spacing is None:
+        args.spacing = 1.5 if args.case in ("range", "tolerance") else 0.75
     if args.case == "cortex":
         rows = cortex(args.spacing, args.time or 4.0, args.implicit_reference, args.preconditioner,
                       not args.no_reference, args.flows, max(1, args.repeats), args.profile, args.hemisphere,
                       args.steps, args.preconditioner_extension)
+    elif args.case == "tolerance":
+        rows = tolerance_choice(args.tolerances, args.spacing)
     elif args.case == "range":
         rows = value_range(args.spacing, args.time or 4.0)
     elif args.case == "linear":

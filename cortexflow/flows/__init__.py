@@ -11,7 +11,8 @@ from .constraints import (
                           UnitNorm,
                           constraint_from_names,
 )
-from .integrators import INTEGRATORS, RKL2, Chebyshev, Euler, Integrator, SemiImplicit, StepDoubling, ToleranceError
+from .integrators import (INTEGRATORS, RKL2, Chebyshev, Euler, Integrator, PredictorControl, SemiImplicit, StepControl,
+                          StepDoubling, ToleranceError)
 from .models import (
     CHANNEL_COUPLINGS,
     FLOWS,
@@ -33,6 +34,7 @@ from .stepping import FlowResult, regularize
 __all__ = ["Beltrami", "Flow", "Heat", "Isotropic", "PHarmonic", "TotalVariation", "JointBeltrami", "JointPHarmonic",
            "JointTotalVariation", "FLOWS", "CHANNEL_COUPLINGS", "flow_from_name",
            "FlowResult", "regularize", "ClosestPointOperator", "Integrator", "Euler", "RKL2", "SemiImplicit",
-           "Chebyshev", "INTEGRATORS", "StepDoubling", "ToleranceError", "SolverError",
+           "Chebyshev", "INTEGRATORS", "StepControl", "StepDoubling", "PredictorControl", "ToleranceError",
+           "SolverError",
            "Combined", "Constraint", "ConstraintError", "Explicit", "Implicit", "Sphere", "Tangent", "UnitNorm",
            "CONSTRAINTS", "constraint_from_names"]

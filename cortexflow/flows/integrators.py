@@ -13,8 +13,10 @@ then advances u by one step at a time (:meth:`Integrator.step`). The loop around
   p-harmonic stencil (:mod:`.semi_implicit`); its step does not shrink with epsilon.
 - :class:`Chebyshev`: exp(t A) of a linear flow by a Chebyshev polynomial
   (:mod:`.exponential`), one step for the whole time by default.
-- :class:`StepDoubling`: RKL2 steps chosen by an error estimate for a requested tolerance
-  (``regularize(tolerance=...)``) instead of a fixed stage count.
+- :class:`StepControl`: steps chosen one by one by an error estimate for a requested
+  tolerance (``regularize(tolerance=...)``) instead of a fixed stage count or step:
+  :class:`StepDoubling` for RKL2, :class:`PredictorControl` (variable-step BDF2 against the
+  extrapolation of its history) for the semi-implicit scheme.
 """
 from __future__ import annotations
 
@@ -30,7 +32,8 @@ from .exponential import ChebyshevExponential
 from .semi_implicit import DEFAULT_MAX_ITERATIONS, DEFAULT_PRECONDITIONER, DEFAULT_TOLERANCE, LaggedDiffusivity
 
 __all__ = ["Integrator", "Euler", "RKL2", "SemiImplicit", "Chebyshev", "Schedule", "INTEGRATORS", "rkl2_stages",
-           "EULER_SAFETY", "DEFAULT_MAX_STAGES", "StepDoubling", "ToleranceError"]
+           "EULER_SAFETY", "DEFAULT_MAX_STAGES", "StepControl", "StepDoubling", "PredictorControl",
+           "ToleranceError"]
 
 #: Stages of a default RKL2 step (``regularize(max_stages=...)``, ``--max-stages``): the cap of
 #: stability-bound runs, whose time error it keeps below the spatial error for the smoothest modes
@@ -179,8 +182,9 @@ class RKL2(Integrator):
 
 
 #: Step-size control: safety factor, largest shrink and growth of the step from one attempt to
-#: the next, and the smallest step (a fraction of the Euler limit) before a tolerance counts as
-#: unreachable (far below any step the stability of an explicit scheme asks for).
+#: the next, and the smallest step (a fraction of the Euler limit of the flow's linear stencil)
+#: before a tolerance counts as unreachable (far below any step the stability of an explicit
+#: scheme asks for).
 SAFETY, SHRINK, GROWTH, STEP_FLOOR = 0.9, 0.2, 2.0, 1e-3
 
 
@@ -188,26 +192,80 @@ class ToleranceError(RuntimeError):
     """A tolerance that the step-size control cannot reach."""
 
 
-class StepDoubling:
-    """RKL2 steps chosen by step doubling for a tolerance on the time-integration error at ``time``.
+class StepControl:
+    """Steps chosen one by one for a tolerance on the time-integration error at ``time``.
+
+    A subclass estimates the error of an attempted step (:meth:`_try`), relative to max|u| and
+    measured on the manifold; a step is accepted when that estimate is at most what
+    :meth:`_allowed` allows: by default ``tolerance * dt / time`` (error per unit time), so that
+    the errors of the accepted steps add up to at most ``tolerance``. With ``ratio`` the estimate
+    over the allowance, the next step is ``dt * clip(SAFETY * ratio^(-1/exponent), SHRINK, GROWTH)``
+    (a second-order scheme: the estimate per unit time scales as dt^2, ``exponent = 2``), at most
+    ``dt_max``; the last step ends on ``time`` exactly. Every choice depends on the computed values
+    alone, so the steps are reproducible. ``dt_floor``: a step shorter than this raises
+    :class:`ToleranceError`.
+    """
+
+    exponent = 2.0
+
+    def __init__(self, tolerance: float, time: float, dt: float, dt_floor: float, dt_max: float = np.inf):
+        self.tolerance, self.time, self.dt_floor, self.dt_max = tolerance, time, dt_floor, dt_max
+        self.dt = min(dt, dt_max)  # the next attempt
+        self.errors, self.rejected, self.stages, self.evaluations = [], [], [], 0
+
+    def prepare(self, u):
+        raise NotImplementedError
+
+    def _try(self, op, u, t, dt, out):
+        """Attempt a step of ``dt`` after ``u`` into ``out``: returns its estimated error and a callable
+        that takes the step (called once it is accepted)."""
+        raise NotImplementedError
+
+    def _allowed(self, dt):
+        """The largest estimate accepted for a step of ``dt``."""
+        return self.tolerance * dt / self.time
+
+    def advance(self, op, u, t: float, out) -> float:
+        """Write the accepted state one step after ``u`` (at ``t``) into ``out``; returns its time."""
+        remaining = self.time - t
+        dt = self.dt
+        while True:
+            last = dt >= remaining * (1 - 1e-12)
+            # Land on time exactly; split what remains in two rather than leave a sliver.
+            dt = remaining if last else min(dt, 0.5 * remaining)
+            error, take = self._try(op, u, t, dt, out)
+            ratio = error / self._allowed(dt)
+            factor = GROWTH if ratio == 0 else min(GROWTH, max(SHRINK, SAFETY * ratio ** (-1.0 / self.exponent)))
+            if ratio <= 1.0:
+                self.errors.append(error)
+                take()
+                self.dt = min(dt * factor, self.dt_max)
+                return self.time if last else t + dt
+            self.rejected.append((t, dt, error))
+            dt *= factor
+            if dt < self.dt_floor:
+                raise ToleranceError(
+                    f"regularize: the {op.flow.name} flow cannot reach tolerance={self.tolerance:.3g}: at step "
+                    f"{len(self.errors) + 1} (t={t:.6g} of {self.time:.6g}) the estimated error {error:.3g} of a "
+                    f"step of {dt / factor:.3g} asks for a step below {STEP_FLOOR:g} of the stable Euler step "
+                    f"{self.dt_floor / STEP_FLOOR:.3g}; use a larger tolerance (or none: fixed steps)")
+
+
+class StepDoubling(StepControl):
+    """RKL2 steps chosen by step doubling (:class:`StepControl`).
 
     Every attempt takes one step of dt and two of dt / 2 (stages re-chosen for each length from
     the stability limit); the two half steps are kept, and their error is estimated as a third of
     the difference (second order), measured on the manifold (the extension of the difference)
-    relative to max|u|. A step is accepted when that estimate is at most ``tolerance * dt / time``,
-    so that the errors of the accepted steps add up to at most ``tolerance``. The next step is
-    ``dt * clip(SAFETY * ratio^(-1/2), SHRINK, GROWTH)`` (no growth after a rejection), capped
-    so that the kept half steps take at most ``max_stages`` stages; the last step ends on
-    ``time`` exactly.
-    Every choice depends on the computed values alone, so the steps are reproducible.
+    relative to max|u|. The step is capped so that the kept half steps take at most
+    ``max_stages`` stages.
     """
 
     def __init__(self, integrator: RKL2, tolerance: float, time: float, dt_euler: float, dt: float):
         s = integrator.max_stages
-        self.integrator, self.tolerance, self.time, self.dt_euler = integrator, tolerance, time, dt_euler
-        self.dt_max = 2.0 * dt_euler * (s * s + s - 2) / 4.0  # half steps at the limit of s stages
-        self.dt = min(dt, self.dt_max)  # the next attempt
-        self.errors, self.rejected, self.stages, self.evaluations = [], [], [], 0
+        super().__init__(tolerance, time, dt, STEP_FLOOR * dt_euler,
+                         2.0 * dt_euler * (s * s + s - 2) / 4.0)  # half steps at the limit of s stages
+        self.integrator, self.dt_euler = integrator, dt_euler
 
     def prepare(self, u):
         self.integrator.prepare(u)
@@ -220,40 +278,16 @@ class StepDoubling:
         self.evaluations += stages
         return stages
 
-    def _estimate(self, op, u, dt, out):
-        """Two half steps into ``out``; returns their estimated error relative to max|u| and their stages."""
+    def _try(self, op, u, t, dt, out):
+        """Two half steps into ``out``; their estimated error relative to max|u|."""
         self._step(op, u, dt, self._full)
         stages = self._step(op, u, 0.5 * dt, self._mid)
         self._step(op, self._mid, 0.5 * dt, out)
         np.subtract(out, self._full, out=self._diff)
         on_manifold = op.domain.extend(self._diff, self._full)
         scale = float(np.max(np.abs(u)))
-        return float(np.max(np.abs(on_manifold))) / (3.0 * scale) if scale > 0 else 0.0, stages
-
-    def advance(self, op, u, t: float, out) -> float:
-        """Write the accepted state one step after ``u`` (at ``t``) into ``out``; returns its time."""
-        remaining = self.time - t
-        dt = self.dt
-        while True:
-            last = dt >= remaining * (1 - 1e-12)
-            # Land on time exactly; split what remains in two rather than leave a sliver.
-            dt = remaining if last else min(dt, 0.5 * remaining)
-            error, stages = self._estimate(op, u, dt, out)
-            ratio = error * self.time / (self.tolerance * dt)
-            factor = GROWTH if ratio == 0 else min(GROWTH, max(SHRINK, SAFETY / np.sqrt(ratio)))
-            if ratio <= 1.0:
-                self.errors.append(error)
-                self.stages.append(stages)
-                self.dt = min(dt * factor, self.dt_max)
-                return self.time if last else t + dt
-            self.rejected.append((t, dt, error))
-            dt *= factor
-            if dt < STEP_FLOOR * self.dt_euler:
-                raise ToleranceError(
-                    f"regularize: the {op.flow.name} flow cannot reach tolerance={self.tolerance:.3g}: at step "
-                    f"{len(self.errors) + 1} (t={t:.6g} of {self.time:.6g}) the estimated error {error:.3g} of a "
-                    f"step of {dt / factor:.3g} asks for a step below {STEP_FLOOR:g} of the stable Euler step "
-                    f"{self.dt_euler:.3g}; use a larger tolerance (or none: fixed steps)")
+        error = float(np.max(np.abs(on_manifold))) / (3.0 * scale) if scale > 0 else 0.0
+        return error, lambda: self.stages.append(stages)
 
 
 #: Overshoot of the input's range (relative to it) past which a semi-implicit channel leaves BDF2
@@ -304,29 +338,37 @@ class SemiImplicit(Integrator):
                              "constraint's tangent space; use scheme='rkl2' (the default under a constraint)")
         self._solver = LaggedDiffusivity(op, self.tol, self.max_iterations, self.preconditioner)
         op.remember_extensions = True  # each step extends u^n, whose energy the run has just taken
-        self._stiffness = op.flow.stiffness()
+        self.stiffness = op.flow.stiffness()  # the linear stencil's Euler limit over this flow's
 
     def schedule(self, time, dt, dt_euler, min_steps):
         if dt is None:  # the RKL2 steps of the linear stencil, whose Euler limit is stiffness times this flow's
-            plan = RKL2(self.max_stages).schedule(time, None, self._stiffness * dt_euler, min_steps)
+            plan = RKL2(self.max_stages).schedule(time, None, self.stiffness * dt_euler, min_steps)
             return Schedule(plan.dt, plan.steps, 1)
         steps = _steps_to(time, dt)
         return Schedule(time / steps if steps else dt, steps, 1)
 
     def prepare(self, u):
-        self._previous, self._previous_extended, self._count = None, None, 0
+        self._previous, self._previous_extended, self._previous_dt, self._count = None, None, None, 0
         self._wait = np.zeros(u.shape[1], int)  # implicit Euler steps a channel takes before trying BDF2 again
         self._backoff = np.ones(u.shape[1], int)  # the wait after its next overshoot
         self.iterations, self.euler_steps = [], []
 
     def step(self, op, u, dt, out):
-        self._count += 1
-        number = self._count
+        x, record = self.attempt(op, u, dt)
+        self.accept(u, record)
+        out[...] = x
+
+    def attempt(self, op, u, dt):
+        """The step of ``dt`` after ``u``, not yet taken: (x, what :meth:`accept` records). Its solves
+        count in :attr:`iterations` whether or not it is accepted; a step after an accepted one of
+        another length is the variable-step BDF2 of their ratio."""
+        number = self._count + 1
         euler = np.ones(u.shape[1], bool) if self._previous is None else self._wait > 0
-        self._wait = np.maximum(self._wait - 1, 0)
+        wait, backoff = np.maximum(self._wait - 1, 0), self._backoff.copy()
+        ratio = 1.0 if self._previous_dt is None else dt / self._previous_dt
         # E u^n, once: this step's solves and the next step's extrapolation combine it (E is linear)
         extended = (op.plain_extension(u), self._previous_extended)
-        x, its = self._solver.step(u, self._previous, dt, euler, number, extended=extended)
+        x, its = self._solver.step(u, self._previous, dt, euler, number, extended=extended, ratio=ratio)
         # a channel whose BDF2 step overshot the range takes the implicit Euler step, which keeps it,
         # and waits 1, 2, 4, ... steps on implicit Euler before trying BDF2 again: an edge that keeps
         # making BDF2 overshoot (TV keeps its edges) then costs a few retaken steps, not every step
@@ -339,23 +381,121 @@ class SemiImplicit(Integrator):
             # tolerance, can exceed OVERSHOOT; solved further, only BDF2's own overshoot stays
             its += self._solver.refine(x, u, over, REFINE)
             over &= op.limiter.excess(x) > OVERSHOOT
-        self._backoff[tried & ~over] = 1
+        backoff[tried & ~over] = 1
         if np.any(over):
             self.iterations.append(its)
-            retake, its = self._solver.step(u, self._previous, dt, over, number, channels=over, extended=extended)
+            retake, its = self._solver.step(u, self._previous, dt, over, number, channels=over, extended=extended,
+                                            ratio=ratio)
             x[:, over] = retake[:, over]
-            self._wait[over] = self._backoff[over]
-            self._backoff[over] *= 2
-        if np.any(euler | over):
-            self.euler_steps.append(number)
+            wait[over] = backoff[over]
+            backoff[over] *= 2
         self.iterations.append(its)
-        self._previous, self._previous_extended = u.copy(), extended[0]
-        out[...] = x
+        return x, (extended[0], euler | over, wait, backoff, dt)
+
+    @property
+    def last_step(self):
+        """(u^{n-1}, the step that left it) of the last accepted step, or None before the first."""
+        return None if self._previous is None else (self._previous, self._previous_dt)
+
+    def accept(self, u, record):
+        """Take the attempted step from ``u`` whose record :meth:`attempt` returned."""
+        Eu, euler, self._wait, self._backoff, self._previous_dt = record
+        self._count += 1
+        if np.any(euler):
+            self.euler_steps.append(self._count)
+        self._previous, self._previous_extended = u.copy(), Eu
 
     def diagnostics(self):
         iterations = np.asarray(self.iterations, dtype=int)
         return {"iterations": iterations, "products": iterations * self._solver.products_per_iteration,
                 "euler_steps": np.asarray(self.euler_steps, dtype=int)}
+
+
+class PredictorControl(StepControl):
+    """Semi-implicit steps chosen by each step's distance from its extrapolation (Milne's device;
+    :class:`StepControl`).
+
+    A BDF2 step of ``dt`` after steps ``h1`` (the last) and ``h2`` is compared with the quadratic
+    extrapolation p of u^{n-2}, u^{n-1} and u^n to the step's end. Both are second order, with
+    local errors (exact minus computed) ``c_b u'''`` and ``c_p u'''``,
+
+        c_b = -dt^2 (dt + h1)^2 / (6 (2 dt + h1)),    c_p = dt (dt + h1) (dt + h1 + h2) / 6,
+
+    so BDF2's error is ``|c_b| / (c_p + |c_b|) |x - p|`` (``2/11 |x - p|`` for equal steps). A channel
+    that took implicit Euler (an overshoot, below) is compared with the linear extrapolation
+    ``u^n + (dt / h1) (u^n - u^{n-1})`` (errors ``-dt^2/2 u''`` and ``dt (dt + h1)/2 u''``): its error is
+    ``dt / (2 dt + h1) |x - p|``. The first step, with no history, is step doubling of implicit Euler:
+    one step of dt and two of dt / 2, whose error is about their difference; the half steps are kept
+    and are the history of the second. The difference is measured on the manifold (the band's
+    multilinear extension of it: an estimate needs no more), per channel, relative to max|u|.
+    The predictor is the history alone: an estimate costs no solve (but the first step's two), where
+    step doubling would cost two more per step.
+
+    The test is per step: a step is accepted when its estimate is at most ``tolerance`` (the
+    controller's exponent is 3: a local error scales as dt^3), as in stiff ODE codes. The error per
+    unit time that :class:`StepDoubling` bounds cannot be reached by the stiff flows: where a
+    near-TV flow merges two levels of noisy data, u' changes within a time of order epsilon, a step
+    across it errs in proportion to its length, and no step above the floor meets a per-unit-time
+    bound (docs/math.md).
+    """
+
+    exponent = 3.0
+
+    def __init__(self, integrator: SemiImplicit, tolerance: float, time: float, dt: float, dt_floor: float):
+        super().__init__(tolerance, time, dt, dt_floor)
+        self.integrator = integrator
+
+    def _allowed(self, dt):
+        return self.tolerance
+
+    def prepare(self, u):
+        self.integrator.prepare(u)
+        self._older = None  # (u^{n-2}, the step that left it)
+        self._difference, self._on_manifold = np.empty_like(u), np.empty_like(u)
+
+    def _try(self, op, u, t, dt, out):
+        """The step into ``out`` (two half steps on the first); its estimated error relative to max|u|."""
+        integrator, difference = self.integrator, self._difference
+        history = integrator.last_step
+        if history is None:
+            full, _ = integrator.attempt(op, u, dt)
+            mid, first = integrator.attempt(op, u, 0.5 * dt)
+            x, second = integrator.attempt(op, mid, 0.5 * dt)
+            self.evaluations += 3
+            np.subtract(x, full, out=difference)
+            factors = np.ones(u.shape[1])
+
+            def take():
+                integrator.accept(u, first)
+                self._older = integrator.last_step
+                integrator.accept(mid, second)
+        else:
+            x, record = integrator.attempt(op, u, dt)
+            self.evaluations += 1
+            (previous, h1), (older, h2) = history, self._older
+            w = dt / h1
+            # the quadratic extrapolation's Lagrange weights of u^n, u^{n-1}, u^{n-2} at t + dt
+            weights = ((dt + h1 + h2) * (dt + h1) / ((h1 + h2) * h1), -dt * (dt + h1 + h2) / (h1 * h2),
+                       dt * (dt + h1) / (h2 * (h1 + h2)))
+            quadratic = weights[0] * u + weights[1] * previous + weights[2] * older
+            euler = record[1]
+            np.subtract(x, np.where(euler, (1.0 + w) * u - w * previous, quadratic), out=difference)
+            c_b = dt * dt * (dt + h1) ** 2 / (6.0 * (2.0 * dt + h1))
+            c_p = dt * (dt + h1) * (dt + h1 + h2) / 6.0
+            factors = np.where(euler, dt / (2.0 * dt + h1), c_b / (c_p + c_b))
+
+            def take():
+                self._older = history
+                integrator.accept(u, record)
+        on_manifold = op.domain.extend_multilinear(difference, self._on_manifold)
+        scale = float(np.max(np.abs(u)))
+        error = float(np.max(factors * np.max(np.abs(on_manifold), axis=0))) / scale if scale > 0 else 0.0
+        out[...] = x
+
+        def take_and_count():
+            take()
+            self.stages.append(1)
+        return error, take_and_count
 
 
 class Chebyshev(Integrator):

@@ -251,10 +251,14 @@ class LaggedDiffusivity:
         x[:, missed] = start[:, missed]
         return iterations
 
-    def step(self, u, previous, dt: float, euler, step: int, channels=None, extended=None):
-        """One step from ``u = u^n``: implicit Euler for the channels in the mask ``euler``, BDF2 with
-        ``previous = u^{n-1}`` for the others (``previous=None``: implicit Euler throughout). The solve
-        starts from the extrapolation ``2 u^n - u^{n-1}`` (from u on a first step); returns (x, iterations).
+    def step(self, u, previous, dt: float, euler, step: int, channels=None, extended=None, ratio: float = 1.0):
+        """One step of ``dt`` from ``u = u^n``: implicit Euler for the channels in the mask ``euler``, BDF2
+        with ``previous = u^{n-1}`` for the others (``previous=None``: implicit Euler throughout), ``ratio``
+        = dt over the previous step (variable-step BDF2, below). The solve starts from the extrapolation
+        ``u^n + ratio (u^n - u^{n-1})`` (from u on a first step); returns (x, iterations).
+
+        With ``w = ratio`` the BDF2 step is ``x - tau A(k*) x = ((1 + w)^2 u^n - w^2 u^{n-1}) / (1 + 2 w)``,
+        ``tau = dt (1 + w) / (1 + 2 w)`` (``(4 u^n - u^{n-1}) / 3`` and ``2 dt / 3`` at w = 1, to the bit).
 
         ``extended``: the plain extensions (E u^n, E u^{n-1} or None), if the caller keeps them from step
         to step (not modified): E is linear, so the extrapolation's and the lagged state's extensions are
@@ -263,14 +267,15 @@ class LaggedDiffusivity:
             if extended is None else extended
         if previous is None:
             return self.solve(u, u.copy(), dt, u, u, (Eu, Eu, Eu), step, channels)
-        extrapolated = 2.0 * u - previous
-        Eextrapolated = 2.0 * Eu - Eprevious
+        w = float(ratio)
+        extrapolated = (1.0 + w) * u - w * previous
+        Eextrapolated = (1.0 + w) * Eu - w * Eprevious
         euler = np.asarray(euler, bool)
         # Euler's coefficients at u^n: its energy bound needs them there
         lagged, Elagged = (np.where(euler, u, extrapolated), np.where(euler, Eu, Eextrapolated)) if np.any(euler) \
             else (extrapolated, Eextrapolated)
-        b = np.where(euler, u, (4.0 * u - previous) / 3.0)
-        return self.solve(lagged, b, np.where(euler, dt, 2.0 * dt / 3.0), extrapolated, u,
+        b = np.where(euler, u, ((1.0 + w) ** 2 * u - w * w * previous) / (1.0 + 2.0 * w))
+        return self.solve(lagged, b, np.where(euler, dt, dt * (1.0 + w) / (1.0 + 2.0 * w)), extrapolated, u,
                           (Elagged, Eextrapolated, Eu), step, channels)
 
     def _coupling(self, y, tau, out):

@@ -5,8 +5,9 @@ It validates the inputs, builds the flow's stabilised closest-point operator
 from the operator's stability limit, and runs the loop: a step, the value
 constraint's Newton reprojection, the maximum-principle limiter's clip
 (:mod:`.limiter`), a check for instability, the energy, the callback and the
-stopping rules. With a tolerance, step doubling chooses the RKL2 steps one by
-one (:class:`~.integrators.StepDoubling`).
+stopping rules. With a tolerance, the steps are chosen one by one (RKL2's by step
+doubling, :class:`~.integrators.StepDoubling`; the semi-implicit ones by their distance from
+the extrapolation, :class:`~.integrators.PredictorControl`).
 """
 from __future__ import annotations
 
@@ -19,8 +20,8 @@ import numpy as np
 from ..core.domain import Domain
 from ..utils import check_number, check_type, progress_bar
 from .exponential import DEFAULT_TOLERANCE as CHEBYSHEV_TOLERANCE
-from .integrators import (DEFAULT_MAX_STAGES, EULER_SAFETY, INTEGRATORS, RKL2, Chebyshev, Integrator, Schedule,
-                          SemiImplicit, StepDoubling)
+from .integrators import (DEFAULT_MAX_STAGES, EULER_SAFETY, INTEGRATORS, RKL2, STEP_FLOOR, Chebyshev, Integrator,
+                          PredictorControl, Schedule, SemiImplicit, StepControl, StepDoubling)
 from .limiter import RangeLimiter, resolve_limiter
 from .models import Flow
 from .operator import ClosestPointOperator
@@ -50,9 +51,10 @@ class FlowResult:
     dt : float
         Step length (RKL2: the super-step; with a tolerance: the longest accepted step).
     stages : int
-        Operator evaluations per step (with a tolerance: the most of a half step).
+        Operator evaluations per step (with a tolerance: RKL2's most of a half step; semi-implicit 1).
     steps : int
-        With a tolerance: accepted steps (each kept as two half steps).
+        With a tolerance: accepted steps (RKL2's each kept as two half steps; the semi-implicit
+        scheme's first step only).
     stop_reason : str
         "time reached", "steady state" or "callback".
     seconds : float
@@ -66,11 +68,12 @@ class FlowResult:
         The requested tolerance (None: fixed steps).
     errors : array
         With a tolerance: the estimated error of every accepted step, relative to max|u|
-        (they add up to at most ``tolerance``); else empty.
+        (RKL2: they add up to at most ``tolerance``; semi-implicit: each is at most it); else empty.
     rejected : (R, 3) array
         With a tolerance: ``t``, ``dt`` and the estimated error of every rejected attempt.
     evaluations : int
-        Operator evaluations of the stepping (with a tolerance: of every attempt and estimate).
+        Operator evaluations of the stepping (with a tolerance: of every attempt and estimate;
+        semi-implicit: its steps' linear solves, every attempt's).
     limited : bool
         Whether the maximum-principle limiter ran (:mod:`cortexflow.flows.limiter`);
         sample the result with ``bounded=limited`` to keep its range at the points.
@@ -193,11 +196,14 @@ def regularize(domain: Domain, u0, flow: Flow, time: float, *, scheme=None, dt: 
     max_steps : int
         Refuse (ValueError, before any work) a run that needs more steps than this.
     tolerance : float, optional
-        RKL2 only: choose the steps by step doubling so that the time-integration
-        error at ``time``, relative to max|u|, stays about within this (instead of
-        ``max_stages`` stages per step and ``min_steps`` steps; the stages of a step
-        follow from its length, at most ``max_stages`` for the kept half steps). Excludes ``dt``. A tolerance
-        the steps cannot reach raises :class:`~cortexflow.flows.ToleranceError`.
+        Choose the steps for this time-integration error, relative to max|u|, instead of
+        ``max_stages`` and ``min_steps`` (which set only the first attempt). RKL2: by step
+        doubling, so that the error at ``time`` stays about within it (the stages of a step
+        follow from its length, at most ``max_stages`` for the kept half steps). Semi-implicit:
+        by each step's distance from the extrapolation of the last three states (variable-step
+        BDF2), so that every step's local error is within it (a per-step bound: docs/math.md).
+        Other schemes refuse it. Excludes ``dt``. A tolerance the steps cannot reach raises
+        :class:`~cortexflow.flows.ToleranceError`.
     limiter : bool, optional
         Keep every channel inside the range of its input (:mod:`cortexflow.flows.limiter`:
         a bounded extension and a clip after every step). Default: on for scalar data and
@@ -235,8 +241,8 @@ def regularize(domain: Domain, u0, flow: Flow, time: float, *, scheme=None, dt: 
                              chebyshev_tol)
     if tolerance is not None:
         tolerance = check_number("tolerance", tolerance, minimum=0.0, exclusive_minimum=True, where="regularize")
-        if not isinstance(integrator, RKL2) or dt is not None:
-            raise ValueError(f"regularize: tolerance chooses the steps of scheme='rkl2'; got scheme="
+        if not isinstance(integrator, (RKL2, SemiImplicit)) or dt is not None:
+            raise ValueError(f"regularize: tolerance chooses the steps of scheme='rkl2' or 'semi-implicit'; got scheme="
                              f"{integrator.name!r}{' and a dt' if dt is not None else ''}")
     if limiter is None:
         limiter = integrator.default_limiter
@@ -253,12 +259,20 @@ def regularize(domain: Domain, u0, flow: Flow, time: float, *, scheme=None, dt: 
         raise ValueError(f"regularize: time {time:.6g} needs {plan.steps:.3g} steps of {plan.dt:.3g} (the {flow.name} "
                          f"flow's stable step on this domain{with_parameters}), more than max_steps = {max_steps}; "
                          f"shorten the time, coarsen the grid or raise max_steps (--max-steps)")
-    control = None if tolerance is None else StepDoubling(integrator, tolerance, time, dt_euler, plan.dt)
+    control = None if tolerance is None else _control(integrator, tolerance, time, dt_euler, plan.dt)
     return _run(op, integrator, plan, u, time, dt_euler, record_energy, steady_tol, callback, progress, control)
 
 
+def _control(integrator, tolerance, time, dt_euler, dt) -> StepControl:
+    """The step-size control of an integrator for a tolerance, starting from the fixed schedule's step."""
+    if isinstance(integrator, SemiImplicit):
+        # the floor of the linear stencil's Euler step: the stiff flow's own shrinks with epsilon
+        return PredictorControl(integrator, tolerance, time, dt, STEP_FLOOR * integrator.stiffness * dt_euler)
+    return StepDoubling(integrator, tolerance, time, dt_euler, dt)
+
+
 def _run(op, integrator: Integrator, plan: Schedule, u, time, dt_euler, record_energy, steady_tol, callback,
-         progress, control: StepDoubling | None = None) -> FlowResult:
+         progress, control: StepControl | None = None) -> FlowResult:
     domain, flow, constraint = op.domain, op.flow, op.constraint
     residuals = []
     if constraint is not None:
