@@ -48,7 +48,10 @@ tolerance
     steps, rejected attempts, solves and operator products, seconds, the largest error relative to
     the reference's largest value (the norm of the estimates) and the relative L2 error over the
     change; the sum of the accepted steps' estimates; whether the energy decreased at every step and
-    the output stayed in the input's range.
+    the output stayed in the input's range. Last, per domain, the same estimate under RKL2's bound per
+    unit time (the loosest tolerance; where it stops, if it cannot be met) and, on the cortex,
+    Beltrami (beta 1) with its default steps against its own fine explicit run (8 times the steps):
+    the seconds of every TV row over Beltrami's.
 
 linear
     Heat for a long time (default t = 100 mm^2, a recording's) of a few channels (plane waves
@@ -280,9 +283,29 @@ def tolerance_choice(tolerances=(1e-1, 1e-2, 1e-3, 1e-4, 1e-5), spacing=1.5, eps
     rows = _tolerance_rows("sphere h=0.05 noisy cap", bm, u0, lambda u, bounded: bm.sample(u, points, bounded=bounded)
                            [:, 0], bm.sample(u0, points).reshape(-1), 0.02, eps, tolerances)
     ls, thickness, u0 = _thickness("left", spacing)
-    return rows + _tolerance_rows(f"fsaverage5 lh.pial {spacing} mm thickness", ls.manifold, u0,
-                                  lambda u, bounded: band_to_vertices(ls, u, bounded=bounded)[:, 0], thickness, 4.0,
-                                  eps, tolerances)
+    label = f"fsaverage5 lh.pial {spacing} mm thickness"
+    cortex_rows = _tolerance_rows(label, ls.manifold, u0, lambda u, bounded: band_to_vertices(ls, u, bounded=bounded)
+                                  [:, 0], thickness, 4.0, eps, tolerances)
+    # Beltrami (beta 1) with its default steps, for the ratios the stiff flows are held to
+    flow = cf.Beltrami(1.0)
+    cf.regularize(ls.manifold, u0, flow, 4.0, record_energy=False)  # its stable-step estimate, remembered
+    seconds, res = _timed(cf.regularize, ls.manifold, u0, flow, 4.0)
+    ref = cf.regularize(ls.manifold, u0, flow, 4.0, scheme="rkl2", max_stages=4, min_steps=8 * res.steps,
+                        record_energy=False)
+    got, reference = (band_to_vertices(ls, r.u, bounded=r.limited)[:, 0] for r in (res, ref))
+    beltrami = {"case": "tolerance baseline", "domain": label, "flow": "beltrami beta=1", "steps": res.steps,
+                "stages": res.stages, "seconds": seconds,
+                "max_error": float(np.max(np.abs(got - reference)) / np.max(np.abs(reference))),
+                "error_vs_reference": float(np.linalg.norm(got - reference) / np.linalg.norm(reference - thickness)),
+                "reference": f"rkl2 4 stages, {ref.steps} steps", "load": _load()}
+    print(_row(beltrami), flush=True)
+    for r in cortex_rows:
+        if r["case"] == "tolerance":
+            r["ratio_to_beltrami"] = r["seconds"] / seconds
+    print("seconds / Beltrami's: " + ", ".join(
+        f"{'fixed' if r['tolerance'] is None else format(r['tolerance'], '.0e')} {r['ratio_to_beltrami']:.2f}x"
+        for r in cortex_rows if "ratio_to_beltrami" in r))
+    return rows + cortex_rows + [beltrami]
 
 
 def _tolerance_rows(label, bm, u0, sample, start, t, eps, tolerances):
@@ -454,6 +477,10 @@ def _row(r):
                 f"[{r['output_range'][0]:7.3f}, {r['output_range'][1]:6.3f}] of [{r['input_range'][0]:.3f}, "
                 f"{r['input_range'][1]:.3f}]  largest clip {r['largest_clip']:.3g}  worst vertex "
                 f"{r['worst_vertex'][0]:.2f} -> {r['worst_vertex'][1]:.2f}  {r['seconds']:6.1f} s  load {r['load']}")
+    if r["case"] == "tolerance baseline":
+        return (f"{r['domain']}: {r['flow']} {r['steps']} steps x {r['stages']}  {r['seconds']:6.2f} s  largest error "
+                f"{r['max_error']:.2e}, of the change {r['error_vs_reference']:.4f} vs {r['reference']}  "
+                f"load {r['load']}")
     if r["case"] == "tolerance per unit time":
         return (f"{r['domain']}: tv eps={r['epsilon']:g} tolerance={r['tolerance']:.0e} per unit time: "
                 + (r["stopped"] or f"{r['steps']} steps, {r['seconds']:.2f} s") + f"  load {r['load']}")

@@ -69,6 +69,11 @@ def test_smooth_heat_on_a_sphere(sphere, tmp_path, capsys):
     assert read(out).maps["regularized"].parameters["tolerance"] == 1e-3
     assert cli.main(argv + ["--overwrite", "--quiet", "--max-stages", "30"]) == 0
     assert read(out).maps["regularized"].parameters["max_stages"] == 30
+    # TV's default scheme (semi-implicit) takes a tolerance too
+    tv = argv + ["--overwrite", "--quiet", "--tolerance", "1e-2"]
+    tv[tv.index("heat")], tv[tv.index("--time") + 1] = "tv", str(t)
+    assert cli.main(tv) == 0
+    assert read(out).maps["regularized"].parameters["tolerance"] == 1e-2
 
 
 def test_run_synthetic_eeg_pipeline(tmp_path, capsys):
