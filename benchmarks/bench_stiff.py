@@ -338,10 +338,10 @@ def _per_unit_time(label, bm, u0, t, eps, tolerance):
     """The semi-implicit control with RKL2's bound per unit time instead of per step (docs/math.md): the
     loosest tolerance, and where the run stops if the bound cannot be met."""
     from cortexflow.flows import stepping
-    from cortexflow.flows.integrators import PredictorControl, StepControl
+    from cortexflow.flows.integrators import PredictorControl
 
     class PerUnitTime(PredictorControl):
-        exponent, _allowed = StepControl.exponent, StepControl._allowed
+        per_unit_time = True
 
     chosen = stepping._control
 

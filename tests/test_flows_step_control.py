@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 
 import cortexflow as cf
-from cortexflow.flows import SemiImplicit
+from cortexflow.flows import ClosestPointOperator, PredictorControl, SemiImplicit
+from cortexflow.flows.integrators import StepRecord
 from data_synth.surfaces import sphere_points
 
 SPHERE = cf.ImplicitManifold.sphere()
@@ -63,6 +64,11 @@ def test_a_tolerance_chooses_the_semi_implicit_steps_and_bounds_their_error(sphe
         assert res.evaluations == len(res.diagnostics["iterations"]) == res.steps + len(res.rejected) + 2 * first
         errors.append(np.max(np.abs(sphere_band.sample(res.u, points)[:, 0] - exact)) / scale)
         assert errors[-1] <= np.sum(res.errors), (tolerance, errors[-1], np.sum(res.errors))
+        # on smooth data the estimates predict the next step: it is seldom rejected once the run has started
+        assert np.sum(res.rejected[:, 0] > 0) <= 2, res.rejected
+        # a step grows by at most 2 over the last (the first accepted step was two half steps)
+        steps = np.diff(res.times)
+        assert steps[1] <= steps[0] * (1 + 1e-12) and np.all(steps[2:] <= 2 * steps[1:-1] * (1 + 1e-12))
     ratios = np.array(errors[:-1]) / errors[1:]
     assert np.all(ratios > 2.5), (errors, ratios)
 
@@ -94,3 +100,53 @@ def test_an_unreachable_semi_implicit_tolerance_names_the_flow_and_the_step(sphe
     with pytest.raises(cf.flows.ToleranceError, match=r"tv flow cannot reach tolerance=1e-15: at step \d+ "
                                                       r"\(t=[0-9.e-]+ of 0.01\) the estimated error"):
         cf.regularize(sphere_band, u0, cf.TotalVariation(1e-2), 0.01, tolerance=1e-15, record_energy=False)
+
+
+def test_the_estimates_are_the_steps_local_errors(sphere_band):
+    """From states of the semi-discrete solution (exp(t A) u0), the estimate of one step is its true local
+    error within 30%: BDF2 after unequal steps, a channel on implicit Euler, and the first step (two half
+    steps of implicit Euler against one)."""
+    flow = HEAT.for_domain(sphere_band)
+    u0 = sphere_band.extend_function(lambda x: x[:, 0] * x[:, 1])
+
+    def exact(t):
+        return cf.regularize(sphere_band, u0, flow, t, scheme="chebyshev", chebyshev_tol=1e-12,
+                             record_energy=False).u
+
+    op = ClosestPointOperator(sphere_band, flow, 1)
+    integrator = SemiImplicit(tol=1e-10)
+    integrator.bind(op)
+    control = PredictorControl(integrator, 1.0, 1.0, 1.0, 0.0)
+
+    def local_error(x, after, dt, estimate):
+        true = np.max(np.abs(sphere_band.extend(x - exact(after + dt)))) / np.max(np.abs(exact(after)))
+        return estimate / true
+
+    start, out, none, ones = 0.01, np.empty_like(u0[:, None]), np.zeros(1, int), np.ones(1, int)
+    for h2, h1, dt, euler in ((0.01, 0.02, 0.01, False), (0.02, 0.01, 0.02, False), (0.005, 0.01, 0.02, False),
+                              (0.01, 0.01, 0.01, True), (0.02, 0.01, 0.02, True)):
+        older, previous, current = exact(start), exact(start + h2), exact(start + h2 + h1)
+        control.prepare(current)
+        integrator.accept(older, StepRecord(op.plain_extension(older), none.astype(bool), none, ones, h2))
+        control._older = integrator.last_step
+        # a wait of one implicit Euler step puts the channel on implicit Euler
+        integrator.accept(previous, StepRecord(op.plain_extension(previous), none.astype(bool), ones if euler else none,
+                                               ones, h1))
+        estimate, order, _ = control._try(op, current, dt, out)
+        assert order == (1 if euler else 2)
+        assert 0.7 < local_error(out, start + h2 + h1, dt, estimate) < 1.3, (h2, h1, dt, euler)
+    for dt in (0.02, 0.01):
+        control.prepare(exact(start))
+        estimate, order, _ = control._try(op, exact(start), dt, out)
+        assert order == 1 and 0.7 < local_error(out, start, dt, estimate) < 1.3, dt
+
+
+def test_solves_are_counted_when_channels_switch_to_implicit_euler(sphere_band):
+    """A sharp cap (BDF2 overshoots it: the channel retakes its steps by implicit Euler) beside a smooth
+    channel, with a tolerance: every solve is counted, the retakes' included, and both keep their range."""
+    u0 = np.column_stack([sphere_band.extend_function(lambda x: (x[:, 2] > 0.3).astype(float)),
+                          sphere_band.extend_function(lambda x: x[:, 0])])
+    res = cf.regularize(sphere_band, u0, cf.TotalVariation(1e-2), 0.005, tolerance=1e-2)
+    assert len(res.diagnostics["euler_steps"]) > 2  # beyond the first step's halves
+    assert res.evaluations == len(res.diagnostics["iterations"]) > res.steps + 2 + len(res.rejected)
+    assert np.all(res.u.min(axis=0) >= u0.min(axis=0) - 1e-12) and np.all(res.u.max(axis=0) <= u0.max(axis=0) + 1e-12)

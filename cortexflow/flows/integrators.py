@@ -22,6 +22,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import NamedTuple
 
 import numpy as np
 
@@ -33,7 +34,7 @@ from .semi_implicit import DEFAULT_MAX_ITERATIONS, DEFAULT_PRECONDITIONER, DEFAU
 
 __all__ = ["Integrator", "Euler", "RKL2", "SemiImplicit", "Chebyshev", "Schedule", "INTEGRATORS", "rkl2_stages",
            "EULER_SAFETY", "DEFAULT_MAX_STAGES", "StepControl", "StepDoubling", "PredictorControl",
-           "ToleranceError"]
+           "StepRecord", "ToleranceError"]
 
 #: Stages of a default RKL2 step (``regularize(max_stages=...)``, ``--max-stages``): the cap of
 #: stability-bound runs, whose time error it keeps below the spatial error for the smoothest modes
@@ -196,34 +197,36 @@ class StepControl:
     """Steps chosen one by one for a tolerance on the time-integration error at ``time``.
 
     A subclass estimates the error of an attempted step (:meth:`_try`), relative to max|u| and
-    measured on the manifold; a step is accepted when that estimate is at most what
-    :meth:`_allowed` allows: by default ``tolerance * dt / time`` (error per unit time), so that
-    the errors of the accepted steps add up to at most ``tolerance``. With ``ratio`` the estimate
-    over the allowance, the next step is ``dt * clip(SAFETY * ratio^(-1/exponent), SHRINK, GROWTH)``
-    (a second-order scheme: the estimate per unit time scales as dt^2, ``exponent = 2``), at most
-    ``dt_max``; the last step ends on ``time`` exactly. Every choice depends on the computed values
-    alone, so the steps are reproducible. ``dt_floor``: a step shorter than this raises
-    :class:`ToleranceError`.
+    measured on the manifold. With :attr:`per_unit_time` (RKL2's) a step is accepted when that
+    estimate is at most ``tolerance * dt / time``, so that the errors of the accepted steps add up to
+    at most ``tolerance``; without it (the semi-implicit scheme's) when it is at most ``tolerance``.
+    With ``ratio`` the estimate over what is allowed and ``order`` the attempt's order (2: a local
+    error of dt^3), the next step is ``dt * clip(SAFETY * ratio^(-1/exponent), SHRINK, GROWTH)``,
+    ``exponent = order`` per unit time and ``order + 1`` per step, at most :meth:`_longest`; the last
+    step ends on ``time`` exactly. Every choice depends on the computed values alone, so the steps
+    are reproducible. ``dt_floor``: a step shorter than this raises :class:`ToleranceError`.
     """
 
-    exponent = 2.0
+    per_unit_time = True
+    #: what ``dt_floor`` is a fraction of, in the error of an unreachable tolerance
+    floor_name = "the stable Euler step"
 
     def __init__(self, tolerance: float, time: float, dt: float, dt_floor: float, dt_max: float = np.inf):
         self.tolerance, self.time, self.dt_floor, self.dt_max = tolerance, time, dt_floor, dt_max
         self.dt = min(dt, dt_max)  # the next attempt
-        self.errors, self.rejected, self.stages, self.evaluations = [], [], [], 0
+        self.errors, self.rejected, self.stages = [], [], []
 
     def prepare(self, u):
         raise NotImplementedError
 
-    def _try(self, op, u, t, dt, out):
-        """Attempt a step of ``dt`` after ``u`` into ``out``: returns its estimated error and a callable
-        that takes the step (called once it is accepted)."""
+    def _try(self, op, u, dt, out):
+        """Attempt a step of ``dt`` after ``u`` into ``out``: returns its estimated error, its order and a
+        callable that takes the step (called once it is accepted)."""
         raise NotImplementedError
 
-    def _allowed(self, dt):
-        """The largest estimate accepted for a step of ``dt``."""
-        return self.tolerance * dt / self.time
+    def _longest(self, dt):
+        """The longest next step after an accepted one of ``dt``."""
+        return self.dt_max
 
     def advance(self, op, u, t: float, out) -> float:
         """Write the accepted state one step after ``u`` (at ``t``) into ``out``; returns its time."""
@@ -233,13 +236,17 @@ class StepControl:
             last = dt >= remaining * (1 - 1e-12)
             # Land on time exactly; split what remains in two rather than leave a sliver.
             dt = remaining if last else min(dt, 0.5 * remaining)
-            error, take = self._try(op, u, t, dt, out)
-            ratio = error / self._allowed(dt)
-            factor = GROWTH if ratio == 0 else min(GROWTH, max(SHRINK, SAFETY * ratio ** (-1.0 / self.exponent)))
+            error, order, take = self._try(op, u, dt, out)
+            if self.per_unit_time:
+                ratio, exponent = error * self.time / (self.tolerance * dt), order
+            else:
+                ratio, exponent = error / self.tolerance, order + 1
+            root = np.sqrt(ratio) if exponent == 2 else ratio ** (1.0 / exponent)
+            factor = GROWTH if ratio == 0 else min(GROWTH, max(SHRINK, SAFETY / root))
             if ratio <= 1.0:
                 self.errors.append(error)
                 take()
-                self.dt = min(dt * factor, self.dt_max)
+                self.dt = min(dt * factor, self._longest(dt))
                 return self.time if last else t + dt
             self.rejected.append((t, dt, error))
             dt *= factor
@@ -247,7 +254,7 @@ class StepControl:
                 raise ToleranceError(
                     f"regularize: the {op.flow.name} flow cannot reach tolerance={self.tolerance:.3g}: at step "
                     f"{len(self.errors) + 1} (t={t:.6g} of {self.time:.6g}) the estimated error {error:.3g} of a "
-                    f"step of {dt / factor:.3g} asks for a step below {STEP_FLOOR:g} of the stable Euler step "
+                    f"step of {dt / factor:.3g} asks for a step below {STEP_FLOOR:g} of {self.floor_name} "
                     f"{self.dt_floor / STEP_FLOOR:.3g}; use a larger tolerance (or none: fixed steps)")
 
 
@@ -265,7 +272,7 @@ class StepDoubling(StepControl):
         s = integrator.max_stages
         super().__init__(tolerance, time, dt, STEP_FLOOR * dt_euler,
                          2.0 * dt_euler * (s * s + s - 2) / 4.0)  # half steps at the limit of s stages
-        self.integrator, self.dt_euler = integrator, dt_euler
+        self.integrator, self.dt_euler, self.evaluations = integrator, dt_euler, 0
 
     def prepare(self, u):
         self.integrator.prepare(u)
@@ -278,8 +285,8 @@ class StepDoubling(StepControl):
         self.evaluations += stages
         return stages
 
-    def _try(self, op, u, t, dt, out):
-        """Two half steps into ``out``; their estimated error relative to max|u|."""
+    def _try(self, op, u, dt, out):
+        """Two half steps into ``out``; their estimated error relative to max|u| (order 2)."""
         self._step(op, u, dt, self._full)
         stages = self._step(op, u, 0.5 * dt, self._mid)
         self._step(op, self._mid, 0.5 * dt, out)
@@ -287,7 +294,7 @@ class StepDoubling(StepControl):
         on_manifold = op.domain.extend(self._diff, self._full)
         scale = float(np.max(np.abs(u)))
         error = float(np.max(np.abs(on_manifold))) / (3.0 * scale) if scale > 0 else 0.0
-        return error, lambda: self.stages.append(stages)
+        return error, 2, lambda: self.stages.append(stages)
 
 
 #: Overshoot of the input's range (relative to it) past which a semi-implicit channel leaves BDF2
@@ -295,6 +302,16 @@ class StepDoubling(StepControl):
 OVERSHOOT = 1e-4
 #: an overshooting BDF2 step is first solved again to this fraction of the solver's tolerance
 REFINE = 1e-2
+
+
+class StepRecord(NamedTuple):
+    """What taking an attempted semi-implicit step commits (:meth:`SemiImplicit.accept`)."""
+
+    extended: np.ndarray  # E u^n, the plain extension of the state the step left
+    euler: np.ndarray  # the channels that took implicit Euler
+    wait: np.ndarray  # the implicit Euler steps each channel takes next before trying BDF2 again
+    backoff: np.ndarray  # the wait after each channel's next overshoot
+    dt: float  # the step's length
 
 
 class SemiImplicit(Integrator):
@@ -390,20 +407,20 @@ class SemiImplicit(Integrator):
             wait[over] = backoff[over]
             backoff[over] *= 2
         self.iterations.append(its)
-        return x, (extended[0], euler | over, wait, backoff, dt)
+        return x, StepRecord(extended[0], euler | over, wait, backoff, dt)
 
     @property
     def last_step(self):
         """(u^{n-1}, the step that left it) of the last accepted step, or None before the first."""
         return None if self._previous is None else (self._previous, self._previous_dt)
 
-    def accept(self, u, record):
+    def accept(self, u, record: "StepRecord"):
         """Take the attempted step from ``u`` whose record :meth:`attempt` returned."""
-        Eu, euler, self._wait, self._backoff, self._previous_dt = record
+        self._wait, self._backoff, self._previous_dt = record.wait, record.backoff, record.dt
         self._count += 1
-        if np.any(euler):
+        if np.any(record.euler):
             self.euler_steps.append(self._count)
-        self._previous, self._previous_extended = u.copy(), Eu
+        self._previous, self._previous_extended = u.copy(), record.extended
 
     def diagnostics(self):
         iterations = np.asarray(self.iterations, dtype=int)
@@ -422,80 +439,91 @@ class PredictorControl(StepControl):
         c_b = -dt^2 (dt + h1)^2 / (6 (2 dt + h1)),    c_p = dt (dt + h1) (dt + h1 + h2) / 6,
 
     so BDF2's error is ``|c_b| / (c_p + |c_b|) |x - p|`` (``2/11 |x - p|`` for equal steps). A channel
-    that took implicit Euler (an overshoot, below) is compared with the linear extrapolation
+    that took implicit Euler (an overshoot's switch) is compared with the linear extrapolation
     ``u^n + (dt / h1) (u^n - u^{n-1})`` (errors ``-dt^2/2 u''`` and ``dt (dt + h1)/2 u''``): its error is
     ``dt / (2 dt + h1) |x - p|``. The first step, with no history, is step doubling of implicit Euler:
     one step of dt and two of dt / 2, whose error is about their difference; the half steps are kept
-    and are the history of the second. The difference is measured on the manifold (the band's
-    multilinear extension of it: an estimate needs no more), per channel, relative to max|u|.
-    The predictor is the history alone: an estimate costs no solve (but the first step's two), where
-    step doubling would cost two more per step.
+    (the first clipped by the limiter, as every kept state is) and are the history of the second.
+    The difference is measured on the manifold (the band's multilinear extension of it: an estimate
+    needs no more), per channel, relative to max|u|; the order of the channel with the largest
+    estimate (1 on implicit Euler) sets the controller's exponent. The predictor is the history
+    alone: an estimate costs no solve (but the first step's two), where step doubling would cost two
+    more per step. A step grows to at most ``GROWTH`` times the last one (variable-step BDF2 is
+    zero-stable for ratios below 1 + sqrt 2; after the first step, the half step).
 
-    The test is per step: a step is accepted when its estimate is at most ``tolerance`` (the
-    controller's exponent is 3: a local error scales as dt^3), as in stiff ODE codes. The error per
-    unit time that :class:`StepDoubling` bounds cannot be reached by the stiff flows: where a
-    near-TV flow merges two levels of noisy data, u' changes within a time of order epsilon, a step
-    across it errs in proportion to its length, and no step above the floor meets a per-unit-time
-    bound (docs/math.md).
+    The test is per step: a step is accepted when its estimate is at most ``tolerance``, as in stiff
+    ODE codes. The error per unit time that :class:`StepDoubling` bounds cannot be reached by the
+    stiff flows on noisy data: where a near-TV flow merges two levels, u' changes within a time of
+    order epsilon, a step across it errs in proportion to its length, and no step above the floor
+    meets a per-unit-time bound (docs/math.md).
     """
 
-    exponent = 3.0
+    per_unit_time = False
+    floor_name = "the stable Euler step of the flow's linear stencil"
 
     def __init__(self, integrator: SemiImplicit, tolerance: float, time: float, dt: float, dt_floor: float):
         super().__init__(tolerance, time, dt, dt_floor)
         self.integrator = integrator
 
-    def _allowed(self, dt):
-        return self.tolerance
+    @property
+    def evaluations(self):
+        """The linear solves of every attempt (retaken channels' included)."""
+        return len(self.integrator.iterations)
 
     def prepare(self, u):
         self.integrator.prepare(u)
         self._older = None  # (u^{n-2}, the step that left it)
         self._difference, self._on_manifold = np.empty_like(u), np.empty_like(u)
 
-    def _try(self, op, u, t, dt, out):
+    def _longest(self, dt):
+        return GROWTH * self.integrator.last_step[1]
+
+    def _try(self, op, u, dt, out):
         """The step into ``out`` (two half steps on the first); its estimated error relative to max|u|."""
         integrator, difference = self.integrator, self._difference
         history = integrator.last_step
         if history is None:
             full, _ = integrator.attempt(op, u, dt)
             mid, first = integrator.attempt(op, u, 0.5 * dt)
+            if op.limiter is not None:
+                op.limiter.clip(mid)
             x, second = integrator.attempt(op, mid, 0.5 * dt)
-            self.evaluations += 3
             np.subtract(x, full, out=difference)
-            factors = np.ones(u.shape[1])
+            factors, orders = np.ones(u.shape[1]), np.ones(u.shape[1], int)
 
             def take():
                 integrator.accept(u, first)
-                self._older = integrator.last_step
+                self._older = integrator.last_step  # accept keeps copies: these arrays are not written again
                 integrator.accept(mid, second)
         else:
             x, record = integrator.attempt(op, u, dt)
-            self.evaluations += 1
             (previous, h1), (older, h2) = history, self._older
             w = dt / h1
-            # the quadratic extrapolation's Lagrange weights of u^n, u^{n-1}, u^{n-2} at t + dt
-            weights = ((dt + h1 + h2) * (dt + h1) / ((h1 + h2) * h1), -dt * (dt + h1 + h2) / (h1 * h2),
-                       dt * (dt + h1) / (h2 * (h1 + h2)))
-            quadratic = weights[0] * u + weights[1] * previous + weights[2] * older
-            euler = record[1]
-            np.subtract(x, np.where(euler, (1.0 + w) * u - w * previous, quadratic), out=difference)
+            # the quadratic extrapolation's Lagrange weights of u^n, u^{n-1}, u^{n-2} at t + dt, or the linear
+            # one's of u^n, u^{n-1} where a channel took implicit Euler
+            quadratic = ((dt + h1 + h2) * (dt + h1) / ((h1 + h2) * h1), -dt * (dt + h1 + h2) / (h1 * h2),
+                         dt * (dt + h1) / (h2 * (h1 + h2)))
+            for j in range(u.shape[1]):
+                a, b, c = (1.0 + w, -w, 0.0) if record.euler[j] else quadratic
+                difference[:, j] = x[:, j] - a * u[:, j] - b * previous[:, j] - c * older[:, j]
             c_b = dt * dt * (dt + h1) ** 2 / (6.0 * (2.0 * dt + h1))
             c_p = dt * (dt + h1) * (dt + h1 + h2) / 6.0
-            factors = np.where(euler, dt / (2.0 * dt + h1), c_b / (c_p + c_b))
+            factors = np.where(record.euler, dt / (2.0 * dt + h1), c_b / (c_p + c_b))
+            orders = np.where(record.euler, 1, 2)
 
             def take():
                 self._older = history
                 integrator.accept(u, record)
         on_manifold = op.domain.extend_multilinear(difference, self._on_manifold)
         scale = float(np.max(np.abs(u)))
-        error = float(np.max(factors * np.max(np.abs(on_manifold), axis=0))) / scale if scale > 0 else 0.0
+        estimates = factors * np.max(np.abs(on_manifold), axis=0) / (scale if scale > 0 else 1.0)
+        worst = int(np.argmax(estimates))
         out[...] = x
 
         def take_and_count():
             take()
             self.stages.append(1)
-        return error, take_and_count
+        return float(estimates[worst]), int(orders[worst]), take_and_count
 
 
 class Chebyshev(Integrator):

@@ -73,7 +73,7 @@ class FlowResult:
         With a tolerance: ``t``, ``dt`` and the estimated error of every rejected attempt.
     evaluations : int
         Operator evaluations of the stepping (with a tolerance: of every attempt and estimate;
-        semi-implicit: its steps' linear solves, every attempt's).
+        semi-implicit: the linear solves of every attempt, the retaken channels' included).
     limited : bool
         Whether the maximum-principle limiter ran (:mod:`cortexflow.flows.limiter`);
         sample the result with ``bounded=limited`` to keep its range at the points.
@@ -83,7 +83,8 @@ class FlowResult:
         The integrator's (:meth:`~cortexflow.flows.integrators.Integrator.diagnostics`):
         semi-implicit: ``iterations`` (the Krylov iterations of every solve: GMRES's with
         multigrid, BiCGStab's with Jacobi), ``products`` (their operator products) and
-        ``euler_steps`` (the steps taken by implicit Euler); else empty.
+        ``euler_steps`` (the steps taken by implicit Euler, numbered from 1; with a tolerance the
+        first step's two halves are steps 1 and 2); else empty.
     """
 
     u: np.ndarray
