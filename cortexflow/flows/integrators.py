@@ -214,7 +214,7 @@ class StepControl:
     def __init__(self, tolerance: float, time: float, dt: float, dt_floor: float, dt_max: float = np.inf):
         self.tolerance, self.time, self.dt_floor, self.dt_max = tolerance, time, dt_floor, dt_max
         self.dt = min(dt, dt_max)  # the next attempt
-        self.errors, self.rejected, self.stages = [], [], []
+        self.errors, self.rejected = [], []
 
     def prepare(self, u):
         raise NotImplementedError
@@ -224,8 +224,8 @@ class StepControl:
         callable that takes the step (called once it is accepted)."""
         raise NotImplementedError
 
-    def _longest(self, dt):
-        """The longest next step after an accepted one of ``dt``."""
+    def _longest(self):
+        """The longest next step after the one just accepted."""
         return self.dt_max
 
     def advance(self, op, u, t: float, out) -> float:
@@ -246,7 +246,7 @@ class StepControl:
             if ratio <= 1.0:
                 self.errors.append(error)
                 take()
-                self.dt = min(dt * factor, self._longest(dt))
+                self.dt = min(dt * factor, self._longest())
                 return self.time if last else t + dt
             self.rejected.append((t, dt, error))
             dt *= factor
@@ -272,7 +272,7 @@ class StepDoubling(StepControl):
         s = integrator.max_stages
         super().__init__(tolerance, time, dt, STEP_FLOOR * dt_euler,
                          2.0 * dt_euler * (s * s + s - 2) / 4.0)  # half steps at the limit of s stages
-        self.integrator, self.dt_euler, self.evaluations = integrator, dt_euler, 0
+        self.integrator, self.dt_euler, self.evaluations, self.stages = integrator, dt_euler, 0, []
 
     def prepare(self, u):
         self.integrator.prepare(u)
@@ -470,12 +470,17 @@ class PredictorControl(StepControl):
         """The linear solves of every attempt (retaken channels' included)."""
         return len(self.integrator.iterations)
 
+    @property
+    def stages(self):
+        """Each accepted step's operator evaluations: one solve."""
+        return [1] * len(self.errors)
+
     def prepare(self, u):
         self.integrator.prepare(u)
         self._older = None  # (u^{n-2}, the step that left it)
         self._difference, self._on_manifold = np.empty_like(u), np.empty_like(u)
 
-    def _longest(self, dt):
+    def _longest(self):
         return GROWTH * self.integrator.last_step[1]
 
     def _try(self, op, u, dt, out):
@@ -519,11 +524,7 @@ class PredictorControl(StepControl):
         estimates = factors * np.max(np.abs(on_manifold), axis=0) / (scale if scale > 0 else 1.0)
         worst = int(np.argmax(estimates))
         out[...] = x
-
-        def take_and_count():
-            take()
-            self.stages.append(1)
-        return float(estimates[worst]), int(orders[worst]), take_and_count
+        return float(estimates[worst]), int(orders[worst]), take
 
 
 class Chebyshev(Integrator):
