@@ -210,7 +210,7 @@ def _cortex_row(ls, bm, u0, thickness, flow, label, time_, res, seconds, repeats
     if ref_kw is not None:
         ref_seconds, ref = _timed(cf.regularize, bm, u0, flow, time_, record_energy=False, **ref_kw)
         ref_out = band_to_vertices(ls, ref.u, bounded=ref.limited)[:, 0]
-        error = float(np.linalg.norm(out - ref_out) / np.linalg.norm(ref_out - thickness))
+        error = _errors(out, ref_out, thickness)["error_vs_reference"]
     worst = int(np.argmin(out))
     return {
         "case": "cortex", "hemisphere": hemisphere, "flow": label, "spacing": spacing, "time": time_,
@@ -294,9 +294,7 @@ def tolerance_choice(tolerances=(1e-1, 1e-2, 1e-3, 1e-4, 1e-5), spacing=1.5, eps
                         record_energy=False)
     got, reference = (band_to_vertices(ls, r.u, bounded=r.limited)[:, 0] for r in (res, ref))
     beltrami = {"case": "tolerance baseline", "domain": label, "flow": "beltrami beta=1", "steps": res.steps,
-                "stages": res.stages, "seconds": seconds,
-                "max_error": float(np.max(np.abs(got - reference)) / np.max(np.abs(reference))),
-                "error_vs_reference": float(np.linalg.norm(got - reference) / np.linalg.norm(reference - thickness)),
+                "stages": res.stages, "seconds": seconds, **_errors(got, reference, thickness),
                 "reference": f"rkl2 4 stages, {ref.steps} steps", "load": _load()}
     print(_row(beltrami), flush=True)
     for r in cortex_rows:
@@ -321,8 +319,7 @@ def _tolerance_rows(label, bm, u0, sample, start, t, eps, tolerances):
         rows.append({"case": "tolerance", "domain": label, "band_points": len(bm), "t": t, "epsilon": eps,
                      "tolerance": tolerance, "steps": res.steps, "rejected": len(res.rejected),
                      "solves": _solves(res), "products": _products(res), "seconds": seconds,
-                     "max_error": float(np.max(np.abs(got - reference)) / np.max(np.abs(reference))),
-                     "error_vs_reference": float(np.linalg.norm(got - reference) / np.linalg.norm(reference - start)),
+                     **_errors(got, reference, start),
                      "estimates_sum": float(np.sum(res.errors)),
                      "energy_monotone": bool(np.all(np.diff(res.energies) <= 0)),
                      "in_range": bool(got.min() >= start.min() - 1e-12 and got.max() <= start.max() + 1e-12),
@@ -332,6 +329,13 @@ def _tolerance_rows(label, bm, u0, sample, start, t, eps, tolerances):
     rows.append(_per_unit_time(label, bm, u0, t, eps, max(tolerances)))
     print(_row(rows[-1]), flush=True)
     return rows
+
+
+def _errors(got, reference, start):
+    """The largest error relative to the reference's largest value, and the relative L2 error over the change
+    (reference - start)."""
+    return {"max_error": float(np.max(np.abs(got - reference)) / np.max(np.abs(reference))),
+            "error_vs_reference": float(np.linalg.norm(got - reference) / np.linalg.norm(reference - start))}
 
 
 def _per_unit_time(label, bm, u0, t, eps, tolerance):
