@@ -258,9 +258,11 @@ def test_the_coupling_is_the_frozen_operators_neighbour_part_scaled():
 
 def test_the_sweeps_are_gauss_seidel_and_the_block_sums_are_bincounts():
     """From zero, a forward red-black sweep solves the lower triangle (D + L) x = b of the matrix in its
-    colours' order and a backward one the upper, with the same bits on one thread and two; the
-    restriction adds b - A x over each block and the Galerkin sums add A's entries to their coarse
-    entries, both with np.bincount's bits."""
+    colours' order and a backward one the upper, with the same bits on one thread and two, and with
+    the same bits when told that x starts at zero (its first colour then reads no neighbour); after a
+    forward sweep the residual is zero on the colour swept last; the residual is b - A x row by row,
+    its block sums and the Galerkin sums add each block's values and A's entries to their coarse
+    entries with np.bincount's bits."""
     import numba
     from scipy.linalg import solve_triangular
 
@@ -278,21 +280,30 @@ def test_the_sweeps_are_gauss_seidel_and_the_block_sums_are_bincounts():
         sweeps = []
         for count in sorted({1, threads}):
             numba.set_num_threads(count)
-            x = np.zeros(len(index))
-            multigrid.gauss_seidel(A.indptr, A.indices, A.data, x, b, rows, split, forward)
-            sweeps.append(x)
+            for from_zero in (False, True) if forward else (False,):
+                x = np.zeros(len(index))
+                multigrid.gauss_seidel(A.indptr, A.indices, A.data, x, b, rows, split, forward, from_zero)
+                sweeps.append(x)
         numba.set_num_threads(threads)
         assert all(np.array_equal(sweeps[0], x) for x in sweeps)
         assert np.allclose(sweeps[0][rows], solve_triangular(part, b[rows], lower=forward), rtol=0, atol=1e-12)
+        if forward:
+            assert np.allclose((b - A @ sweeps[0])[rows[split:]], 0.0, rtol=0, atol=1e-12)
+            assert np.max(np.abs(b - A @ sweeps[0])[rows[:split]]) > 1e-3
     x = np.random.default_rng(6).standard_normal(len(index))
     block, count = hierarchy.blocks[0]
-    out = np.empty(count)
-    multigrid.restrict_residual(A.indptr, A.indices, A.data, x, b, *hierarchy.members[0], out)
-    r = b.copy()  # each row's residual, its entries subtracted in order as the kernel does
+    r = np.full(len(index), np.nan)
+    multigrid.residual(A.indptr, A.indices, A.data, x, b, np.arange(len(index), dtype=np.int32), r)
+    expected = b.copy()  # each row's residual, its entries subtracted in order as the kernel does
     for i in range(len(index)):
         for e in range(A.indptr[i], A.indptr[i + 1]):
-            r[i] -= A.data[e] * x[A.indices[e]]
-    assert np.allclose(r, b - A @ x, rtol=0, atol=1e-12)
+            expected[i] -= A.data[e] * x[A.indices[e]]
+    assert np.array_equal(r, expected) and np.allclose(r, b - A @ x, rtol=0, atol=1e-12)
+    some = np.full(len(index), 7.0)
+    multigrid.residual(A.indptr, A.indices, A.data, x, b, rows[:split], some)
+    assert np.array_equal(some[rows[:split]], r[rows[:split]]) and np.all(some[rows[split:]] == 7.0)
+    out = np.empty(count)
+    multigrid.block_sums(r, *hierarchy.members[0], out)
     assert np.array_equal(out, np.bincount(block, weights=r))
     coarse = hierarchy.coarse_matrices(A)[1]
     entry = hierarchy._patterns[2][0][0]

@@ -553,6 +553,7 @@ class VCycle:
     ``hierarchy``: the band's aggregates and Galerkin patterns (:class:`Hierarchy`). One
     red-black Gauss-Seidel sweep forward (the even nodes, then the odd) before and one backward after
     the coarse correction (the cycle is a symmetric operator); SuperLU on the coarsest level. The
+    residual restricted after the forward sweep is the even rows' (the odd ones were just solved). The
     sweeps, restrictions and prolongations are parallel with bits that do not depend on the threads
     (:mod:`cortexflow.kernels.multigrid`).
     """
@@ -565,6 +566,9 @@ class VCycle:
         self.coarsest = splu(self.matrices[-1].tocsc())
         # the coarse levels' iterates and right-hand sides, reused: fresh ones cost their page faults
         self._coarse = [(np.empty(count), np.empty(count)) for _, count in hierarchy.blocks]
+        # each level's residual after the forward sweep: zero on the colour swept last (its rows were
+        # just solved, to rounding), so only the first colour's rows are computed and the rest stay zero
+        self._residuals = [np.zeros(len(rows)) for rows, _ in hierarchy.colours]
 
     def __call__(self, b, out=None):
         """The cycle applied to b (N,), into ``out`` if given (contiguous, overwritten)."""
@@ -579,9 +583,11 @@ class VCycle:
         A = self.matrices[level]
         rows, split = hierarchy.colours[level]
         x[:] = 0.0
-        multigrid.gauss_seidel(A.indptr, A.indices, A.data, x, b, rows, split, True)
+        multigrid.gauss_seidel(A.indptr, A.indices, A.data, x, b, rows, split, True, True)
         coarse_x, coarse = self._coarse[level]
-        multigrid.restrict_residual(A.indptr, A.indices, A.data, x, b, *hierarchy.members[level], coarse)
+        residual = self._residuals[level]
+        multigrid.residual(A.indptr, A.indices, A.data, x, b, rows[:split], residual)  # the even rows, in order
+        multigrid.block_sums(residual, *hierarchy.members[level], coarse)
         multigrid.prolong_add(x, self._cycle(level + 1, coarse, coarse_x), hierarchy.blocks[level][0])
         multigrid.gauss_seidel(A.indptr, A.indices, A.data, x, b, rows, split, False)
         return x

@@ -1,10 +1,12 @@
-"""The multigrid V-cycle on CSR matrices: Gauss-Seidel, the restricted residual, the prolonged
-correction, and the Galerkin sums of the coarse matrices.
+"""The multigrid V-cycle on CSR matrices: Gauss-Seidel, the residual and its block sums (the
+restriction), the prolonged correction, and the Galerkin sums of the coarse matrices.
 
 Every kernel is parallel with bits that do not depend on the thread count: the Gauss-Seidel
 sweeps colour the rows red and black (a 7-point stencil couples the two colours only, so a colour's
-updates are independent), the restriction and the Galerkin sums take each block's rows in order,
-and the prolongation is one addition per node. The
+updates are independent), the residual is one value per row, the block sums and the Galerkin sums
+take each block's rows in order, and the prolongation is one addition per node. The residual is
+computed row by row in the matrix's order and then summed block by block: summed as it is computed,
+in the blocks' order, its rows were read scattered, at 1.5 times the cost. The
 indices are read as unsigned: numba then skips the wrap-around test of negative indices, which
 made these loops 1.5 times slower than the same loops in C++.
 """
@@ -31,25 +33,54 @@ def _update(indptr, indices, data, x, b, i):
         x[i] = (b[i] - rest) / diag
 
 
+@nb.njit(inline="always", cache=True)
+def _solve_alone(indptr, indices, data, x, b, i):
+    """x_i = b_i / a_ii: the update of a row whose neighbours are zero (the bits of :func:`_update`
+    there), without reading them; a row without a diagonal entry keeps its x_i."""
+    for e in range(np.uint64(indptr[i]), np.uint64(indptr[i + _ONE])):
+        if np.uint64(indices[e]) == i and data[e] != 0.0:
+            x[i] = b[i] / data[e]
+
+
 @nb.njit(parallel=True, cache=True)
-def gauss_seidel(indptr, indices, data, x, b, rows, split, forward):
+def gauss_seidel(indptr, indices, data, x, b, rows, split, forward, from_zero=False):
     """One Gauss-Seidel sweep over the rows in the order of ``rows`` (forward) or its reverse.
 
     ``rows[:split]`` and ``rows[split:]`` are two colours: no entry may couple two rows of one colour
     (the band's 7-point stencils, coloured by the parity of each node's grid index, level by level).
     The updates of a colour then read the other colour alone, so they run in parallel and give the
-    bits of the sequential sweep in that order, whatever the threads."""
+    bits of the sequential sweep in that order, whatever the threads. ``from_zero``: x is zero on
+    entry, so the first colour's updates read no neighbour (the same bits)."""
     for half in range(2):
         lo, hi = (0, split) if (half == 0) == forward else (split, rows.shape[0])
+        alone = from_zero and half == 0
         n_chunks, size = chunk_bounds(hi - lo)
         for c in nb.prange(n_chunks):
             for t in range(lo + c * size, min(hi, lo + (c + 1) * size)):
-                _update(indptr, indices, data, x, b, np.uint64(rows[t]))
+                if alone:
+                    _solve_alone(indptr, indices, data, x, b, np.uint64(rows[t]))
+                else:
+                    _update(indptr, indices, data, x, b, np.uint64(rows[t]))
 
 
 @nb.njit(parallel=True, cache=True)
-def restrict_residual(indptr, indices, data, x, b, members, starts, out):
-    """out[c] = the sum of (b - A x)_i over the rows i of block c (``members[starts[c]:starts[c + 1]]``,
+def residual(indptr, indices, data, x, b, rows, out):
+    """out[i] = (b - A x)_i for the rows i in ``rows`` (increasing: read in the matrix's order), each
+    row's entries subtracted in order; the other rows of out are left."""
+    n = rows.shape[0]
+    n_chunks, size = chunk_bounds(n)
+    for c in nb.prange(n_chunks):
+        for t in range(c * size, min(n, (c + 1) * size)):
+            i = np.uint64(rows[t])
+            r = b[i]
+            for e in range(np.uint64(indptr[i]), np.uint64(indptr[i + _ONE])):
+                r -= data[e] * x[np.uint64(indices[e])]
+            out[i] = r
+
+
+@nb.njit(parallel=True, cache=True)
+def block_sums(values, members, starts, out):
+    """out[c] = the sum of values[i] over the rows i of block c (``members[starts[c]:starts[c + 1]]``,
     in increasing order: the bits of the sum in row order), the blocks in parallel."""
     n_blocks = starts.shape[0] - 1
     n_chunks, size = chunk_bounds(n_blocks)
@@ -57,11 +88,7 @@ def restrict_residual(indptr, indices, data, x, b, members, starts, out):
         for block in range(c * size, min(n_blocks, (c + 1) * size)):
             total = 0.0
             for a in range(starts[block], starts[block + 1]):
-                i = np.uint64(members[a])
-                r = b[i]
-                for e in range(np.uint64(indptr[i]), np.uint64(indptr[i + _ONE])):
-                    r -= data[e] * x[np.uint64(indices[e])]
-                total += r
+                total += values[np.uint64(members[a])]
             out[block] = total
 
 
