@@ -10,6 +10,10 @@ The cubic sums axis by axis, the last first (each grid line, then each plane, th
 planes), in the same order for one channel as for many: a target's value does not depend
 on how many channels are interpolated together. Many channels run channel-innermost, which the
 compiler vectorises.
+
+The kernels read the values at unsigned indices (``np.uint64``): numba then skips the wrap-around
+test of negative indices at every read, which made the cubic 1.35 (one channel) to 1.6 (three)
+times slower in 3-D.
 """
 import numba as nb
 import numpy as np
@@ -41,7 +45,7 @@ def _row(values, line_start, q, weights, r, out):
             for line in range(n_lines):
                 s = line_start[q, line]
                 for kk in range(4):
-                    total += weights[r, 4 * line + kk] * values[s + kk, j]
+                    total += weights[r, 4 * line + kk] * values[np.uint64(s + kk), j]
             out[q, j] = total
     else:
         for j in range(C):
@@ -51,7 +55,7 @@ def _row(values, line_start, q, weights, r, out):
             for kk in range(4):
                 wt = weights[r, 4 * line + kk]
                 for j in range(C):
-                    out[q, j] += wt * values[s + kk, j]
+                    out[q, j] += wt * values[np.uint64(s + kk), j]
     if empty:
         for j in range(C):
             out[q, j] = np.nan
@@ -71,7 +75,8 @@ def extend_3d(values, line_start, frac, rows, weights, out):
     for c in nb.prange(n_chunks):
         acc = np.empty(C)
         plane = np.empty(C)  # one plane's sum per channel
-        for q in range(c * size, min(n_targets, (c + 1) * size)):
+        for t in range(c * size, min(n_targets, (c + 1) * size)):
+            q = np.uint64(t)
             if has_rows and rows[q] >= 0:
                 _row(values, line_start, q, weights, rows[q], out)
                 continue
@@ -86,8 +91,8 @@ def extend_3d(values, line_start, frac, rows, weights, out):
                         inner = 0.0
                         for b in range(4):
                             s = line_start[q, 4 * a + b]
-                            inner += y[b] * (z0 * values[s, j] + z1 * values[s + 1, j]
-                                             + z2 * values[s + 2, j] + z3 * values[s + 3, j])
+                            inner += y[b] * (z0 * values[np.uint64(s), j] + z1 * values[np.uint64(s + 1), j]
+                                             + z2 * values[np.uint64(s + 2), j] + z3 * values[np.uint64(s + 3), j])
                         total += x[a] * inner
                     out[q, j] = total
                 continue
@@ -100,8 +105,8 @@ def extend_3d(values, line_start, frac, rows, weights, out):
                     s = line_start[q, 4 * a + b]
                     yb = y[b]
                     for j in range(C):
-                        plane[j] += yb * (z0 * values[s, j] + z1 * values[s + 1, j]
-                                          + z2 * values[s + 2, j] + z3 * values[s + 3, j])
+                        plane[j] += yb * (z0 * values[np.uint64(s), j] + z1 * values[np.uint64(s + 1), j]
+                                          + z2 * values[np.uint64(s + 2), j] + z3 * values[np.uint64(s + 3), j])
                 xa = x[a]
                 for j in range(C):
                     acc[j] += xa * plane[j]
@@ -150,20 +155,23 @@ def extend_multilinear(values, line_start, frac, lines, rows, weights, out):
     has_rows = rows.size != 0
     n_chunks, size = chunk_bounds(n_targets)
     for c in nb.prange(n_chunks):
-        for q in range(c * size, min(n_targets, (c + 1) * size)):
+        for t in range(c * size, min(n_targets, (c + 1) * size)):
+            q = np.uint64(t)
             if has_rows and rows[q] >= 0:
                 _row(values, line_start, q, weights, rows[q], out)
                 continue
             fz = frac[q, n - 1]
             if n == 3:  # the 4 central lines (digits 11, 12, 21, 22) in registers
                 fx, fy = frac[q, 0], frac[q, 1]
-                s11, s12 = line_start[q, lines[0]], line_start[q, lines[1]]
-                s21, s22 = line_start[q, lines[2]], line_start[q, lines[3]]
+                # each central line's second node (the cell's first on it)
+                n11, n12 = np.uint64(line_start[q, lines[0]] + 1), np.uint64(line_start[q, lines[1]] + 1)
+                n21, n22 = np.uint64(line_start[q, lines[2]] + 1), np.uint64(line_start[q, lines[3]] + 1)
+                one = np.uint64(1)
                 for j in range(C):
-                    out[q, j] = ((1.0 - fx) * ((1.0 - fy) * ((1.0 - fz) * values[s11 + 1, j] + fz * values[s11 + 2, j])
-                                               + fy * ((1.0 - fz) * values[s12 + 1, j] + fz * values[s12 + 2, j]))
-                                 + fx * ((1.0 - fy) * ((1.0 - fz) * values[s21 + 1, j] + fz * values[s21 + 2, j])
-                                         + fy * ((1.0 - fz) * values[s22 + 1, j] + fz * values[s22 + 2, j])))
+                    out[q, j] = ((1.0 - fx) * ((1.0 - fy) * ((1.0 - fz) * values[n11, j] + fz * values[n11 + one, j])
+                                               + fy * ((1.0 - fz) * values[n12, j] + fz * values[n12 + one, j]))
+                                 + fx * ((1.0 - fy) * ((1.0 - fz) * values[n21, j] + fz * values[n21 + one, j])
+                                         + fy * ((1.0 - fz) * values[n22, j] + fz * values[n22 + one, j])))
                 continue
             for j in range(C):
                 out[q, j] = 0.0
@@ -175,4 +183,4 @@ def extend_multilinear(values, line_start, frac, lines, rows, weights, out):
                     digits //= 4
                 s = line_start[q, line]
                 for j in range(C):
-                    out[q, j] += wl * ((1.0 - fz) * values[s + 1, j] + fz * values[s + 2, j])
+                    out[q, j] += wl * ((1.0 - fz) * values[np.uint64(s + 1), j] + fz * values[np.uint64(s + 2), j])
