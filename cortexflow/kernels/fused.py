@@ -81,7 +81,7 @@ def _gradient_c(w, nbr, links, inv_2h, i, out, C):
             hi = i
             scale = 0.0 if lo == i else 2.0 * inv_2h[d]
         for j in range(C):
-            out[d, j] = (w[hi, j] - w[lo, j]) * scale
+            out[d, j] = (w[np.uint64(hi), j] - w[np.uint64(lo), j]) * scale  # unsigned: no wrap-around test
 
 
 @nb.njit(inline="always", cache=True)

@@ -68,6 +68,7 @@ _B10, _P1, _G0F, _BD1, _BD2, N_FACE_ROWS = 0, 6, 7, 8, 9, 10
 @nb.njit(inline="always", cache=True)
 def _face_gradient(G, lo, hi):
     """The level set's gradient at the face lo -> hi: the mean of the two nodes'."""
+    lo, hi = np.uint64(lo), np.uint64(hi)  # unsigned: no wrap-around test at the reads
     return (0.5 * (G[lo, 0, 0] + G[hi, 0, 0]), 0.5 * (G[lo, 1, 0] + G[hi, 1, 0]),
             0.5 * (G[lo, 2, 0] + G[hi, 2, 0]))
 
@@ -76,7 +77,7 @@ def _face_gradient(G, lo, hi):
 def _face_x(w, glo, ghi, lo, hi, d, j, inv_hd):
     """Channel j's gradient at the face lo -> hi = lo + e_d: the difference along e_d, across it
     the mean of the nodes' central gradients (glo, ghi)."""
-    diff = (w[hi, j] - w[lo, j]) * inv_hd
+    diff = (w[np.uint64(hi), j] - w[np.uint64(lo), j]) * inv_hd
     x0 = diff if d == 0 else 0.5 * (glo[0, j] + ghi[0, j])
     x1 = diff if d == 1 else 0.5 * (glo[1, j] + ghi[1, j])
     x2 = diff if d == 2 else 0.5 * (glo[2, j] + ghi[2, j])
@@ -183,7 +184,7 @@ def _gather_face(C, w, G, lo, hi, d, grads, r_lo, r_hi, inv_hd, l, side, fq, fx,
     for a in range(3):
         if a == d:
             for j in range(C):
-                fx[a, j, f] = (w[hi, j] - w[lo, j]) * inv_hd
+                fx[a, j, f] = (w[np.uint64(hi), j] - w[np.uint64(lo), j]) * inv_hd
         else:
             for j in range(C):
                 fx[a, j, f] = 0.5 * (glo[a, j] + ghi[a, j])

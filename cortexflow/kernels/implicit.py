@@ -134,7 +134,7 @@ def _surface_faces(w, nbr, links, G, inv_h, p, eps, k, grad):
 @nb.njit(inline="always", cache=True)
 def _low_face(k, nbr, i, d, j):
     lo = nbr[i, 2 * d]
-    return k[lo, d, j] if lo >= 0 else 0.0
+    return k[np.uint64(lo), d, j] if lo >= 0 else 0.0
 
 
 @nb.njit(inline="always", cache=True)
@@ -178,10 +178,10 @@ def _frozen(w, u, nbr, links, inv_h2, k, tau, out):
                 diag = 0.0
                 for d in range(n):
                     k_hi, k_lo = _faces(links, nbr, k, i, d, j)
-                    if k_hi != 0.0:
-                        s += k_hi * w[nbr[i, 2 * d + 1], j] * inv_h2[d]
+                    if k_hi != 0.0:  # (the neighbours at unsigned indices: no wrap-around test)
+                        s += k_hi * w[np.uint64(nbr[i, 2 * d + 1]), j] * inv_h2[d]
                     if k_lo != 0.0:
-                        s += k_lo * w[nbr[i, 2 * d], j] * inv_h2[d]
+                        s += k_lo * w[np.uint64(nbr[i, 2 * d]), j] * inv_h2[d]
                     diag += (k_hi + k_lo) * inv_h2[d]
                 out[i, j] = tau[j] * s if coupling else s - diag * u[i, j]
 
