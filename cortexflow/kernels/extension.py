@@ -12,8 +12,8 @@ on how many channels are interpolated together. Many channels run channel-innerm
 compiler vectorises.
 
 The kernels read the values at unsigned indices (``np.uint64``): numba then skips the wrap-around
-test of negative indices at every read, which made the cubic 1.35 (one channel) to 1.6 (three)
-times slower in 3-D.
+test of negative indices at every read, which made the cubic of one and of three channels 1.5 to
+2.5 times as slow (docs/benchmarks.md, "Unsigned indices").
 """
 import numba as nb
 import numpy as np

@@ -6,7 +6,7 @@ sweeps colour the rows red and black (a 7-point stencil couples the two colours 
 updates are independent), the residual is one value per row, the block sums and the Galerkin sums
 take each block's rows in order, and the prolongation is one addition per node. The residual is
 computed row by row in the matrix's order and then summed block by block: summed as it is computed,
-in the blocks' order, its rows were read scattered, at 1.5 times the cost. The
+in the blocks' order, its rows were read scattered (docs/benchmarks.md, "A cheaper V-cycle"). The
 indices are read as unsigned: numba then skips the wrap-around test of negative indices, which
 made these loops 1.5 times slower than the same loops in C++.
 """
