@@ -232,6 +232,43 @@ def test_three_axis_fast_path_equals_the_general_kernel_and_ignores_the_block_si
         assert np.array_equal(v_small, v_fast), (kind, group)
 
 
+def test_one_channel_passes_equal_that_channel_among_frames_in_the_block_pass(domains):
+    """fused3 runs one channel in three band-wide passes and frames (groups of one) in blocks: a channel's
+    Beltrami velocity is the same to the bit either way (a frame's result does not depend on its batch),
+    at cut faces (tags, labels) and on a graph domain (two stencil axes, periodic); the p-harmonic one to
+    rounding (its frames' powers are vectorised over the batch)."""
+    import numba
+
+    from cortexflow.flows.contacts import band_links, contact_links
+    from cortexflow.kernels import fused, fused3
+
+    graph = cf.GraphDomain(cf.Grid([0, 0], 1.0 / 24, [24, 24]),
+                           lambda x: 0.1 * np.sin(2 * np.pi * x[:, 0]) * np.cos(2 * np.pi * x[:, 1]))
+    rng = np.random.default_rng(11)
+    for dom in (domains["cut sphere"], graph):
+        spacing = np.asarray(dom.spacing, dtype=float)
+        u = rng.standard_normal((len(dom), 3)) * np.array([1.0, 0.3, 5.0])
+        w = dom.extend(u)
+        for kind, beta, p in ((fused.BELTRAMI, 2.0, 2.0), (fused.BELTRAMI_JOINT, 0.5, 2.0), (fused.PHARMONIC, 0.0, 1.5),
+                              (fused.PHARMONIC, 0.0, 2.0)):
+            args = (dom.neighbors, band_links(dom), contact_links(dom), dom.normals, 1.0 / spacing, 0.5 / spacing,
+                    kind, 1, beta, p, 0.05, 60.0)
+            frames = np.empty_like(u)
+            shape = fused3.scratch_shape(len(dom), 3, 3, len(spacing), numba.get_num_threads())
+            fused3.velocity(u, w, *args, np.empty(shape), frames)
+            for j in range(3):
+                alone = np.empty((len(dom), 1))
+                fused3.velocity(u[:, j:j + 1].copy(), w[:, j:j + 1].copy(), *args,
+                                np.empty(fused3.scratch_shape(len(dom), 1, 3, len(spacing), 1)), alone)
+                if kind == fused.PHARMONIC:
+                    assert np.max(np.abs(alone[:, 0] - frames[:, j])) <= 1e-13 * np.max(np.abs(frames[:, j]))
+                else:
+                    assert np.array_equal(alone[:, 0], frames[:, j]), (dom.name, kind, p, j)
+    with pytest.raises(ValueError, match="scratch of shape"):
+        fused3.velocity(u[:, :1].copy(), w[:, :1].copy(), *args, np.empty(fused.scratch_shape(len(dom), 1, 3, 2, 2)),
+                        np.empty((len(dom), 1)))
+
+
 @pytest.mark.parametrize("beta", [1e-2, 1.0, 1e2, 1e6])
 def test_three_axis_channel_groups_equal_the_general_tangent_space_kernel_for_any_beta(domains, beta):
     """fused3's Beltrami fluxes of channel groups, vectorised over chunks of faces (groups of a few

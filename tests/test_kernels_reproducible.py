@@ -87,3 +87,16 @@ def test_fresh_compilation_cached_code_and_this_process_agree_for_every_flow(tmp
 def test_fresh_compilation_and_cached_code_agree_for_channel_groups(tmp_path):
     fresh, cached, here = _digests(tmp_path, "groups")
     assert fresh == cached == here
+
+
+
+def test_each_instance_of_a_compiled_closure_has_its_own_name():
+    """fused3 compiles its block pass and body once per channel count from one closure each. numba names
+    a function's cache file and its symbol after its qualified name: under one name, two instances
+    cached by different processes and loaded by a third ran one instance's code for both (frames of
+    four channels computed as three; kernels.fused3._compiled)."""
+    from cortexflow.kernels import fused3
+
+    for instances in ((fused3._velocity_any, fused3._velocity_3), (fused3._velocity_body, fused3._velocity_body_3)):
+        names = {f.py_func.__qualname__ for f in instances}
+        assert len(names) == len(instances), names

@@ -236,7 +236,8 @@ def test_the_laplacian_between_two_banks_converges_whatever_the_axes():
         b_kept = np.empty_like(u)
         spacing = np.asarray(dom.spacing)
         fused.velocity(u, w, dom.neighbors, band_links(dom), contact_links(dom), dom.normals, 1 / spacing,
-                       0.5 / spacing, *beltrami._flux(1), op.penalty, op.work.scratch, b_kept)
+                       0.5 / spacing, *beltrami._flux(1), op.penalty,
+                       np.empty(fused.scratch_shape(len(dom), 1, 3, 3, 2)), b_kept)
         exact = 2.0 / (1.0 + 4.0 * s[nodes] ** 2) ** 2  # u_ss / g^2, g = 1 + beta^2 u_s^2
         errors[h] += [float(np.sqrt(np.mean((v[nodes, 0] - exact) ** 2))) for v in (b_kept, b_tangent)]
     ((kept_coarse, coarse, tv_kept_coarse, tv_coarse, b_kept_coarse, b_coarse),
@@ -261,7 +262,7 @@ def test_every_flow_drops_the_axes_at_contacts(flow):
     folded sphere of the test above, h = 0.02)."""
     from cortexflow.flows.contacts import band_links, contact_links
     from cortexflow.flows.operator import ClosestPointOperator
-    from cortexflow.kernels import fused, fused3, implicit, sheets
+    from cortexflow.kernels import fused3, implicit, sheets
 
     dom, along, on_banks = _turned_folded_sphere(0.02)
     links = band_links(dom)
@@ -290,7 +291,7 @@ def test_every_flow_drops_the_axes_at_contacts(flow):
     else:
         kind, group, beta, p, eps = flow._flux(1)
         fused3.velocity(u, w, dom.neighbors, links, links, dom.normals, 1.0 / h, 0.5 / h, kind, group, beta, p, eps,
-                        0.0, np.empty(fused.scratch_shape(len(dom), 1, 3, 3, 2)), closed)
+                        0.0, np.empty(fused3.scratch_shape(len(dom), 1, 3, 3, 2)), closed)
     assert np.max(np.abs(velocity[nodes])) < 1e-9, np.max(np.abs(velocity[nodes]))
     assert np.min(np.abs(closed[nodes])) > 5.0  # of the order of 1 / h = 50 (Beltrami: 8.55)
 

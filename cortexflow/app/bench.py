@@ -20,7 +20,8 @@ beltrami-step
     face fluxes, divergence, penalty) for m = 1 and m = 3 channels, next to the
     floor set by the bytes such an evaluation must move (its inputs read once, its
     output written once) at the copy bandwidth measured in the same run, and next
-    to the traffic of this implementation (its intermediate arrays included).
+    to the traffic of this implementation (its intermediate arrays included: for one channel the
+    velocity's three passes write and read band-wide gradients and fluxes).
 channels
     Cost per band node and channel of the extension, the heat velocity and the
     Beltrami velocity for 1, 3, 16 and 64 channels (coupled Beltrami for 1 and 3,
@@ -201,9 +202,14 @@ def beltrami_step(h=0.05, channels=(1, 3), repeats=20, bandwidth=None):
         # Inputs read once: u, the extension plan, the neighbour table and the level-set
         # gradients; output: the velocity.
         bytes_per_point = 8 * m + _PLAN + _NBR + _NORMALS + 8 * m
-        # What this implementation moves: the extension (plan, u, w written), then the fused
-        # velocity (w, u, neighbours, links, normals read, the velocity written).
-        traffic = (_PLAN + 16 * m) + (_NBR + _LINKS + _NORMALS + 24 * m)
+        # What this implementation moves: the extension (plan, u, w written), then the velocity: for
+        # one channel three passes (w, neighbours, links, the gradients written; the same and the
+        # normals read, the fluxes written; links twice, normals, neighbours, gradients, fluxes, u
+        # and w read, the velocity written), for more the fused block pass (w, u, neighbours,
+        # links, normals read, the velocity written).
+        traffic = (_PLAN + 16 * m) + ((8 + _NBR + _LINKS + 24) + (_LINKS + _NBR + 8 + 24 + _NORMALS + 24)
+                                      + (2 * _LINKS + _NORMALS + _NBR + 24 + 24 + 24) if m == 1
+                                      else _NBR + _LINKS + _NORMALS + 24 * m)
         floor = bytes_per_point / bandwidth
         rows.append({"case": f"beltrami-step-m{m}", "h": h, "band_points": len(bm), "channels": m,
                      "seconds": seconds, "ns_per_point": 1e9 * seconds / len(bm),

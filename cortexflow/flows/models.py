@@ -79,10 +79,10 @@ class Flow:
         return f"{type(self).__name__}({params})"
 
 
-def _scratch(work, domain, m):
-    """The fused kernels' per-thread block buffers, kept on the workspace across evaluations."""
-    shape = fused.scratch_shape(len(domain), m, domain.normals.shape[1], len(domain.spacing),
-                                numba.config.NUMBA_NUM_THREADS)
+def _scratch(work, domain, m, kernels):
+    """The fused kernels' scratch (``kernels.scratch_shape``), kept on the workspace across evaluations."""
+    shape = kernels.scratch_shape(len(domain), m, domain.normals.shape[1], len(domain.spacing),
+                                  numba.config.NUMBA_NUM_THREADS)
     if work.scratch is None or work.scratch.shape != shape:
         work.scratch = np.empty(shape)
     return work.scratch
@@ -104,9 +104,10 @@ class _Projected(Flow):
     def penalized_velocity(self, domain, u, w, work, penalty, out):
         kind, group, beta, p, eps = self._flux(w.shape[1])
         spacing = np.asarray(domain.spacing, dtype=float)
-        self._kernels(domain, kind).velocity(u, w, domain.neighbors, band_links(domain), contact_links(domain),
-                                             domain.normals, 1.0 / spacing, 0.5 / spacing, kind, group, beta, p,
-                                             eps, float(penalty), _scratch(work, domain, w.shape[1]), out)
+        kernels = self._kernels(domain, kind)
+        kernels.velocity(u, w, domain.neighbors, band_links(domain), contact_links(domain), domain.normals,
+                         1.0 / spacing, 0.5 / spacing, kind, group, beta, p, eps, float(penalty),
+                         _scratch(work, domain, w.shape[1], kernels), out)
         closure = contact_closure(domain, diagonals=True)
         if closure is not None:
             closure.flux_velocity(u, w, kind, group, beta, p, eps, float(penalty), out)

@@ -1,12 +1,15 @@
 """:mod:`.fused` for the common case: three axes, one level set (surfaces in R^3, graph domains).
 
 The same velocity and energy, with the spatial components written out so that every step
-is one loop over the channels: one scalar pass for a single channel, a vectorised loop for
-many. Kinds and groups as in :mod:`.fused`; the Gram-Schmidt form is only there.
+is one loop over the channels: a vectorised loop for many channels. A single channel runs in
+three passes over the whole band instead of blocks (:func:`velocity`). Kinds and groups as in
+:mod:`.fused`; the Gram-Schmidt form is only there.
 """
 import numba as nb
 import numpy as np
 
+from . import fused
+from ._parallel import chunk_bounds
 from .fused import (BELTRAMI_JOINT, LANES, PHARMONIC, _block_size, _carve, _face_signs, _gradient, _gradient_c,
                     _plus_face, block_size)
 from .sheets import FACE, FULL, INTERIOR
@@ -432,11 +435,11 @@ def _node3(C, G, i, grad, kind, group, b2, p, eps, want_energy, A0, A1, S0, S1, 
 
 def _velocity_body_for(channels):
     """The block pass of :func:`velocity` for ``channels`` channels (a constant of the compiled code:
-    a single channel's loops become straight-line code), or any count (0). The compiler may order a
+    three channels' loops become straight-line code), or any count (0). The compiler may order a
     constant count's arithmetic differently: frames (groups of one) run in the generic pass, so that
-    a batch of frames keeps the bits of each frame run alone (the one-channel pass agrees with it)."""
+    a batch of frames keeps the bits of each frame run alone (the one-channel passes,
+    :func:`_one_channel`, agree with it)."""
 
-    @nb.njit(cache=True, fastmath={"contract"}, error_model="numpy", _nrt=False)
     def body(a0, a1, u, w, nbr, links, div_links, G, inv_h, inv_2h, kind, group, beta, p, eps, penalty, out,
              gbuf, fbuf, A0, A1, S0, S1, S2, part, inv_sg, coef, fq, fx, fdst, fw, fk, fout, fsg, fcoef):
         # No reference counting here (_nrt=False, scratch allocated by the caller): the array
@@ -528,22 +531,30 @@ def _velocity_body_for(channels):
                     acc += (hi1 * fbuf[r1, s1, 1, j] - lo1 * fbuf[l, 0, 1, j]) * inv_h[1]
                     out[i, j] = acc * inv_sg[j] - penalty * coef[j] * (u[i, j] - w[i, j])
 
-    return body
+    return _compiled(body, f"_velocity_body_{channels}", cache=True, fastmath={"contract"}, error_model="numpy",
+                     _nrt=False)
+
+
+def _compiled(function, name, **options):
+    """``nb.njit(**options)`` of a closure, named ``name``: each instance of a factory's closure then has
+    its own cache file and its own symbol. Under one name, the instances compiled by different
+    processes took the same symbol, and a process that loaded two of them from the disk cache ran one
+    instance's code for both (frames of four channels computed as three)."""
+    function.__name__ = function.__qualname__ = name
+    return nb.njit(**options)(function)
 
 
 _velocity_body = _velocity_body_for(0)
-_velocity_body_1 = _velocity_body_for(1)
 _velocity_body_3 = _velocity_body_for(3)
 
 
 def _velocity_pass_for(channels):
-    """The parallel pass over blocks of nodes with the block body for ``channels`` (1, 3, or 0: any).
-    Each pass is compiled, with its one body, only when a run needs it: one pass calling all three
-    bodies cost a first run most of a minute. (The body is chosen by the constant ``channels``, a
+    """The parallel pass over blocks of nodes with the block body for ``channels`` (3, or 0: any).
+    Each pass is compiled, with its one body, only when a run needs it: one pass calling every
+    body cost a first run most of a minute. (The body is chosen by the constant ``channels``, a
     branch the compiler prunes, not held in the closure: a compiled function there changes
     identity between processes, and the disk cache would then never hit.)"""
 
-    @nb.njit(parallel=True, cache=True)
     def run(u, w, nbr, links, div_links, G, inv_h, inv_2h, kind, group, beta, p, eps, penalty, scratch, out):
         n_pts, C = w.shape
         n_axes = inv_h.size
@@ -558,30 +569,123 @@ def _velocity_pass_for(channels):
                     vectors[6], vectors[7], np.empty((N_FACE_ROWS, FACES)), np.empty((3, C, FACES)),
                     np.empty((3, FACES), dtype=np.int64), np.empty((2, C, FACES)), np.empty((6, FACES)),
                     np.empty((C, FACES)), np.empty((C, FACES)), np.empty((C, FACES)))
-            if channels == 1:
-                _velocity_body_1(*args)
-            elif channels == 3:
+            if channels == 3:
                 _velocity_body_3(*args)
             else:
                 _velocity_body(*args)
 
-    return run
+    return _compiled(run, f"_velocity_pass_{channels}", parallel=True, cache=True)
 
 
 _velocity_any = _velocity_pass_for(0)
-_velocity_1 = _velocity_pass_for(1)
 _velocity_3 = _velocity_pass_for(3)
 
 
+@nb.njit(cache=True, fastmath={"contract"}, error_model="numpy", _nrt=False)
+def _pass_of(stage, a0, a1, u, w, nbr, links, div_links, G, inv_h, inv_2h, kind, group, b2, p, eps, penalty, grads,
+             fluxes, out, vectors):
+    """Pass ``stage`` of :func:`_one_channel` at nodes a0..a1: 0, the central gradients; 1, the flux
+    through each +e_d face into fluxes[i, 0, d] (0 if closed); 2, metric, divergence and penalty.
+    vectors: (8, LANES) scratch.
+
+    One function for the three passes, like the block body: the compiler does not inline it into the
+    parallel loop, so its arithmetic is compiled once, alike in a fresh compilation and from the disk
+    cache (small passes, inlined in one and called in the other, had their multiply-adds fused
+    differently). No reference counting (_nrt=False): the views the inlined helpers take would
+    otherwise cost atomic operations per face.
+    """
+    A0, A1, S0, S1, S2 = vectors[0, :1], vectors[1, :1], vectors[2, :1], vectors[3, :1], vectors[4, :1]
+    part, inv_sg, coef = vectors[5], vectors[6, :1], vectors[7, :1]
+    n_axes = inv_h.size
+    if stage == 0:
+        for i in range(a0, a1):
+            _gradient_c(w, nbr, links, inv_2h, i, grads[i], 1)
+        return
+    if stage == 1:
+        for i in range(a0, a1):
+            f = np.int64(links[i])
+            for d in range(n_axes):
+                if (f & (1 << (FACE + 2 * d + 1))) == 0:
+                    fluxes[i, 0, d, 0] = 0.0
+                    continue
+                hi = np.int64(nbr[i, 2 * d + 1])
+                if kind == PHARMONIC:
+                    _pharmonic_face(1, w, G, i, hi, d, grads, i, hi, inv_h[d], group, p, eps, A0, S0, part, fluxes,
+                                    i, 0)
+                else:
+                    _beltrami_face(1, w, G, i, hi, d, grads, i, hi, inv_h[d], group, b2, A0, A1, S0, S1, S2, part,
+                                   fluxes, i, 0)
+        return
+    for i in range(a0, a1):
+        f = np.int64(links[i])
+        if (f & FULL) == 0:
+            inv_sg[0] = 1.0
+            coef[0] = 1.0
+        else:
+            _node3(1, G, i, grads[i], kind, group, b2, p, eps, False, A0, A1, S0, S1, S2, part, inv_sg, coef)
+        if (f & INTERIOR) == 0:
+            out[i, 0] = 0.0 - penalty * coef[0] * (u[i, 0] - w[i, 0])
+            continue
+        hi0, lo0 = _face_signs(div_links, i, 0)
+        hi1, lo1 = _face_signs(div_links, i, 1)
+        acc = 0.0
+        acc += (hi0 * fluxes[i, 0, 0, 0] - lo0 * _below(fluxes, nbr, f, i, 0)) * inv_h[0]
+        acc += (hi1 * fluxes[i, 0, 1, 0] - lo1 * _below(fluxes, nbr, f, i, 1)) * inv_h[1]
+        if n_axes == 3:
+            hi2, lo2 = _face_signs(div_links, i, 2)
+            acc += (hi2 * fluxes[i, 0, 2, 0] - lo2 * _below(fluxes, nbr, f, i, 2)) * inv_h[2]
+        # in the operand order with which the compiler fuses the multiply-adds as in the block body
+        out[i, 0] = -(penalty * coef[0] * (u[i, 0] - w[i, 0])) + acc * inv_sg[0]
+
+
+@nb.njit(inline="always", cache=True)
+def _below(fluxes, nbr, f, i, d):
+    """The flux through node i's -e_d face (links f): the +e_d face of its neighbour there (the links
+    are symmetric), 0 if closed."""
+    return fluxes[np.int64(nbr[i, 2 * d]), 0, d, 0] if (f & (1 << (FACE + 2 * d))) != 0 else 0.0
+
+
+@nb.njit(parallel=True, cache=True)
+def _one_channel(u, w, nbr, links, div_links, G, inv_h, inv_2h, kind, group, beta, p, eps, penalty, grads, fluxes,
+                 out):
+    """The velocity of one channel in three passes over the band (:func:`_pass_of`): every node's
+    gradients, then the flux through every node's +e_d faces, then every node's metric, divergence and
+    penalty.
+
+    Each gradient and each face is computed once, by the block body's helpers in its order (the same
+    bits: frames batched in the block pass equal frames run alone). The blocks' bookkeeping (which
+    faces a block owns, the gradients recomputed beyond its borders) cost a single channel more than
+    the passes' band-wide arrays move: grads (N, 3, 1) and fluxes (N, 1, n_axes, 1).
+    """
+    n_pts = w.shape[0]
+    b2 = beta * beta
+    n_chunks, size = chunk_bounds(n_pts)
+    for stage in range(3):
+        for c in nb.prange(n_chunks):
+            _pass_of(stage, c * size, min(n_pts, (c + 1) * size), u, w, nbr, links, div_links, G, inv_h, inv_2h, kind,
+                     group, b2, p, eps, penalty, grads, fluxes, out, np.empty((8, LANES)))
+
+
+def scratch_shape(n_pts, C, n, n_axes, threads):
+    """Shape of :func:`velocity`'s scratch: the one-channel passes' gradients and fluxes, (2, 3 N), or
+    for more channels the blocks of :func:`cortexflow.kernels.fused.scratch_shape`."""
+    return (2, 3 * n_pts) if C == 1 else fused.scratch_shape(n_pts, C, n, n_axes, threads)
+
+
 def velocity(u, w, nbr, links, div_links, G, inv_h, inv_2h, kind, group, beta, p, eps, penalty, scratch, out):
-    """:func:`cortexflow.kernels.fused.velocity` for G (N, 3, 1) and two or three stencil axes."""
-    C = w.shape[1]
+    """:func:`cortexflow.kernels.fused.velocity` for G (N, 3, 1) and two or three stencil axes; scratch of
+    :func:`scratch_shape`."""
+    n_pts, C = w.shape
     if C == 1:
-        run = _velocity_1
-    elif C == 3 and group == 3:  # not frames (group 1): those keep the bits of a frame run alone
-        run = _velocity_3
-    else:
-        run = _velocity_any
+        n_axes = inv_h.size
+        if scratch.shape != (2, 3 * n_pts):
+            raise ValueError(f"fused3.velocity: one channel needs a scratch of shape {(2, 3 * n_pts)} "
+                             f"(scratch_shape), got {scratch.shape}")
+        fluxes = scratch[1, :n_axes * n_pts].reshape(n_pts, 1, n_axes, 1)
+        _one_channel(u, w, nbr, links, div_links, G, inv_h, inv_2h, kind, group, beta, p, eps, penalty,
+                     scratch[0].reshape(n_pts, 3, 1), fluxes, out)
+        return
+    run = _velocity_3 if C == 3 and group == 3 else _velocity_any  # frames (group 1) keep a frame's bits
     run(u, w, nbr, links, div_links, G, inv_h, inv_2h, kind, group, beta, p, eps, penalty, scratch, out)
 
 
