@@ -281,6 +281,8 @@ def _tangent_flux(X, kind, group, beta, p, eps):
             return X.copy()
         factor = (np.sum(Xg ** 2, axis=(-2, -1)) + eps * eps) ** (0.5 * p - 1.0)
         return _ungrouped(Xg * factor[..., None, None])
+    if Xg.shape[-1] == 1:  # one channel per group: gamma = 1 + beta^2 |x|^2 and S^-1 x = x / gamma
+        return _ungrouped(Xg / np.sqrt(1.0 + beta * beta * np.sum(Xg ** 2, axis=(-2, -1)))[..., None, None])
     S, gamma = _beltrami_system(Xg, beta)
     return _ungrouped(np.sqrt(gamma)[..., None, None] * np.linalg.solve(S, Xg))
 
@@ -298,6 +300,10 @@ def _tangent_metric(J, kind, group, beta, p, eps):
     if kind == fused.PHARMONIC:
         coef = 1.0 if p == 2.0 else (norm2 + eps * eps) ** (0.5 * p - 1.0)
         return per_channel(1.0), per_channel(coef)
+    if Jg.shape[-1] == 1:  # one channel per group (Sherman-Morrison): both coefficients are 1 / gamma^(3/2)
+        gamma = 1.0 + beta * beta * norm2
+        root = np.sqrt(gamma)
+        return per_channel(root), per_channel(1.0 / (gamma * root))
     S, gamma = _beltrami_system(Jg, beta)
     root = np.sqrt(gamma)[..., None, None]
     if kind == fused.BELTRAMI_JOINT:
