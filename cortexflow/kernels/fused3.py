@@ -588,11 +588,11 @@ def _pass_of(stage, a0, a1, u, w, nbr, links, div_links, G, inv_h, inv_2h, kind,
     through each +e_d face into fluxes[i, 0, d] (0 if closed); 2, metric, divergence and penalty.
     vectors: (8, LANES) scratch.
 
-    One function for the three passes, like the block body: the compiler does not inline it into the
-    parallel loop, so its arithmetic is compiled once, alike in a fresh compilation and from the disk
-    cache (small passes, inlined in one and called in the other, had their multiply-adds fused
-    differently). No reference counting (_nrt=False): the views the inlined helpers take would
-    otherwise cost atomic operations per face.
+    One function for the three passes, called from the parallel loop like the block body: three small
+    pass functions gave other bits freshly compiled than loaded from the disk cache (their multiply-adds
+    fused differently); this one gives the same bits either way (tests/test_core_flows.py). No
+    reference counting (_nrt=False): the views the inlined helpers take would otherwise cost atomic
+    operations per face.
     """
     A0, A1, S0, S1, S2 = vectors[0, :1], vectors[1, :1], vectors[2, :1], vectors[3, :1], vectors[4, :1]
     part, inv_sg, coef = vectors[5], vectors[6, :1], vectors[7, :1]
