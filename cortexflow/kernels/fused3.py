@@ -590,7 +590,7 @@ def _pass_of(stage, a0, a1, u, w, nbr, links, div_links, G, inv_h, inv_2h, kind,
 
     One function for the three passes, called from the parallel loop like the block body: three small
     pass functions gave other bits freshly compiled than loaded from the disk cache (their multiply-adds
-    fused differently); this one gives the same bits either way (tests/test_core_flows.py). No
+    fused differently); this one gives the same bits either way (tests/test_kernels_reproducible.py). No
     reference counting (_nrt=False): the views the inlined helpers take would otherwise cost atomic
     operations per face.
     """
