@@ -81,15 +81,14 @@ def test_fresh_compilation_cached_code_and_this_process_agree_for_every_flow(tmp
 # Measured: the Beltrami velocity of channel groups (group=1 on 8 channels) and JointBeltrami on 20
 # channels differ in the last bits between a process that compiles the kernels and one that loads
 # them from numba's cache (the flows above and the extension agree): in the block pass, at about half
-# the nodes, every channel. The one-channel passes of kernels.fused3 differed the same way until their
-# last sum was written in another operand order (where the compiler fuses a multiply-add); the place in
-# the block body is not found yet. Strict: it fails once they agree, so that this mark goes.
+# the nodes, every channel. The one-channel passes of kernels.fused3 differed the same way while they
+# were three small functions (kernels.fused3._pass_of); the place in the block body is not found yet.
+# Strict: it fails once they agree, so that this mark goes.
 @pytest.mark.slow(reason="a fresh compilation of the channel-group kernels (minutes); use --runslow")
 @pytest.mark.xfail(reason="compiled and cached kernels differ in the last bits for channel groups", strict=True)
 def test_fresh_compilation_and_cached_code_agree_for_channel_groups(tmp_path):
     fresh, cached, here = _digests(tmp_path, "groups")
     assert fresh == cached == here
-
 
 
 def test_each_instance_of_a_compiled_closure_has_its_own_name():
